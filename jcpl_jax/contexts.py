@@ -1,0 +1,139 @@
+"""The paper's context sets (Table 5) and the interpolation/extrapolation split.
+
+Each environment varies one context feature, named as CARL names it. Values are in the feature's
+physical unit, exactly as the paper's table lists them:
+
+| env         | feature      | default | C_train                              | C_eval                 |
+| ----------- | ------------ | ------- | ------------------------------------ | ---------------------- |
+| cartpole    | `tau` (s)    | 0.02    | 0.007 0.012 0.021 0.034 0.057        | 0.002 ... 0.200 (10)   |
+| pendulum    | `l` (m)      | 1.0     | 0.07 0.16 0.34 0.73 1.58             | 0.01 ... 10.0 (10)     |
+| mountaincar | `power`      | 0.0015  | -5 -3 -1 1 3 5                       | -10 -8 ... 8 10 (11)   |
+| ant         | `mass_torso` | 10 (kg) | 25 35 45 55 65 75                    | 1 10 20 ... 100 (11)   |
+
+MountainCar's `power` values are raw, thousands of times CARL's default 0.0015 (the authors'
+configs give `train_values: [-5, -3, -1, 1, 3, 5]`): the velocity clip (0.07 per step) then
+dominates, negative power reverses the action and 0 leaves the car unpowered.
+
+Ant's `mass_torso` is the torso body's absolute mass in kg, as CARL sets it. The MJX model's own
+torso weighs about 0.48 kg, so every paper context is far heavier than the model's default
+(see `jcpl_jax.envs.ant`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class ContextSet:
+    """One environment's context feature and the paper's train/eval values for it."""
+
+    env: str
+    feature: str  # CARL's name of the varied feature
+    description: str  # what it is, for plots and messages
+    unit: str  # physical unit ("" if dimensionless)
+    default: float  # CARL's default value: the `default` agent trains here
+    train: tuple[float, ...]  # C_train
+    eval: tuple[float, ...]  # C_eval, disjoint from C_train
+    lower: float = -math.inf  # physical range: values must be > lower (exclusive) ...
+    upper: float = math.inf  # ... and < upper
+
+    @property
+    def label(self) -> str:
+        """Axis label, e.g. "l: pole length (m)"."""
+        unit = f" ({self.unit})" if self.unit else ""
+        return f"{self.feature}: {self.description}{unit}"
+
+    def validate(self, values: Sequence[float], what: str = "context set") -> np.ndarray:
+        """Returns `values` as a float32 array, or raises ValueError naming env, feature and value."""
+        arr = np.asarray(values, dtype=np.float64).reshape(-1)
+        if arr.size == 0:
+            raise ValueError(f"{self.env}: the {what} of context feature '{self.feature}' is empty")
+        for v in arr:
+            if not np.isfinite(v):
+                raise ValueError(
+                    f"{self.env}: context feature '{self.feature}' ({self.description}) "
+                    f"must be finite, got {v} in the {what}"
+                )
+            if not (self.lower < v < self.upper):
+                raise ValueError(
+                    f"{self.env}: context feature '{self.feature}' ({self.description}) must lie in "
+                    f"({self.lower}, {self.upper}), got {v} in the {what}"
+                )
+        return arr.astype(np.float32)
+
+
+CONTEXT_SETS: dict[str, ContextSet] = {
+    "cartpole": ContextSet(
+        env="cartpole",
+        feature="tau",
+        description="integration time step",
+        unit="s",
+        default=0.02,
+        train=(0.007, 0.012, 0.021, 0.034, 0.057),
+        eval=(0.002, 0.003, 0.006, 0.009, 0.015, 0.026, 0.043, 0.072, 0.120, 0.200),
+        lower=0.0,
+    ),
+    "pendulum": ContextSet(
+        env="pendulum",
+        feature="l",
+        description="pole length",
+        unit="m",
+        default=1.0,
+        train=(0.07, 0.16, 0.34, 0.73, 1.58),
+        eval=(0.01, 0.02, 0.05, 0.1, 0.22, 0.46, 1.0, 2.15, 4.64, 10.00),
+        lower=0.0,
+    ),
+    "mountaincar": ContextSet(
+        env="mountaincar",
+        feature="power",
+        description="engine power (raw, CARL default 0.0015)",
+        unit="",
+        default=0.0015,
+        train=(-5.0, -3.0, -1.0, 1.0, 3.0, 5.0),
+        eval=(-10.0, -8.0, -6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0, 8.0, 10.0),
+    ),
+    "ant": ContextSet(
+        env="ant",
+        feature="mass_torso",
+        description="torso mass",
+        unit="kg",
+        default=10.0,
+        train=(25.0, 35.0, 45.0, 55.0, 65.0, 75.0),
+        eval=(1.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0),
+        lower=0.0,
+    ),
+}
+
+
+def context_set(env: str) -> ContextSet:
+    """The paper's context set of `env`; unknown names raise ValueError listing the known ones."""
+    try:
+        return CONTEXT_SETS[env]
+    except KeyError:
+        raise ValueError(
+            f"unknown environment {env!r}; known: {', '.join(sorted(CONTEXT_SETS))}"
+        ) from None
+
+
+def interpolation_mask(eval_values: Sequence[float], train_values: Sequence[float]) -> np.ndarray:
+    """Boolean mask over `eval_values`: True where min(C_train) <= c <= max(C_train).
+
+    True marks the *interpolation* subset, False the *extrapolation* subset (paper, Sec. 4).
+    """
+    ev = np.asarray(eval_values, dtype=np.float64).reshape(-1)
+    tr = np.asarray(train_values, dtype=np.float64).reshape(-1)
+    if tr.size == 0:
+        raise ValueError("the train context set is empty: interpolation is undefined")
+    return (ev >= tr.min()) & (ev <= tr.max())
+
+
+def split(eval_values: Sequence[float], train_values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(interpolation values, extrapolation values) of C_eval relative to C_train."""
+    ev = np.asarray(eval_values, dtype=np.float32).reshape(-1)
+    mask = interpolation_mask(ev, train_values)
+    return ev[mask], ev[~mask]

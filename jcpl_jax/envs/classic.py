@@ -1,0 +1,155 @@
+"""CartPole (continuous force), Pendulum and MountainCar (continuous) in pure JAX, CARL's versions.
+
+Each copies gymnasium's dynamics line by line (float32 here, float64 there), with CARL's resets
+and defaults, and takes its context feature as an argument instead of an attribute. Actions are
+in [-1, 1]^|A| for every env; each env scales its own (the pendulum's torque is 2a, the
+cart's force 10a, the car's force a * power). `tests/test_classic_envs.py` checks each against
+gymnasium on identical states and actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jcpl_jax.contexts import CONTEXT_SETS, ContextSet
+from jcpl_jax.envs.base import EnvState, initial_state, next_state
+
+
+@dataclasses.dataclass(frozen=True)
+class CartPole:
+    """Cart-pole with a continuous force; context `tau`, the Euler step in seconds.
+
+    State (x, x_dot, theta, theta_dot), also the observation. Force = force_mag * a. Reward 1 on
+    every step, the terminating one included; terminates when |x| > 2.4 or |theta| > 12 degrees.
+    CARL resets all four state variables ~ U(-0.1, 0.1).
+    """
+
+    name: str = "cartpole"
+    observation_size: int = 4
+    action_size: int = 1
+    episode_length: int = 200
+    contexts: ContextSet = CONTEXT_SETS["cartpole"]
+    gravity: float = 9.8
+    masscart: float = 1.0
+    masspole: float = 0.1
+    length: float = 0.5  # half the pole's length (m)
+    force_mag: float = 10.0
+    x_threshold: float = 2.4
+    theta_threshold: float = 12 * 2 * math.pi / 360
+    reset_bound: float = 0.1
+
+    def reset(self, key: jax.Array, context: jax.Array) -> EnvState:
+        s = jax.random.uniform(key, (4,), jnp.float32, -self.reset_bound, self.reset_bound)
+        return initial_state(s, s)
+
+    def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState:
+        tau = context
+        x, x_dot, theta, theta_dot = state.physics
+        force = self.force_mag * jnp.clip(action[0], -1.0, 1.0)
+        total_mass = self.masspole + self.masscart
+        polemass_length = self.masspole * self.length
+        cos, sin = jnp.cos(theta), jnp.sin(theta)
+        temp = (force + polemass_length * theta_dot**2 * sin) / total_mass
+        theta_acc = (self.gravity * sin - cos * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * cos**2 / total_mass)
+        )
+        x_acc = temp - polemass_length * theta_acc * cos / total_mass
+        s = jnp.stack([
+            x + tau * x_dot,
+            x_dot + tau * x_acc,
+            theta + tau * theta_dot,
+            theta_dot + tau * theta_acc,
+        ])
+        terminated = (jnp.abs(s[0]) > self.x_threshold) | (jnp.abs(s[2]) > self.theta_threshold)
+        return next_state(state, s, s, 1.0, terminated, self.episode_length)
+
+
+def _angle_normalize(x: jax.Array) -> jax.Array:
+    return ((x + jnp.pi) % (2 * jnp.pi)) - jnp.pi
+
+
+@dataclasses.dataclass(frozen=True)
+class Pendulum:
+    """gymnasium's Pendulum-v1; context `l`, the pole length in metres.
+
+    theta_ddot = 3g/(2l) sin(theta) + 3/(m l^2) u, u = 2a clipped to [-2, 2], Euler step dt;
+    theta_dot clipped to [-8, 8]. Reward -(theta^2 + 0.1 theta_dot^2 + 0.001 u^2) with theta
+    normalised to [-pi, pi). Never terminates. CARL resets theta ~ U(0, pi), theta_dot ~ U(0, 1).
+    Observation (cos theta, sin theta, theta_dot).
+    """
+
+    name: str = "pendulum"
+    observation_size: int = 3
+    action_size: int = 1
+    episode_length: int = 200
+    contexts: ContextSet = CONTEXT_SETS["pendulum"]
+    g: float = 10.0
+    m: float = 1.0
+    dt: float = 0.05
+    max_speed: float = 8.0
+    max_torque: float = 2.0
+    initial_angle_max: float = math.pi
+    initial_velocity_max: float = 1.0
+
+    @staticmethod
+    def observe(physics: jax.Array) -> jax.Array:
+        th, thdot = physics
+        return jnp.stack([jnp.cos(th), jnp.sin(th), thdot])
+
+    def reset(self, key: jax.Array, context: jax.Array) -> EnvState:
+        high = jnp.array([self.initial_angle_max, self.initial_velocity_max], jnp.float32)
+        s = jax.random.uniform(key, (2,), jnp.float32) * high
+        return initial_state(s, self.observe(s))
+
+    def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState:
+        l = context
+        th, thdot = state.physics
+        u = jnp.clip(self.max_torque * action[0], -self.max_torque, self.max_torque)
+        costs = _angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2
+        new_thdot = thdot + (3 * self.g / (2 * l) * jnp.sin(th) + 3.0 / (self.m * l**2) * u) * self.dt
+        new_thdot = jnp.clip(new_thdot, -self.max_speed, self.max_speed)
+        s = jnp.stack([th + new_thdot * self.dt, new_thdot])
+        return next_state(state, s, self.observe(s), -costs, False, self.episode_length)
+
+
+@dataclasses.dataclass(frozen=True)
+class MountainCar:
+    """gymnasium's MountainCarContinuous-v0 with CARL's defaults; context `power` (raw).
+
+    velocity += a * power - 0.0025 cos(3 position), clipped to [-0.07, 0.07]; position clipped
+    to [-1.2, 0.6] (velocity zeroed at the left wall). Terminates when position >= 0.5 (CARL's
+    goal; gymnasium's is 0.45) and velocity >= 0, with reward +100; every step costs 0.1 a^2.
+    Resets position ~ U(-0.6, -0.4), velocity 0. Observation (position, velocity).
+    """
+
+    name: str = "mountaincar"
+    observation_size: int = 2
+    action_size: int = 1
+    episode_length: int = 999
+    contexts: ContextSet = CONTEXT_SETS["mountaincar"]
+    min_position: float = -1.2
+    max_position: float = 0.6
+    max_speed: float = 0.07
+    goal_position: float = 0.5
+    goal_velocity: float = 0.0
+
+    def reset(self, key: jax.Array, context: jax.Array) -> EnvState:
+        s = jnp.stack([jax.random.uniform(key, (), jnp.float32, -0.6, -0.4), jnp.zeros(())])
+        return initial_state(s, s)
+
+    def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState:
+        power = context
+        position, velocity = state.physics
+        force = jnp.clip(action[0], -1.0, 1.0)
+        velocity = velocity + force * power - 0.0025 * jnp.cos(3 * position)
+        velocity = jnp.clip(velocity, -self.max_speed, self.max_speed)
+        position = jnp.clip(position + velocity, self.min_position, self.max_position)
+        velocity = jnp.where((position == self.min_position) & (velocity < 0), 0.0, velocity)
+        terminated = (position >= self.goal_position) & (velocity >= self.goal_velocity)
+        reward = jnp.where(terminated, 100.0, 0.0) - 0.1 * action[0] ** 2
+        s = jnp.stack([position, velocity])
+        return next_state(state, s, s, reward, terminated, self.episode_length)

@@ -1,0 +1,193 @@
+"""The pure-JAX classic envs against gymnasium, on identical states and actions.
+
+Each test runs >= 100 random steps per context (auto-resetting when an episode ends). Before
+every step the reference env is put into exactly our state, so the two are compared one step at
+a time and the comparison cannot drift through chaotic dynamics.
+"""
+
+from functools import partial
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jcpl_jax import envs
+
+STEPS = 120
+RTOL = ATOL = 1e-5  # float32 here, float64 in gymnasium
+
+
+def _contexts(env):
+    cs = env.contexts
+    return [cs.train[0], cs.train[-1], cs.eval[0], cs.eval[-1], cs.eval[len(cs.eval) // 2]]
+
+
+def _run_against(env_name, make_ref, set_ref, ref_step):
+    env = envs.make(env_name)
+    step, reset = jax.jit(env.step), jax.jit(env.reset)
+    rng = np.random.default_rng(0)
+    key = jax.random.PRNGKey(0)
+    for c in _contexts(env):
+        ref = make_ref(c)
+        ctx = jnp.float32(c)
+        key, k = jax.random.split(key)
+        state = reset(k, ctx)
+        for _ in range(STEPS):
+            a = rng.uniform(-1, 1, size=(env.action_size,)).astype(np.float32)
+            set_ref(ref, np.asarray(state.physics, dtype=np.float64))
+            obs_ref, r_ref, term_ref = ref_step(ref, a)
+            state = step(state, jnp.asarray(a), ctx)
+            np.testing.assert_allclose(np.asarray(state.obs), obs_ref, rtol=RTOL, atol=ATOL,
+                                       err_msg=f"{env_name} context {c}")
+            np.testing.assert_allclose(float(state.reward), r_ref, rtol=RTOL, atol=ATOL)
+            assert bool(state.terminated) == term_ref, f"{env_name} context {c}"
+            if state.terminated or state.truncated:
+                key, k = jax.random.split(key)
+                state = reset(k, ctx)
+
+
+def test_pendulum_matches_gymnasium():
+    def make_ref(c):
+        ref = gym.make("Pendulum-v1").unwrapped
+        ref.reset(seed=0)
+        ref.l = float(c)
+        return ref
+
+    def set_ref(ref, physics):
+        ref.state = physics.copy()
+
+    def ref_step(ref, a):
+        obs, r, term, _, _ = ref.step(2.0 * a.astype(np.float64))  # our action a is torque / 2
+        return obs, r, term
+
+    _run_against("pendulum", make_ref, set_ref, ref_step)
+
+
+def test_mountaincar_matches_gymnasium_with_carl_goal():
+    def make_ref(c):
+        ref = gym.make("MountainCarContinuous-v0").unwrapped
+        ref.reset(seed=0)
+        ref.power = float(c)
+        ref.goal_position = 0.5  # CARL's default; gymnasium's own is 0.45
+        return ref
+
+    def set_ref(ref, physics):
+        ref.state = physics.astype(np.float32)
+
+    def ref_step(ref, a):
+        obs, r, term, _, _ = ref.step(a)
+        return obs, r, term
+
+    _run_against("mountaincar", make_ref, set_ref, ref_step)
+
+
+def test_continuous_cartpole_matches_gymnasium():
+    # gymnasium's CartPole is discrete (force = +-force_mag); a continuous force 10a is the same
+    # code with force_mag = 10|a| and the action's sign as the discrete choice.
+    def make_ref(c):
+        ref = gym.make("CartPole-v1").unwrapped
+        ref.reset(seed=0)
+        ref.tau = float(c)
+        return ref
+
+    def set_ref(ref, physics):
+        ref.state = physics.copy()
+        ref.steps_beyond_terminated = None
+
+    def ref_step(ref, a):
+        ref.force_mag = 10.0 * abs(float(a[0]))
+        obs, r, term, _, _ = ref.step(int(a[0] > 0))
+        return obs, r, term
+
+    _run_against("cartpole", make_ref, set_ref, ref_step)
+
+
+def _resets(name, n=4000):
+    env = envs.make(name)
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    ctx = jnp.full((n,), env.contexts.default, jnp.float32)
+    return jax.jit(jax.vmap(env.reset))(keys, ctx)
+
+
+def test_pendulum_reset_follows_carl():
+    s = _resets("pendulum")
+    th, thdot = np.asarray(s.physics).T
+    assert th.min() >= 0 and th.max() <= np.pi and thdot.min() >= 0 and thdot.max() <= 1
+    assert abs(th.mean() - np.pi / 2) < 0.05 and abs(thdot.mean() - 0.5) < 0.02
+    assert th.max() > 3.0 and th.min() < 0.1  # spans the whole range, not gymnasium's [-pi, pi]
+    np.testing.assert_allclose(np.asarray(s.obs), np.stack([np.cos(th), np.sin(th), thdot], 1), atol=1e-6)
+
+
+def test_cartpole_reset_follows_carl():
+    x = np.asarray(_resets("cartpole").physics)
+    assert np.abs(x).max() <= 0.1 and np.abs(x).max() > 0.09  # U(-0.1, 0.1), not gymnasium's 0.05
+    assert np.all(np.abs(x.mean(0)) < 0.01)
+
+
+def test_mountaincar_reset_follows_gymnasium():
+    x = np.asarray(_resets("mountaincar").physics)
+    assert x[:, 0].min() >= -0.6 and x[:, 0].max() <= -0.4 and np.all(x[:, 1] == 0)
+
+
+def test_episode_lengths_and_dimensions():
+    dims = {name: (envs.make(name).observation_size, envs.make(name).action_size,
+                   envs.make(name).episode_length) for name in ("cartpole", "pendulum", "mountaincar")}
+    assert dims == {"cartpole": (4, 1, 200), "pendulum": (3, 1, 200), "mountaincar": (2, 1, 999)}
+
+
+def test_auto_reset_keeps_final_observation_and_bookkeeping():
+    env = envs.make("pendulum")
+    ctx = jnp.float32(1.0)
+    a = jnp.array([0.3])
+    step = jax.jit(lambda s, k: envs.step_auto_reset(env, s, a, ctx, k))
+    state = env.reset(jax.random.PRNGKey(0), ctx)
+    total = 0.0
+    for t in range(env.episode_length):
+        before = state
+        state, reached = step(state, jax.random.PRNGKey(t + 1))
+        total += float(reached.reward)
+    # the last step truncated the episode: `reached` holds s', `state` a fresh episode
+    assert bool(reached.truncated) and not bool(reached.terminated)
+    assert int(reached.time) == env.episode_length
+    np.testing.assert_allclose(float(reached.episode_return), total, rtol=1e-5)
+    np.testing.assert_allclose(reached.obs, env.step(before, a, ctx).obs, rtol=1e-6)
+    assert int(state.time) == 0 and float(state.episode_return) == 0.0
+    assert not np.allclose(state.obs, reached.obs)
+
+
+def test_auto_reset_on_termination():
+    env = envs.make("cartpole")
+    ctx = jnp.float32(0.2)  # a coarse step: the pole falls within a few steps
+    state = env.reset(jax.random.PRNGKey(0), ctx)
+    step = jax.jit(lambda s, k: envs.step_auto_reset(env, s, jnp.array([1.0]), ctx, k))
+    for t in range(50):
+        state, reached = step(state, jax.random.PRNGKey(t))
+        if reached.terminated:
+            break
+    assert bool(reached.terminated) and not bool(reached.truncated)
+    assert float(reached.episode_return) == int(reached.time)  # reward 1 per step, the last too
+    assert int(state.time) == 0
+
+
+@pytest.mark.parametrize("name", ["cartpole", "pendulum", "mountaincar"])
+def test_finite_under_jit_and_vmap_for_every_eval_context(name):
+    env = envs.make(name)
+    n = 64
+    ctx = jnp.resize(jnp.asarray(env.contexts.eval, jnp.float32), (n,))  # every C_eval value
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    state = jax.vmap(env.reset)(keys, ctx)
+
+    @jax.jit
+    def rollout(state, key):
+        def body(state, key):
+            ka, kr = jax.random.split(key)
+            a = jax.random.uniform(ka, (n, env.action_size), minval=-1, maxval=1)
+            state, reached = jax.vmap(partial(envs.step_auto_reset, env))(
+                state, a, ctx, jax.random.split(kr, n))
+            return state, (reached.obs, reached.reward)
+        return jax.lax.scan(body, state, jax.random.split(key, 300))
+
+    _, (obs, rew) = rollout(state, jax.random.PRNGKey(1))
+    assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(rew)).all()
