@@ -53,7 +53,9 @@ class Ant:
 
     def __init__(self):
         self._brax = _brax_ant()
-        self.observation_size = int(self._brax.observation_size)
+        # brax's `observation_size` runs a reset op by op (~30 s on a CPU); tracing one is instant
+        obs = jax.eval_shape(self._brax.reset, jax.random.PRNGKey(0)).obs
+        self.observation_size = int(obs.shape[-1])
         self.action_size = int(self._brax.action_size)
         names = [self._brax.sys.mj_model.body(i).name for i in range(self._brax.sys.mj_model.nbody)]
         self.torso_index = names.index("torso")

@@ -1,0 +1,320 @@
+"""SAC with a context encoder: the agent's state, its losses, and one update for every method.
+
+Names follow PAPER.md: a *context list* is h transitions (s, a, s') of one context, the *latent*
+l = psi(list) the mean of their embeddings, the *augmented state* s + [c] + [l] (see `methods`).
+
+One gradient update (CleanRL's order, Algorithm 1 of the paper):
+1. critic: y = r + gamma (1 - terminated) (min_i Qtarget_i(s' + l, a') - alpha log pi(a'|s' + l)),
+   a' ~ pi(s' + l) with l detached on the s' side; loss sum_i mean (Q_i(s + l, a) - y)^2;
+2. predictor (predictive): mean (D(s, a, l) - s')^2;
+3. on every `policy_frequency`-th update, `policy_frequency` actor steps, each
+   loss mean(alpha log pi(a|s + l) - min_i Q_i(s + l, a)), a ~ pi(s + l), followed by a
+   temperature step on -(log alpha (log pi + target_entropy)), log pi from the updated actor;
+4. Polyak averaging of the target critics.
+
+The encoder psi has its own Adam (the paper's encoder optimiser, lr 1e-3). It takes a step after
+each loss that may train it (critic, actor, prediction), with that loss's gradient; a method's
+flags gate both the gradient (`methods.gate`) and the step itself, so a loss that must not train
+psi neither moves it nor touches its optimiser state. The temperature step uses the latent of the actor step it follows (a constant, as in CleanRL, where
+the augmented observation is fixed per batch).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jcpl_jax import networks
+from jcpl_jax.buffer import Transition
+from jcpl_jax.config import EncoderConfig, SACConfig
+from jcpl_jax.methods import Method, gate, is_off
+
+
+@struct.dataclass
+class AgentParams:
+    actor: dict
+    critic: dict  # twin critics, leading axis 2
+    critic_target: dict
+    encoder: dict  # psi
+    predictor: dict  # D
+    log_alpha: jax.Array  # () entropy temperature, log scale
+
+
+@struct.dataclass
+class AgentOptState:
+    actor: optax.OptState
+    critic: optax.OptState
+    alpha: optax.OptState
+    predictor: optax.OptState
+    encoder: optax.OptState
+
+
+@struct.dataclass
+class AgentState:
+    params: AgentParams
+    opt_state: AgentOptState
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentDef:
+    """The static half of the agent: modules, optimisers, sizes."""
+
+    obs_size: int
+    action_size: int
+    sac: SACConfig
+    encoder_cfg: EncoderConfig
+
+    @property
+    def input_size(self) -> int:
+        """Augmented state: obs + context feature (1) + latent."""
+        return self.obs_size + 1 + self.encoder_cfg.latent_size
+
+    @property
+    def target_entropy(self) -> float:
+        t = self.sac.target_entropy
+        return -float(self.action_size) if math.isnan(t) else t
+
+    @property
+    def actor(self) -> networks.Actor:
+        return networks.Actor(self.sac.hidden_sizes, self.action_size, self.sac.log_std_min, self.sac.log_std_max)
+
+    @property
+    def critic(self) -> networks.DoubleCritic:
+        return networks.DoubleCritic(self.sac.hidden_sizes)
+
+    @property
+    def encoder(self) -> networks.ContextEncoder:
+        return networks.ContextEncoder(self.encoder_cfg.encoder_hidden_sizes, self.encoder_cfg.latent_size)
+
+    @property
+    def predictor(self) -> networks.DynamicsPredictor:
+        return networks.DynamicsPredictor(self.encoder_cfg.predictor_hidden_sizes, self.obs_size)
+
+    def optimisers(self) -> dict[str, optax.GradientTransformation]:
+        enc = optax.adam(self.encoder_cfg.encoder_lr)
+        return dict(actor=optax.adam(self.sac.actor_lr), critic=optax.adam(self.sac.critic_lr),
+                    alpha=optax.adam(self.sac.alpha_lr), predictor=enc, encoder=enc)
+
+    # ---- the augmented state -----------------------------------------------------------------
+
+    def augment(self, obs: jax.Array, context: jax.Array, latent: jax.Array, method: Method) -> jax.Array:
+        """(..., obs) + (...,) + (..., latent) -> (..., input_size); unused parts are zeros."""
+        feature = method.use_context * method.context_scale * context[..., None]
+        return jnp.concatenate([obs, feature, method.use_latent * latent], -1)
+
+    def input_mask(self, method: Method) -> jax.Array:
+        """(input_size,) 1 where the method feeds something, 0 where it feeds zeros."""
+        return jnp.concatenate([
+            jnp.ones((self.obs_size,)), method.use_context[None],
+            jnp.broadcast_to(method.use_latent, (self.encoder_cfg.latent_size,))])
+
+    def latent(self, encoder_params, lists: Transition, valid: jax.Array) -> jax.Array:
+        """Context lists (..., h) -> latent (..., latent_size); 0 where `valid` is False."""
+        emb = self.encoder.apply(encoder_params, lists.obs, lists.action, lists.next_obs)
+        weights = jnp.broadcast_to(valid[..., None], lists.reward.shape).astype(emb.dtype)
+        return networks.mean_embedding(emb, weights)
+
+    def latent_for(self, encoder_params, lists: Transition, valid: jax.Array, method: Method) -> jax.Array:
+        """The latent the policy sees: skipped (zeros) when a specialised method uses none."""
+        if is_off(method.use_latent):
+            return jnp.zeros(valid.shape + (self.encoder_cfg.latent_size,))
+        return self.latent(encoder_params, lists, valid)
+
+    def act(self, params: AgentParams, obs, context, lists, valid, method: Method, key) -> jax.Array:
+        """A sampled action in [-1, 1] for s + [c] + [psi(lists)]."""
+        latent = self.latent_for(params.encoder, lists, valid, method)
+        mean, log_std = self.actor.apply(params.actor, self.augment(obs, context, latent, method))
+        return networks.sample_action(mean, log_std, key)[0]
+
+
+def _fit_first_layer(params: dict, mlp: str, mask: jax.Array) -> dict:
+    """Zeroes the first layer's rows of unused inputs and rescales the others to the true fan-in.
+
+    Kernels are initialised U(+-1/sqrt(fan_in)) over the full input width; a method that uses
+    only `mask.sum()` of the inputs gets the bound its own smaller network would have.
+    """
+    layer = params["params"][mlp]["Dense_0"]
+    kernel = layer["kernel"] * mask[:, None] * jnp.sqrt(mask.size / jnp.sum(mask))  # (..., in, out)
+    mlp_params = {**params["params"][mlp], "Dense_0": {**layer, "kernel": kernel}}
+    return {**params, "params": {**params["params"], mlp: mlp_params}}
+
+
+def init(agent: AgentDef, key: jax.Array, method: Method) -> AgentState:
+    """Fresh parameters and optimiser states for one run of `method`."""
+    k_actor, k_critic, k_encoder, k_predictor = jax.random.split(key, 4)
+    x = jnp.zeros((1, agent.input_size))
+    a = jnp.zeros((1, agent.action_size))
+    o = jnp.zeros((1, agent.obs_size))
+    l = jnp.zeros((1, agent.encoder_cfg.latent_size))
+    mask = agent.input_mask(method)
+    actor = _fit_first_layer(agent.actor.init(k_actor, x), "MLP_0", mask)
+    critic = _fit_first_layer(agent.critic.init(k_critic, x, a), "VmapMLP_0",
+                              jnp.concatenate([mask, jnp.ones((agent.action_size,))]))
+    params = AgentParams(
+        actor=actor, critic=critic, critic_target=critic,
+        encoder=agent.encoder.init(k_encoder, o, a, o),
+        predictor=agent.predictor.init(k_predictor, o, a, l),
+        log_alpha=jnp.zeros((), jnp.float32),
+    )
+    opts = agent.optimisers()
+    targets = dict(actor=params.actor, critic=params.critic, alpha=params.log_alpha,
+                   predictor=params.predictor, encoder=params.encoder)
+    return AgentState(params=params, opt_state=AgentOptState(**{k: opts[k].init(v) for k, v in targets.items()}))
+
+
+class Losses(NamedTuple):
+    critic: Callable
+    actor: Callable
+    alpha: Callable
+    predictor: Callable
+
+
+def make_losses(agent: AgentDef) -> Losses:
+    """Pure loss functions of the paper's quantities; see the module docstring for the equations.
+
+    `latent=None` means "compute the latent of `lists` here, with gradient to the encoder where
+    the method lets this loss train it"; a given latent is used as a constant.
+    """
+    gamma = agent.sac.gamma
+
+    def critic_loss(critic_params, encoder_params, params: AgentParams, batch: Transition,
+                    lists: Transition, valid, method: Method, key):
+        latent = agent.latent_for(encoder_params, lists, valid, method)  # (B, latent)
+        s = agent.augment(batch.obs, batch.context, gate(latent, method.critic_trains_encoder), method)
+        s_next = agent.augment(batch.next_obs, batch.context, jax.lax.stop_gradient(latent), method)
+        mean, log_std = agent.actor.apply(params.actor, s_next)
+        a_next, logp_next = networks.sample_action(mean, log_std, key)
+        alpha = jnp.exp(params.log_alpha)
+        q_next = jnp.min(agent.critic.apply(params.critic_target, s_next, a_next), 0) - alpha * logp_next
+        target_q = jax.lax.stop_gradient(batch.reward + gamma * (1.0 - batch.terminated) * q_next)
+        q = agent.critic.apply(critic_params, s, batch.action)  # (2, B)
+        loss = jnp.sum(jnp.mean((q - target_q) ** 2, -1))
+        return loss, jnp.mean(q)
+
+    def actor_loss(actor_params, encoder_params, params: AgentParams, batch: Transition,
+                   lists: Transition, valid, method: Method, key, latent=None):
+        if latent is None:
+            latent = gate(agent.latent_for(encoder_params, lists, valid, method), method.actor_trains_encoder)
+        s = agent.augment(batch.obs, batch.context, latent, method)
+        mean, log_std = agent.actor.apply(actor_params, s)
+        action, logp = networks.sample_action(mean, log_std, key)
+        q = jnp.min(agent.critic.apply(params.critic, s, action), 0)
+        return jnp.mean(jnp.exp(params.log_alpha) * logp - q), jax.lax.stop_gradient(latent)
+
+    def alpha_loss(log_alpha, log_prob):
+        return -jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(log_prob + agent.target_entropy))
+
+    def predictor_loss(predictor_params, encoder_params, batch: Transition, lists: Transition,
+                       valid, method: Method):
+        latent = gate(agent.latent(encoder_params, lists, valid), method.predictor_trains_encoder)
+        predicted = agent.predictor.apply(predictor_params, batch.obs, batch.action, latent)
+        return method.train_predictor * jnp.mean((predicted - batch.next_obs) ** 2)
+
+    return Losses(critic_loss, actor_loss, alpha_loss, predictor_loss)
+
+
+class UpdateMetrics(NamedTuple):
+    critic_loss: jax.Array
+    q: jax.Array
+    predictor_loss: jax.Array
+    actor_loss: jax.Array  # mean over this update's actor steps; 0 if none
+    alpha_loss: jax.Array
+    alpha: jax.Array
+    entropy: jax.Array  # -mean log pi of the batch, from the last actor step
+    actor_steps: jax.Array  # actor steps taken in this update (0 or policy_frequency)
+
+
+def make_update(agent: AgentDef) -> Callable:
+    """`update(state, batch, lists, valid, method, key, actor_step) -> (state, UpdateMetrics)`.
+
+    `actor_step` must be an unbatched bool (it depends only on the update counter) so that the
+    `lax.cond` below stays a real branch under vmap instead of computing both sides. With a
+    specialised method (`methods.specialise`) the steps a method never needs are not traced.
+    """
+    losses = make_losses(agent)
+    opts = agent.optimisers()
+    freq = agent.sac.policy_frequency
+
+    def step(name, opt_state: AgentOptState, params, grads):
+        updates, new_state = opts[name].update(grads, getattr(opt_state, name), params)
+        return optax.apply_updates(params, updates), opt_state.replace(**{name: new_state})
+
+    def gated_step(name, flag, opt_state: AgentOptState, params, grads):
+        """An optimiser step that happens only where `flag` is 1 (skipped if statically 0)."""
+        if is_off(flag):
+            return params, opt_state
+        new_params, new_opt = step(name, opt_state, params, grads)
+        if isinstance(flag, float):
+            return new_params, new_opt
+        keep = lambda new, old: jnp.where(flag > 0, new, old)
+        return jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_opt, opt_state)
+
+    def actor_steps(state: AgentState, batch, lists, valid, method, key):
+        # When the actor loss cannot train the encoder, the latent is the same for every actor
+        # step: compute it once (after the critic step) instead of once per step.
+        fixed = None
+        if is_off(method.actor_trains_encoder):
+            fixed = agent.latent_for(state.params.encoder, lists, valid, method)
+
+        def one(state: AgentState, key):
+            params, opt_state = state.params, state.opt_state
+            k_pi, k_alpha = jax.random.split(key)
+            (loss, latent), (g_actor, g_enc) = jax.value_and_grad(losses.actor, (0, 1), has_aux=True)(
+                params.actor, params.encoder, params, batch, lists, valid, method, k_pi, fixed)
+            actor, opt_state = step("actor", opt_state, params.actor, g_actor)
+            encoder, opt_state = gated_step("encoder", method.actor_trains_encoder, opt_state, params.encoder, g_enc)
+            params = params.replace(actor=actor, encoder=encoder)
+            # temperature, with log pi of the updated actor on the same augmented states (CleanRL)
+            s = agent.augment(batch.obs, batch.context, latent, method)
+            _, logp = networks.sample_action(*agent.actor.apply(params.actor, s), k_alpha)
+            a_loss, g_alpha = jax.value_and_grad(losses.alpha)(params.log_alpha, logp)
+            log_alpha, opt_state = step("alpha", opt_state, params.log_alpha, g_alpha)
+            params = params.replace(log_alpha=log_alpha)
+            return AgentState(params, opt_state), (loss, a_loss, -jnp.mean(logp))
+
+        state, (actor_l, alpha_l, entropy) = jax.lax.scan(one, state, jax.random.split(key, freq))
+        return state, (jnp.mean(actor_l), jnp.mean(alpha_l), entropy[-1], jnp.float32(freq))
+
+    def no_actor_steps(state: AgentState, batch, lists, valid, method, key):
+        zero = jnp.zeros(())
+        return state, (zero, zero, zero, zero)
+
+    def update(state: AgentState, batch: Transition, lists: Transition, valid, method: Method, key,
+               actor_step):
+        k_critic, k_actor = jax.random.split(key)
+        params, opt_state = state.params, state.opt_state
+        (c_loss, q), (g_critic, g_enc) = jax.value_and_grad(losses.critic, (0, 1), has_aux=True)(
+            params.critic, params.encoder, params, batch, lists, valid, method, k_critic)
+        critic, opt_state = step("critic", opt_state, params.critic, g_critic)
+        encoder, opt_state = gated_step("encoder", method.critic_trains_encoder, opt_state, params.encoder, g_enc)
+        params = params.replace(critic=critic, encoder=encoder)
+
+        p_loss = jnp.zeros(())
+        if not is_off(method.train_predictor):
+            p_loss, (g_pred, g_enc) = jax.value_and_grad(losses.predictor, (0, 1))(
+                params.predictor, params.encoder, batch, lists, valid, method)
+            predictor, opt_state = gated_step("predictor", method.train_predictor, opt_state,
+                                              params.predictor, g_pred)
+            encoder, opt_state = gated_step("encoder", method.predictor_trains_encoder, opt_state,
+                                            params.encoder, g_enc)
+            params = params.replace(predictor=predictor, encoder=encoder)
+
+        state, (a_loss, alpha_loss, entropy, n_actor) = jax.lax.cond(
+            actor_step, actor_steps, no_actor_steps,
+            AgentState(params, opt_state), batch, lists, valid, method, k_actor)
+
+        params = state.params
+        target = optax.incremental_update(params.critic, params.critic_target, agent.sac.tau)
+        state = state.replace(params=params.replace(critic_target=target))
+        metrics = UpdateMetrics(
+            critic_loss=c_loss, q=q, predictor_loss=p_loss, actor_loss=a_loss, alpha_loss=alpha_loss,
+            alpha=jnp.exp(state.params.log_alpha), entropy=entropy, actor_steps=n_actor)
+        return state, metrics
+
+    return update

@@ -1,0 +1,117 @@
+"""The paper's methods as data: what the policy sees and which losses reach the context encoder.
+
+| method       | policy/critic input                  | encoder trained by                                     |
+| ------------ | ------------------------------------ | ------------------------------------------------------ |
+| `hidden`     | obs                                  | - (domain randomisation; lower bound)                  |
+| `explicit`   | obs + true context value             | - (upper bound)                                        |
+| `predictive` | obs + stop_gradient(latent)          | next-state prediction loss of D(s, a, latent) -> s'    |
+| `jcpl`       | obs + latent                         | the RL losses: critic and actor (`--encoder-grad`)     |
+| `default`    | obs                                  | - (trained on the default context only; a reference)   |
+
+A `Method` is a pytree of 0/1 floats, not a class: one update function serves every method, and a
+sweep can vmap over methods as it does over seeds. All networks have the same input layout,
+`obs + [context feature] + [latent]`; a method that does not use a part feeds zeros there, whose
+weights get zero gradient and never move (and are initialised to zero, see `agent.init`).
+
+Options where the paper and the authors' code disagree (PAPER.md):
+- `encoder_grad`: `both` (Algorithm 1, the default), `critic` (authors' code), `actor` (prose);
+- `predictive_variant`: `paper` (the prediction loss trains the encoder) or `code` (the latent is
+  computed under no_grad, so the encoder stays at its random initialisation);
+- `explicit_context`: `raw` (paper) or `normalised` (context / default).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jcpl_jax.contexts import ContextSet
+
+METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
+
+
+@struct.dataclass
+class Method:
+    """One run's method, as () float32 flags (1 on, 0 off), or Python floats (`specialise`)."""
+
+    use_context: jax.Array  # policy/critic input includes the context value (explicit)
+    context_scale: jax.Array  # multiplies that value: 1 (raw) or 1 / default (normalised)
+    use_latent: jax.Array  # policy/critic input includes the latent (predictive, jcpl)
+    critic_trains_encoder: jax.Array  # critic loss reaches the encoder
+    actor_trains_encoder: jax.Array  # actor loss reaches the encoder
+    train_predictor: jax.Array  # the dynamics predictor is trained (predictive)
+    predictor_trains_encoder: jax.Array  # the prediction loss reaches the encoder
+
+
+def make_method(
+    name: str,
+    contexts: ContextSet,
+    encoder_grad: str = "both",
+    predictive_variant: str = "paper",
+    explicit_context: str = "raw",
+) -> Method:
+    """The flags of method `name`; unknown names or options raise ValueError listing the valid ones."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    for option, value, valid in (
+        ("encoder_grad", encoder_grad, ("both", "critic", "actor")),
+        ("predictive_variant", predictive_variant, ("paper", "code")),
+        ("explicit_context", explicit_context, ("raw", "normalised")),
+    ):
+        if value not in valid:
+            raise ValueError(f"unknown {option} {value!r}; valid: {', '.join(valid)}")
+    jcpl = name == "jcpl"
+    predictive = name == "predictive"
+    flags = dict(
+        use_context=name == "explicit",
+        context_scale=1.0 / contexts.default if explicit_context == "normalised" else 1.0,
+        use_latent=jcpl or predictive,
+        critic_trains_encoder=jcpl and encoder_grad in ("both", "critic"),
+        actor_trains_encoder=jcpl and encoder_grad in ("both", "actor"),
+        train_predictor=predictive,
+        predictor_trains_encoder=predictive and predictive_variant == "paper",
+    )
+    return Method(**{k: jnp.asarray(v, jnp.float32) for k, v in flags.items()})
+
+
+def train_contexts(name: str, contexts: ContextSet) -> np.ndarray:
+    """(K,) context of each training partition: C_train, or the default |C_train| times for `default`.
+
+    `default` keeps K partitions (and so the same env instances and budget as every other
+    method), all at the default context.
+    """
+    k = len(contexts.train)
+    if name == "default":
+        return np.full((k,), contexts.default, np.float32)
+    return np.asarray(contexts.train, np.float32)
+
+
+def stack(methods: list[Method]) -> Method:
+    """Stacks methods along a new leading axis (one per run of a sweep)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *methods)
+
+
+def specialise(method: Method) -> Method:
+    """The same method with Python floats as flags, for a program that serves this method alone.
+
+    Traced flags let one program serve every method (a multi-method sweep); static flags let
+    tracing drop what the method never uses (the encoder of `hidden`, the predictor of `jcpl`).
+    """
+    return jax.tree.map(float, method)
+
+
+def is_off(flag) -> bool:
+    """True when `flag` is statically 0 (a specialised method), so its work can be skipped."""
+    return isinstance(flag, float) and flag == 0.0
+
+
+def gate(x: jax.Array, flag) -> jax.Array:
+    """`x` in value; its gradient is passed through only where `flag` is 1.
+
+    flag * x + (1 - flag) * stop_gradient(x) equals x exactly for flag in {0, 1}.
+    """
+    if isinstance(flag, float):
+        return x if flag else jax.lax.stop_gradient(x)
+    return flag * x + (1.0 - flag) * jax.lax.stop_gradient(x)

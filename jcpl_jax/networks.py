@@ -1,0 +1,106 @@
+"""Flax modules: Actor, DoubleCritic, ContextEncoder, DynamicsPredictor.
+
+Kernels start as PyTorch's `nn.Linear` does (the authors' code and CleanRL are PyTorch):
+U(-1/sqrt(fan_in), 1/sqrt(fan_in)), i.e. variance scaling 1/3, fan-in, uniform. Biases start at 0.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+torch_like_kernel = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+class MLP(nn.Module):
+    """ReLU MLP: hidden layers `hidden_sizes`, then a linear layer of `out_size`."""
+
+    hidden_sizes: Sequence[int]
+    out_size: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden_sizes:
+            x = nn.relu(nn.Dense(width, kernel_init=torch_like_kernel)(x))
+        return nn.Dense(self.out_size, kernel_init=torch_like_kernel)(x)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy; returns (mean, log_std) of the pre-tanh Gaussian.
+
+    log_std is squashed into [log_std_min, log_std_max] by tanh, as CleanRL does.
+    """
+
+    hidden_sizes: Sequence[int]
+    action_size: int
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        h = MLP(self.hidden_sizes[:-1], self.hidden_sizes[-1])(x)
+        h = nn.relu(h)
+        mean = nn.Dense(self.action_size, kernel_init=torch_like_kernel)(h)
+        log_std = jnp.tanh(nn.Dense(self.action_size, kernel_init=torch_like_kernel)(h))
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
+        return mean, log_std
+
+
+def sample_action(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised tanh-Gaussian sample in [-1, 1] and its log-probability (summed over |A|).
+
+    log pi(a) = log N(x; mean, std) - sum log(1 - tanh(x)^2 + 1e-6), CleanRL's formula with
+    action scale 1.
+    """
+    std = jnp.exp(log_std)
+    noise = jax.random.normal(key, mean.shape)
+    x = mean + std * noise
+    action = jnp.tanh(x)
+    log_normal = -0.5 * noise**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
+    log_prob = jnp.sum(log_normal - jnp.log(1 - action**2 + 1e-6), axis=-1)
+    return action, log_prob
+
+
+class DoubleCritic(nn.Module):
+    """Twin Q networks as one vmapped module: Q(s, a) of shape (2, ...)."""
+
+    hidden_sizes: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        twin = nn.vmap(
+            MLP, variable_axes={"params": 0}, split_rngs={"params": True},
+            in_axes=None, out_axes=0, axis_size=2,
+        )
+        return twin(self.hidden_sizes, 1)(jnp.concatenate([obs, action], -1))[..., 0]
+
+
+class ContextEncoder(nn.Module):
+    """psi: each transition (s, a, s') -> embedding; a list's latent is the mean of its embeddings."""
+
+    hidden_sizes: Sequence[int]
+    latent_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        return MLP(self.hidden_sizes, self.latent_size)(jnp.concatenate([obs, action, next_obs], -1))
+
+
+def mean_embedding(embeddings: jax.Array, weights: jax.Array) -> jax.Array:
+    """Weighted mean over the list axis: (..., h, latent), (..., h) -> (..., latent); 0 if empty."""
+    total = jnp.sum(weights, -1, keepdims=True)
+    return jnp.sum(embeddings * weights[..., None], -2) / jnp.maximum(total, 1.0)
+
+
+class DynamicsPredictor(nn.Module):
+    """D: (s, a, latent) -> predicted s' (predictive identification, Evans et al. 2022)."""
+
+    hidden_sizes: Sequence[int]
+    obs_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, latent: jax.Array) -> jax.Array:
+        return MLP(self.hidden_sizes, self.obs_size)(jnp.concatenate([obs, action, latent], -1))

@@ -1,0 +1,93 @@
+"""Run folders on disk: every file written atomically (temporary name, then rename).
+
+A run folder holds `config.json` (the config and the seeds), `curves.npz` (learning and loss
+curves, one row per run), `summary.json` and, after evaluation, `scores.npz` and `latents.npz`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from typing import Any
+
+import numpy as np
+
+from jcpl_jax import metrics
+
+
+def atomic_write(path: str, data: bytes) -> None:
+    """Writes `data` to `path` so that a crash leaves either the old file or the new one."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: str, obj: Any) -> None:
+    atomic_write(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+
+
+def read_json(path: str) -> Any:
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_npz(path: str, **arrays) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write(path, buf.getvalue())
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
+
+
+def prepare_run_dir(out: str, config, seeds) -> None:
+    """Creates the run folder and writes `config.json` (config, seeds, jax version)."""
+    import jax
+
+    os.makedirs(out, exist_ok=True)
+    write_json(os.path.join(out, "config.json"),
+               {"config": config.to_dict(), "seeds": list(seeds), "jax": jax.__version__,
+                "backend": jax.default_backend()})
+
+
+def write_training(out: str, config, sweep, result) -> dict:
+    """Writes `curves.npz` and `summary.json` of a finished sweep; returns the summary."""
+    b = result.budget
+    curves = metrics.learning_curves(result.metrics, b.num_envs, b.warmup_iters, config.log_every)
+    write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.method_names),
+              seeds=np.array(sweep.seeds), **curves)
+    final = metrics.final_return(result.metrics)
+    t = result.timings
+    runs = len(sweep.seeds)
+    summary = {
+        "env": config.env,
+        "methods": sorted(set(sweep.method_names)),
+        "seeds": sweep.seeds,
+        "env_steps_per_run": b.env_steps,
+        "gradient_updates_per_run": b.updates,
+        "num_envs": b.num_envs,
+        "final_return_per_run": final.tolist(),
+        "final_return_mean": float(np.nanmean(final)) if np.isfinite(final).any() else None,
+        "auc_per_run": metrics.auc(curves["step"], curves["episode_return"]).tolist(),
+        "timings_s": t,
+        "env_steps_per_s_sweep": b.learn_iters * b.num_envs * runs / max(t["learn"], 1e-9),
+        "gradient_updates_per_s_sweep": b.updates * runs / max(t["learn"], 1e-9),
+    }
+    write_json(os.path.join(out, "summary.json"), summary)
+    return summary

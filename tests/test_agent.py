@@ -1,0 +1,133 @@
+"""Which parameters each method's losses reach, and which never move."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jcpl_jax import agent as agent_lib
+from jcpl_jax import methods
+from jcpl_jax.buffer import Transition
+from jcpl_jax.config import EncoderConfig, SACConfig
+from jcpl_jax.contexts import context_set
+
+CTX = context_set("pendulum")
+AGENT = agent_lib.AgentDef(3, 1, SACConfig(hidden_sizes=(32, 32)), EncoderConfig(context_list_size=5))
+B, H = 16, 5
+
+
+def _data(key):
+    k = jax.random.split(key, 8)
+    batch = Transition(obs=jax.random.normal(k[0], (B, 3)), action=jax.random.uniform(k[1], (B, 1), minval=-1),
+                       reward=jax.random.normal(k[2], (B,)), next_obs=jax.random.normal(k[3], (B, 3)),
+                       terminated=jnp.zeros((B,), bool), context=jax.random.uniform(k[4], (B,), minval=0.1))
+    lists = Transition(obs=jax.random.normal(k[5], (B, H, 3)), action=jax.random.uniform(k[6], (B, H, 1)),
+                       reward=jnp.zeros((B, H)), next_obs=jax.random.normal(k[7], (B, H, 3)),
+                       terminated=jnp.zeros((B, H), bool), context=jnp.zeros((B, H)))
+    return batch, lists, jnp.ones((B,), bool)
+
+
+def _method(name, **options):
+    return methods.make_method(name, CTX, **options)
+
+
+CASES = {  # method, options -> (critic reaches encoder, actor reaches encoder, predictor reaches encoder)
+    ("hidden", ()): (False, False, False),
+    ("default", ()): (False, False, False),
+    ("explicit", ()): (False, False, False),
+    ("predictive", ()): (False, False, True),
+    ("predictive", (("predictive_variant", "code"),)): (False, False, False),
+    ("jcpl", ()): (True, True, False),
+    ("jcpl", (("encoder_grad", "critic"),)): (True, False, False),
+    ("jcpl", (("encoder_grad", "actor"),)): (False, True, False),
+}
+
+
+def _norm(tree):
+    return float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(tree)))
+
+
+@pytest.mark.parametrize("specialised", [False, True])
+@pytest.mark.parametrize("case", list(CASES), ids=lambda c: c[0] + "".join(f"-{v}" for _, v in c[1]))
+def test_gradient_routing(case, specialised):
+    name, options = case
+    method = _method(name, **dict(options))
+    if specialised:
+        method = methods.specialise(method)
+    state = agent_lib.init(AGENT, jax.random.PRNGKey(0), _method(name, **dict(options)))
+    p = state.params
+    batch, lists, valid = _data(jax.random.PRNGKey(1))
+    losses = agent_lib.make_losses(AGENT)
+    key = jax.random.PRNGKey(2)
+    (_, _), (g_critic, g_enc_critic) = jax.value_and_grad(losses.critic, (0, 1), has_aux=True)(
+        p.critic, p.encoder, p, batch, lists, valid, method, key)
+    (_, _), (g_actor, g_enc_actor) = jax.value_and_grad(losses.actor, (0, 1), has_aux=True)(
+        p.actor, p.encoder, p, batch, lists, valid, method, key)
+    g_pred, g_enc_pred = jax.grad(losses.predictor, (0, 1))(p.predictor, p.encoder, batch, lists, valid, method)
+    expected = CASES[case]
+    reached = tuple(_norm(g) > 0 for g in (g_enc_critic, g_enc_actor, g_enc_pred))
+    assert reached == expected
+    assert _norm(g_critic) > 0 and _norm(g_actor) > 0
+    assert (_norm(g_pred) > 0) == (name == "predictive")  # only predictive trains D
+
+
+def test_policy_ignores_the_encoder_unless_the_method_uses_a_latent():
+    batch, lists, valid = _data(jax.random.PRNGKey(3))
+    for name, uses in (("hidden", False), ("explicit", False), ("jcpl", True), ("predictive", True)):
+        method = _method(name)
+        params = agent_lib.init(AGENT, jax.random.PRNGKey(0), method).params
+        other = agent_lib.init(AGENT, jax.random.PRNGKey(9), method).params.encoder
+        act = lambda enc: AGENT.act(params.replace(encoder=enc), batch.obs, batch.context, lists, valid,
+                                    method, jax.random.PRNGKey(4))
+        assert (not np.allclose(act(params.encoder), act(other))) == uses, name
+
+
+def test_explicit_sees_the_context_and_hidden_does_not():
+    batch, lists, valid = _data(jax.random.PRNGKey(3))
+    for name, uses in (("explicit", True), ("hidden", False), ("jcpl", False)):
+        method = _method(name)
+        params = agent_lib.init(AGENT, jax.random.PRNGKey(0), method).params
+        act = lambda c: AGENT.act(params, batch.obs, c, lists, valid, method, jax.random.PRNGKey(4))
+        assert (not np.allclose(act(batch.context), act(batch.context * 3))) == uses, name
+
+
+def test_unused_inputs_start_at_zero_and_used_ones_at_the_true_fan_in():
+    # input layout: obs (3), context (1), latent (2)
+    for name, used in (("hidden", [0, 1, 2]), ("explicit", [0, 1, 2, 3]), ("jcpl", [0, 1, 2, 4, 5])):
+        kernel = agent_lib.init(AGENT, jax.random.PRNGKey(0), _method(name)).params.actor["params"]["MLP_0"]["Dense_0"]["kernel"]
+        rows = np.abs(np.asarray(kernel)).max(1)
+        unused = np.setdiff1d(np.arange(6), used)
+        assert np.all(rows[unused] == 0) and np.all(rows[used] > 0), name
+        bound = 1 / np.sqrt(len(used))  # PyTorch's U(+-1/sqrt(fan_in)) for the method's own input width
+        assert bound * 0.9 < np.abs(np.asarray(kernel)).max() <= bound, name
+
+
+@pytest.mark.parametrize("name, moving", [
+    ("hidden", {"actor", "critic", "critic_target", "log_alpha"}),
+    ("jcpl", {"actor", "critic", "critic_target", "log_alpha", "encoder"}),
+    ("predictive", {"actor", "critic", "critic_target", "log_alpha", "encoder", "predictor"}),
+])
+def test_update_moves_only_what_the_method_trains(name, moving):
+    method = _method(name)  # traced flags: the shared program of a mixed sweep
+    state = agent_lib.init(AGENT, jax.random.PRNGKey(0), method)
+    update = jax.jit(agent_lib.make_update(AGENT))
+    new = state
+    for i in range(4):
+        batch, lists, valid = _data(jax.random.PRNGKey(10 + i))
+        new, metrics = update(new, batch, lists, valid, method, jax.random.PRNGKey(i), i % 2 == 1)
+    assert float(metrics.actor_steps) == AGENT.sac.policy_frequency
+    for field in ("actor", "critic", "critic_target", "encoder", "predictor", "log_alpha"):
+        before, after = getattr(state.params, field), getattr(new.params, field)
+        same = all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
+        assert same != (field in moving), f"{name}: {field} {'moved' if not same else 'did not move'}"
+
+
+def test_unused_input_weights_stay_zero_through_training():
+    method = _method("hidden")
+    state = agent_lib.init(AGENT, jax.random.PRNGKey(0), method)
+    update = jax.jit(agent_lib.make_update(AGENT))
+    for i in range(4):
+        batch, lists, valid = _data(jax.random.PRNGKey(10 + i))
+        state, _ = update(state, batch, lists, valid, method, jax.random.PRNGKey(i), True)
+    kernel = np.asarray(state.params.critic["params"]["VmapMLP_0"]["Dense_0"]["kernel"])  # (2, in, out)
+    assert np.all(kernel[:, 3:6] == 0) and np.all(kernel[:, 6] != 0)  # context+latent rows; action row

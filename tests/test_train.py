@@ -1,0 +1,135 @@
+"""The training loop and its CLI: sweeps equal single runs, one trace per program, bad input."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from jcpl_jax import metrics, train
+from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+
+TINY = RunConfig(env="pendulum", method="jcpl", steps=500, log_every=100,
+                 sac=SACConfig(batch_size=16, learning_starts=200, hidden_sizes=(16, 16)),
+                 encoder=EncoderConfig(context_list_size=4))
+
+
+_TRAINERS = {}
+
+
+def _run(config, names, seeds, static=True):
+    """Trains a sweep; trainers (and so their compiled programs) are shared between tests."""
+    sweep = train.make_sweep(config, names, seeds)
+    key = (config, tuple(names) if static else None, len(seeds))
+    if key not in _TRAINERS:
+        method = jax.tree.map(lambda x: x[0], sweep.methods) if static else None
+        _TRAINERS[key] = train.Trainer(config, static_method=method)
+    trainer = _TRAINERS[key]
+    return trainer, sweep, train.run_sweep(trainer, sweep, progress=False)
+
+
+def test_budget_matches_the_paper():
+    b = train.make_budget(RunConfig(env="pendulum"), train.envs.make("pendulum").contexts)
+    assert (b.num_envs, b.num_partitions, b.warmup_iters, b.learn_iters) == (5, 5, 1000, 5000)
+    assert b.env_steps == 30_000 and b.updates == 25_000 and b.capacity == 6000
+    b = train.make_budget(RunConfig(env="ant"), train.envs.make("ant").contexts)
+    assert b.num_envs == 6 and b.warmup_iters == 834 and b.env_steps == 30_000
+
+
+def test_sweep_of_three_equals_three_single_runs():
+    _, _, sweep = _run(TINY, ["jcpl"], [0, 1, 2])
+    for i, seed in enumerate([0, 1, 2]):
+        _, _, single = _run(TINY, ["jcpl"], [seed])
+        for field in ("episode_return", "episode_done"):
+            np.testing.assert_allclose(getattr(sweep.metrics, field)[i], getattr(single.metrics, field)[0],
+                                       rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(sweep.metrics.update.critic_loss[i], single.metrics.update.critic_loss[0],
+                                   rtol=1e-3, atol=1e-4)
+    # the seeds really differ
+    assert not np.allclose(sweep.metrics.update.critic_loss[0], sweep.metrics.update.critic_loss[1])
+
+
+def test_mixed_method_sweep_equals_specialised_runs():
+    """One traced program for several methods gives each run what its own program gives."""
+    _, _, mixed = _run(TINY, ["hidden", "jcpl", "predictive"], [3], static=False)
+    for i, name in enumerate(["hidden", "jcpl", "predictive"]):
+        _, _, own = _run(TINY, [name], [3])
+        np.testing.assert_allclose(mixed.metrics.update.critic_loss[i], own.metrics.update.critic_loss[0],
+                                   rtol=1e-3, atol=1e-4, err_msg=name)
+
+
+def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
+    config = RunConfig(**{**TINY.__dict__, "log_every": 50})  # several chunks
+    trainer, _, result = _run(config, ["jcpl"], [0])
+    _run(config, ["jcpl"], [1])  # a second sweep of the same shape reuses the programs
+    assert trainer.budget.learn_iters > 3 * trainer.budget.chunk_iters
+    assert trainer.traces == {"warmup": 1, "learn_chunk": 1}
+    # under vmap a batched predicate would have become a select of both branches
+    jaxpr = str(jax.make_jaxpr(trainer.learn_chunk)(result.state, np.int32(0), np.int32(1)))
+    assert jaxpr.count("cond[") >= 2
+
+
+def test_episodes_and_curves_have_the_right_shape():
+    trainer, _, result = _run(TINY, ["hidden"], [0])
+    b = trainer.budget
+    assert result.metrics.episode_done.shape == (1, b.iterations, b.num_envs)
+    # pendulum episodes are 200 steps: each instance ends one every 200 iterations
+    assert int(result.metrics.episode_done.sum()) == b.num_envs * (b.iterations // 200)
+    assert np.all(result.metrics.episode_length[result.metrics.episode_done] == 200)
+
+
+@pytest.mark.slow
+def test_sac_learns_pendulum_at_the_default_context():
+    config = RunConfig(env="pendulum", method="default", steps=15_000, eval_episodes=0)
+    _, _, result = _run(config, ["default"], [0])
+    final = metrics.final_return(result.metrics)[0]
+    assert final > -400, final
+
+
+# ---- CLI -----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env", "hopper"], "unknown environment 'hopper'"),
+    (["--method", "oracle"], "unknown method 'oracle'"),
+    (["--steps", "5000"], "must exceed the warm-up"),
+    (["--steps", "abc"], "not an integer: 'abc'"),
+    (["--seeds", "0"], "--seeds must be positive, got 0"),
+    (["--batch-size", "-3"], "--batch-size must be positive"),
+    (["--num-envs", "7"], "multiple of |C_train| = 5"),
+    (["--encoder-grad", "policy"], "invalid choice: 'policy'"),
+    (["--hidden-sizes", "0"], "must be a positive integer"),
+])
+def test_cli_rejects_bad_input_in_one_line(tmp_path, capsys, argv, message):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(argv + ["--out", str(out)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_cli_help_documents_every_flag_with_its_default(capsys):
+    with pytest.raises(SystemExit):
+        train.main(["--help"])
+    text = capsys.readouterr().out
+    for flag in ("--env", "--method", "--seeds", "--steps", "--num-envs", "--updates-per-step", "--seed",
+                 "--encoder-grad", "--predictive-variant", "--explicit-context", "--batch-size",
+                 "--context-list-size", "--actor-lr"):
+        assert flag in text
+    assert "(default: 30000)" in text and "(default: jcpl)" in text
+
+
+def test_cli_writes_a_run_folder(tmp_path):
+    out = tmp_path / "run"
+    argv = ["--steps", "500", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
+            "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "0"]
+    assert train.main(argv) == 0
+    assert sorted(os.listdir(out)) == ["config.json", "curves.npz", "summary.json"]
+    config = json.load(open(out / "config.json"))
+    assert config["seeds"] == [0, 1] and config["config"]["sac"]["batch_size"] == 16
+    curves = np.load(out / "curves.npz")
+    assert curves["episode_return"].shape == (2, 5) and curves["step"].tolist() == [100, 200, 300, 400, 500]
+    summary = json.load(open(out / "summary.json"))
+    assert summary["env_steps_per_run"] == 500 and len(summary["final_return_per_run"]) == 2
