@@ -63,7 +63,8 @@ class RunConfig:
     """One sweep: one env, one method, `seeds` independent seeds in one compiled program."""
 
     env: str = _field("pendulum", "environment (see jcpl_jax.envs.REGISTRY)")
-    method: str = _field("jcpl", "hidden | explicit | predictive | jcpl | default (see jcpl_jax.methods)")
+    method: str = _field("jcpl", "hidden | explicit | predictive | jcpl | default, or a variant label "
+                                 "such as jcpl-critic (see jcpl_jax.methods)")
     seeds: int = _field(1, "independent seeds, vmapped into one program")
     seed: int = _field(0, "first seed; the sweep's seeds are seed, seed+1, ...")
     steps: int = _field(30_000, "total env steps per run, summed over its env instances")
@@ -101,14 +102,17 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls, defaults: Any = None) -> None:
-    """Adds one flag per field of `cls` (nested config dataclasses included)."""
+def add_arguments(parser: argparse.ArgumentParser, cls, defaults: Any = None,
+                  exclude: tuple[str, ...] = ()) -> None:
+    """Adds one flag per field of `cls` (nested config dataclasses included), but `exclude`."""
     hints = typing.get_type_hints(cls)
     instance = defaults if defaults is not None else cls()
     group = parser.add_argument_group(cls.__name__, (cls.__doc__ or "").strip().splitlines()[0])
     for f in dataclasses.fields(cls):
         hint = hints[f.name]
         default = getattr(instance, f.name)
+        if f.name in exclude:
+            continue
         if dataclasses.is_dataclass(hint):
             add_arguments(parser, hint, default)
             continue
@@ -126,12 +130,14 @@ def add_arguments(parser: argparse.ArgumentParser, cls, defaults: Any = None) ->
         group.add_argument(_flag(f.name), dest=f.name, **kwargs)
 
 
-def from_arguments(cls, ns: argparse.Namespace):
-    """Builds `cls` (and its nested configs) from parsed flags."""
+def from_arguments(cls, ns: argparse.Namespace, **overrides):
+    """Builds `cls` (and its nested configs) from parsed flags; `overrides` fill excluded fields."""
     hints = typing.get_type_hints(cls)
     values = {}
     for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(hints[f.name]):
+        if f.name in overrides:
+            values[f.name] = overrides[f.name]
+        elif dataclasses.is_dataclass(hints[f.name]):
             values[f.name] = from_arguments(hints[f.name], ns)
         else:
             v = getattr(ns, f.name)

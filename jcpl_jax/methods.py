@@ -31,6 +31,30 @@ from jcpl_jax.contexts import ContextSet
 
 METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
 
+# A *label* names a method and, optionally, one option: "jcpl-critic" is jcpl with
+# encoder_grad=critic. A bare name takes the options of the run's config. Labels let one sweep
+# hold the paper's methods and their ablations side by side.
+VARIANTS = {
+    "jcpl-both": ("jcpl", "encoder_grad", "both"),
+    "jcpl-critic": ("jcpl", "encoder_grad", "critic"),
+    "jcpl-actor": ("jcpl", "encoder_grad", "actor"),
+    "predictive-paper": ("predictive", "predictive_variant", "paper"),
+    "predictive-code": ("predictive", "predictive_variant", "code"),
+    "explicit-raw": ("explicit", "explicit_context", "raw"),
+    "explicit-normalised": ("explicit", "explicit_context", "normalised"),
+}
+LABELS = METHODS + tuple(VARIANTS)
+
+
+def parse_label(label: str, **options: str) -> tuple[str, dict[str, str]]:
+    """(method name, options) of a label; `options` are the defaults a variant overrides."""
+    if label in METHODS:
+        return label, options
+    if label in VARIANTS:
+        name, option, value = VARIANTS[label]
+        return name, {**options, option: value}
+    raise ValueError(f"unknown method {label!r}; valid methods: {', '.join(LABELS)}")
+
 
 @struct.dataclass
 class Method:

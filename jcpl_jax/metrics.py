@@ -1,4 +1,9 @@
-"""The paper's measures: learning curves and their area (Table 1).
+"""The paper's measures: normalised scores, IQM with stratified-bootstrap CIs and performance
+profiles (rliable), learning curves and their area (Table 1).
+
+Zero-shot scores arrive as returns [seeds, contexts, episodes]. For rliable a method's scores are
+a matrix [N, C]: N = seeds x episodes "runs" (200 in the paper) per task, the tasks being eval
+contexts. The stratified bootstrap resamples runs within each context.
 
 Training metrics arrive per iteration, shaped [runs, iterations, ...]; iteration t ends at env
 step (t + 1) * N. Curves average them over windows of `log_every` env steps.
@@ -7,6 +12,106 @@ step (t + 1) * N. Curves average them over windows of `log_every` env steps.
 from __future__ import annotations
 
 import numpy as np
+
+SUBSETS = ("interpolation", "extrapolation", "all")
+
+
+def score_matrix(returns: np.ndarray) -> np.ndarray:
+    """[seeds, contexts, episodes] -> [seeds * episodes, contexts] (rliable's runs x tasks)."""
+    r = np.asarray(returns, np.float64)
+    return np.transpose(r, (0, 2, 1)).reshape(-1, r.shape[1])
+
+
+def reference_mean(returns: np.ndarray) -> np.ndarray:
+    """[C] mean return per eval context of a reference (random or default) agent."""
+    return np.asarray(returns, np.float64).mean((0, 2))
+
+
+def normalise(scores: np.ndarray, random_mean: np.ndarray, default_mean: np.ndarray) -> np.ndarray:
+    """(s - s_random) / (s_default - s_random), per context (the last axis of `scores`).
+
+    Contexts where the default agent does no better or worse than random (|difference| below
+    1e-6 of the scale) have no meaningful normalisation: they come out NaN, and `degenerate`
+    lists them.
+    """
+    r, d = np.asarray(random_mean, np.float64), np.asarray(default_mean, np.float64)
+    span = d - r
+    ok = ~degenerate(r, d)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok, (np.asarray(scores, np.float64) - r) / np.where(ok, span, 1.0), np.nan)
+
+
+def degenerate(random_mean: np.ndarray, default_mean: np.ndarray) -> np.ndarray:
+    """[C] bool: contexts whose normalisation would divide by (almost) zero."""
+    r, d = np.asarray(random_mean, np.float64), np.asarray(default_mean, np.float64)
+    return np.abs(d - r) <= 1e-6 * np.maximum(np.maximum(np.abs(r), np.abs(d)), 1.0)
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean of all entries (rliable's `aggregate_iqm`: 25% trimmed mean)."""
+    from rliable import metrics as rl_metrics
+
+    return float(rl_metrics.aggregate_iqm(np.asarray(scores, np.float64)))
+
+
+def iqm_intervals(score_dict: dict[str, np.ndarray], subsets: dict[str, np.ndarray],
+                  reps: int = 2000, seed: int = 0) -> dict[str, dict[str, tuple[float, float, float]]]:
+    """IQM and its 95% stratified-bootstrap CI, per method and context subset.
+
+    score_dict: method -> [N, C] (normalised) scores; subsets: name -> [C] bool mask. Returns
+    method -> subset -> (point, low, high). Contexts with NaN scores are left out of each subset.
+    """
+    from rliable import library as rly
+    from rliable import metrics as rl_metrics
+
+    out: dict[str, dict[str, tuple[float, float, float]]] = {m: {} for m in score_dict}
+    aggregate = lambda x: np.array([rl_metrics.aggregate_iqm(x)])
+    for name, mask in subsets.items():
+        sub = {}
+        for method, scores in score_dict.items():
+            keep = np.asarray(mask) & np.all(np.isfinite(scores), 0)
+            if keep.any():
+                sub[method] = scores[:, keep]
+        if not sub:
+            continue
+        points, cis = _seeded(seed, rly.get_interval_estimates, sub, aggregate, reps=reps)
+        for method in sub:
+            out[method][name] = (float(points[method][0]), float(cis[method][0, 0]), float(cis[method][1, 0]))
+    return out
+
+
+def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, reps: int = 2000,
+                         seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Score distributions: fraction of scores > tau, with 95% stratified-bootstrap bands.
+
+    The same function as rliable's `create_performance_profile`, computed through
+    `get_interval_estimates` so that the bootstrap can be seeded. Returns (profiles [T], bands [2, T]).
+    """
+    from rliable import library as rly
+
+    taus = np.asarray(taus, np.float64)
+    finite = {m: s[:, np.all(np.isfinite(s), 0)] for m, s in score_dict.items()}
+    profile = lambda scores: np.mean(scores[..., None] > taus, axis=tuple(range(scores.ndim)))
+    return _seeded(seed, rly.get_interval_estimates, finite, profile, reps=reps)
+
+
+def _seeded(seed: int, fn, *args, **kwargs):
+    """Calls an rliable bootstrap reproducibly.
+
+    rliable 1.2.0's `StratifiedBootstrap.update_indices` draws from the global `np.random`,
+    ignoring the `random_state` it is given, so the global generator is seeded for the call and
+    restored after it. arch's FutureWarning about RandomState is silenced.
+    """
+    import warnings
+
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
+            return fn(*args, random_state=np.random.RandomState(seed), **kwargs)
+    finally:
+        np.random.set_state(saved)
 
 LOSS_CURVES = ("critic_loss", "q", "predictor_loss", "alpha")
 ACTOR_CURVES = ("actor_loss", "alpha_loss", "entropy")  # only iterations with actor steps count

@@ -56,28 +56,48 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
-def prepare_run_dir(out: str, config, seeds) -> None:
-    """Creates the run folder and writes `config.json` (config, seeds, jax version)."""
+STATUSES = ("running", "finished", "failed")
+
+
+def set_status(out: str, status: str, reason: str = "") -> None:
+    """Writes the run folder's `status` file: running, finished, or failed with the reason."""
+    assert status in STATUSES, status
+    atomic_write(os.path.join(out, "status"), (status + (f": {reason}" if reason else "") + "\n").encode())
+
+
+def get_status(out: str) -> str | None:
+    """The run folder's status word (running / finished / failed), None if it has none."""
+    try:
+        with open(os.path.join(out, "status")) as f:
+            return f.read().split(":", 1)[0].strip() or None
+    except FileNotFoundError:
+        return None
+
+
+def prepare_run_dir(out: str, config, labels, seeds) -> None:
+    """Creates the run folder and writes `config.json`: the config, each run's method label and
+    seed, and the JAX version and backend."""
     import jax
 
     os.makedirs(out, exist_ok=True)
+    set_status(out, "running")
     write_json(os.path.join(out, "config.json"),
-               {"config": config.to_dict(), "seeds": list(seeds), "jax": jax.__version__,
-                "backend": jax.default_backend()})
+               {"config": config.to_dict(), "labels": list(labels), "seeds": list(seeds),
+                "jax": jax.__version__, "backend": jax.default_backend()})
 
 
 def write_training(out: str, config, sweep, result) -> dict:
     """Writes `curves.npz` and `summary.json` of a finished sweep; returns the summary."""
     b = result.budget
     curves = metrics.learning_curves(result.metrics, b.num_envs, b.warmup_iters, config.log_every)
-    write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.method_names),
+    write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.labels),
               seeds=np.array(sweep.seeds), **curves)
     final = metrics.final_return(result.metrics)
     t = result.timings
     runs = len(sweep.seeds)
     summary = {
         "env": config.env,
-        "methods": sorted(set(sweep.method_names)),
+        "methods": sorted(set(sweep.labels)),
         "seeds": sweep.seeds,
         "env_steps_per_run": b.env_steps,
         "gradient_updates_per_run": b.updates,
@@ -90,4 +110,15 @@ def write_training(out: str, config, sweep, result) -> dict:
         "gradient_updates_per_s_sweep": b.updates * runs / max(t["learn"], 1e-9),
     }
     write_json(os.path.join(out, "summary.json"), summary)
+    return summary
+
+
+def add_evaluation(out: str, evaluation) -> dict:
+    """Adds the zero-shot return per run (mean over eval contexts and episodes) to `summary.json`."""
+    path = os.path.join(out, "summary.json")
+    summary = read_json(path)
+    returns = np.asarray(evaluation.returns)  # (runs, contexts, episodes)
+    summary["eval_return_per_run"] = returns.mean((1, 2)).tolist()
+    summary["eval_return_per_context"] = returns.mean((0, 2)).tolist()
+    write_json(path, summary)
     return summary

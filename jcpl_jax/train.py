@@ -35,6 +35,7 @@ from jcpl_jax import agent as agent_lib
 from jcpl_jax import buffer as replay
 from jcpl_jax import envs, methods, results
 from jcpl_jax.buffer import ReplayBuffer, Transition
+from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.contexts import ContextSet
 from jcpl_jax.envs.base import EnvState
@@ -240,21 +241,23 @@ class Trainer:
 class Sweep:
     """What the CLI and the experiments hand to `run_sweep`: one row per run."""
 
-    method_names: list[str]
+    labels: list[str]  # method label of each run
     seeds: list[int]
     methods: Method  # stacked, leading axis = runs
     train_contexts: np.ndarray  # (runs, K)
 
 
-def make_sweep(config: RunConfig, method_names: Sequence[str], seeds: Sequence[int]) -> Sweep:
-    """Runs for every (method, seed) pair, methods outermost."""
+def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int]) -> Sweep:
+    """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`)."""
     contexts = envs.make(config.env).contexts
     names, run_seeds, specs, ctx = [], [], [], []
-    for name in method_names:
-        spec = methods.make_method(name, contexts, config.encoder_grad, config.predictive_variant,
-                                   config.explicit_context)
+    for label in labels:
+        name, options = methods.parse_label(
+            label, encoder_grad=config.encoder_grad, predictive_variant=config.predictive_variant,
+            explicit_context=config.explicit_context)
+        spec = methods.make_method(name, contexts, **options)
         for seed in seeds:
-            names.append(name)
+            names.append(label)
             run_seeds.append(int(seed))
             specs.append(spec)
             ctx.append(methods.train_contexts(name, contexts))
@@ -266,14 +269,18 @@ class Progress:
 
     def __init__(self, label: str, total_steps: int, runs: int, enabled: bool = True):
         self.label, self.total, self.runs, self.enabled = label, total_steps, runs, enabled
-        self.start = time.perf_counter()
+        self.start = self.last_time = time.perf_counter()
+        self.last_steps = 0
         self.tty = sys.stderr.isatty()
 
     def show(self, steps: int, ret: float, critic_loss: float, final: bool = False) -> None:
+        """`steps` per run so far; the rate is that of the steps since the previous line."""
         if not self.enabled:
             return
-        elapsed = time.perf_counter() - self.start
-        rate = steps * self.runs / max(elapsed, 1e-9)
+        now = time.perf_counter()
+        elapsed = now - self.start
+        rate = (steps - self.last_steps) * self.runs / max(now - self.last_time, 1e-9)
+        self.last_time, self.last_steps = now, steps
         line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
                 f"| {rate:8.0f} steps/s (sweep) | return {ret:9.2f} | critic loss {critic_loss:8.3f} "
                 f"| {elapsed:6.1f} s")
@@ -303,11 +310,15 @@ class SweepResult:
     timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn
 
 
-def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True) -> SweepResult:
-    """Trains every run of `sweep` to the end of its budget (the impure driver)."""
+def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True,
+              checkpointer: Checkpointer | None = None) -> SweepResult:
+    """Trains every run of `sweep` to the end of its budget (the impure driver).
+
+    With a `checkpointer`, the final state is saved (step = learning iterations done).
+    """
     b = trainer.budget
     keys = jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds])
-    label = f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.method_names))}"
+    label = f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}"
     bar = Progress(label, b.env_steps, len(sweep.seeds), progress)
     timings = {}
     t0 = time.perf_counter()
@@ -332,7 +343,62 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True) -> SweepRes
         steps = (b.warmup_iters + start + n) * b.num_envs
         bar.show(steps, _recent_return(m), float(np.mean(m.update.critic_loss)), final=steps == b.env_steps)
     timings["learn"] = time.perf_counter() - t0
-    return SweepResult(state, _concat(chunks), b, timings)
+    metrics = _concat(chunks)
+    if checkpointer is not None:
+        t0 = time.perf_counter()
+        checkpointer.save(b.learn_iters, state, metrics, _meta(sweep, b.learn_iters))
+        timings["checkpoint"] = time.perf_counter() - t0
+    return SweepResult(state, metrics, b, timings)
+
+
+def _meta(sweep: Sweep, learn_iters_done: int) -> dict:
+    return {"learn_iters_done": learn_iters_done, "labels": sweep.labels, "seeds": sweep.seeds}
+
+
+def _specialised(sweep: Sweep) -> Method | None:
+    """The sweep's one method, if all its runs share one label (else None: keep it traced)."""
+    if len(set(sweep.labels)) != 1:
+        return None
+    return jax.tree.map(lambda x: x[0], sweep.methods)
+
+
+def abstract_metrics(trainer: Trainer, runs: int) -> IterationMetrics:
+    """Shapes of a sweep's full per-iteration metrics (to restore them from a checkpoint)."""
+    b = trainer.budget
+    it = b.iterations
+    f32 = lambda *shape: jax.ShapeDtypeStruct((runs, it) + shape, jnp.float32)
+    update = agent_lib.UpdateMetrics(*([f32()] * len(agent_lib.UpdateMetrics._fields)))
+    return IterationMetrics(f32(b.num_envs), jax.ShapeDtypeStruct((runs, it, b.num_envs), jnp.int32),
+                            jax.ShapeDtypeStruct((runs, it, b.num_envs), jnp.bool_), update)
+
+
+def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunState]:
+    """Rebuilds the trainer and sweep of a run folder and restores its latest checkpoint."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
+    try:
+        saved = results.read_json(path)
+        config = RunConfig.from_dict(saved["config"])
+        labels, seeds = saved["labels"], saved["seeds"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path} is corrupt: {err}") from None
+    sweep = make_sweep(config, sorted(set(labels), key=labels.index), sorted(set(seeds), key=seeds.index))
+    if sweep.labels != labels or sweep.seeds != seeds:
+        raise ValueError(f"{path}: runs are not a (label x seed) grid")
+    trainer = Trainer(config, static_method=_specialised(sweep))
+    ckpt_dir = os.path.join(run_dir, "checkpoint")
+    checkpointer = Checkpointer(ckpt_dir) if os.path.isdir(ckpt_dir) else None
+    step = None if checkpointer is None else checkpointer.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"{run_dir} has no checkpoint to evaluate (train it first)")
+    abstract = jax.eval_shape(trainer.init, sweep.methods, jnp.asarray(sweep.train_contexts),
+                              jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds]))
+    try:
+        state, _, _ = checkpointer.restore(step, abstract, abstract_metrics(trainer, len(seeds)))
+    except Exception as err:  # orbax raises several types for a damaged checkpoint
+        raise ValueError(f"checkpoint {step} in {ckpt_dir} cannot be restored: {err}") from None
+    return trainer, sweep, state
 
 
 # ---- the command line ---------------------------------------------------------------------------
@@ -357,8 +423,10 @@ def validate(config: RunConfig) -> None:
     if config.env not in envs.REGISTRY:
         raise ValueError(f"unknown environment {config.env!r}; valid names: {', '.join(envs.REGISTRY)}")
     contexts = envs.make(config.env).contexts
-    methods.make_method(config.method, contexts, config.encoder_grad, config.predictive_variant,
-                        config.explicit_context)
+    name, options = methods.parse_label(config.method, encoder_grad=config.encoder_grad,
+                                        predictive_variant=config.predictive_variant,
+                                        explicit_context=config.explicit_context)
+    methods.make_method(name, contexts, **options)
     make_budget(config, contexts)
 
 
@@ -370,10 +438,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = parse_args(argv)
     out = default_out(config)
     sweep = make_sweep(config, [config.method], range(config.seed, config.seed + config.seeds))
-    trainer = Trainer(config, static_method=jax.tree.map(lambda x: x[0], sweep.methods))
-    results.prepare_run_dir(out, config, sweep.seeds)
-    result = run_sweep(trainer, sweep)
+    trainer = Trainer(config, static_method=_specialised(sweep))
+    results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
+    result = run_sweep(trainer, sweep, checkpointer=Checkpointer(os.path.join(out, "checkpoint")))
     summary = results.write_training(out, config, sweep, result)
+    if config.eval_episodes:
+        from jcpl_jax import evaluate
+
+        evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep.seeds, config.eval_episodes)
+        evaluate.write_scores(out, config.env, evaluation, sweep.labels, sweep.seeds, config.eval_episodes,
+                              config.steps)
+        summary = results.add_evaluation(out, evaluation)
+    results.set_status(out, "finished")
     final = summary["final_return_mean"]
     final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"
     print(f"final return {final} (mean over {config.seeds} seed(s)); results in {out}", file=sys.stderr)

@@ -1,0 +1,33 @@
+"""Shared command line of the per-table and per-figure scripts: which results, which envs."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from jcpl_jax import envs, results  # noqa: E402
+
+
+def parse(description: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--results", default="results", help="results root written by reproduce.py (default: %(default)s)")
+    p.add_argument("--envs", nargs="+", default=None, help="environments (default: every env folder found)")
+    args = p.parse_args()
+    if args.envs is None:
+        found = [e for e in envs.PAPER_ENVS + ("ant-ignore-context",)
+                 if os.path.exists(os.path.join(args.results, e, "summary.json"))]
+        args.envs = found
+    if not args.envs:
+        sys.exit(f"no results under {args.results}/: make them with `python experiments/reproduce.py`")
+    for env in args.envs:
+        if not os.path.exists(os.path.join(args.results, env, "summary.json")):
+            sys.exit(f"no results for {env} under {args.results}/{env}: make them with "
+                     f"`python experiments/reproduce.py --envs {env} --out {args.results}`")
+    return args
+
+
+def summaries(args) -> list[dict]:
+    return [results.read_json(os.path.join(args.results, env, "summary.json")) for env in args.envs]

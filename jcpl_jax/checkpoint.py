@@ -1,0 +1,58 @@
+"""Orbax checkpoints of a whole sweep: state, the metrics so far, and where it stands.
+
+One checkpoint step = the number of learning iterations done. A checkpoint holds:
+- `state`: the stacked `RunState` of every run (params, optimiser states, replay, env states, keys);
+- `records`: the per-iteration metrics recorded so far (host arrays), so curves survive a resume
+  (orbax reserves the item name `metrics` for its own use);
+- `meta`: JSON (iterations done, labels, seeds).
+Orbax writes each step to a temporary folder and renames it when complete, so a crash mid-save
+leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class Checkpointer:
+    def __init__(self, directory: str, max_to_keep: int = 2):
+        self.directory = os.path.abspath(directory)
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+            item_handlers={"state": ocp.StandardCheckpointHandler(),
+                           "records": ocp.StandardCheckpointHandler(),
+                           "meta": ocp.JsonCheckpointHandler()},
+        )
+
+    def save(self, step: int, state, metrics, meta: dict[str, Any]) -> None:
+        """Saves (and waits: a checkpoint that returns is on disk)."""
+        self._manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state),
+            records=ocp.args.StandardSave(jax.tree.map(np.asarray, metrics)),
+            meta=ocp.args.JsonSave(meta),
+        ), force=True)
+        self._manager.wait_until_finished()
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def restore(self, step: int, abstract_state, abstract_metrics) -> tuple[Any, Any, dict]:
+        """(state, metrics, meta) of checkpoint `step`; shapes and dtypes follow the abstract trees."""
+        out = self._manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract_state),
+            records=ocp.args.StandardRestore(abstract_metrics),
+            meta=ocp.args.JsonRestore(),
+        ))
+        return out.state, out.records, out.meta
+
+    def close(self) -> None:
+        self._manager.close()

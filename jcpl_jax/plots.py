@@ -1,0 +1,165 @@
+"""The paper's figures (matplotlib, saved as PNG and PDF): violins of raw zero-shot returns per
+eval context, IQM bars with CIs, performance profiles, learning and loss curves with seed bands,
+and 2-D latents coloured by context. Every function returns a Figure; `save` writes it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display needed
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import LogNorm, Normalize  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from jcpl_jax.contexts import ContextSet  # noqa: E402
+
+COLOURS = {"hidden": "#7f7f7f", "explicit": "#2ca02c", "predictive": "#1f77b4", "jcpl": "#d62728",
+           "default": "#9467bd", "random": "#bcbd22"}
+_EXTRA = ["#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#aec7e8", "#ffbb78"]
+
+
+def colour(label: str, i: int = 0) -> str:
+    return COLOURS.get(label, _EXTRA[i % len(_EXTRA)])
+
+
+def save(fig, path: str) -> list[str]:
+    """Writes `path`.png and `path`.pdf; returns both paths."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    out = []
+    for ext in ("png", "pdf"):
+        out.append(f"{path}.{ext}")
+        fig.savefig(out[-1], dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def _context_ticks(contexts) -> list[str]:
+    return [f"{c:g}" for c in contexts]
+
+
+def violins(returns: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndarray,
+            interpolation: np.ndarray):
+    """Raw returns [seeds, contexts, episodes] per method, one violin per (context, method)."""
+    labels = list(returns)
+    width = 0.8 / len(labels)
+    fig, ax = plt.subplots(layout="constrained", figsize=(max(8, 1.1 * len(contexts) * max(1, len(labels) / 3)), 4.5))
+    for i in np.flatnonzero(interpolation):
+        ax.axvspan(i - 0.5, i + 0.5, color="0.93", zorder=0)
+    for j, label in enumerate(labels):
+        r = np.asarray(returns[label])
+        data = [r[:, c, :].ravel() for c in range(r.shape[1])]
+        pos = np.arange(len(contexts)) - 0.4 + width * (j + 0.5)
+        parts = ax.violinplot(data, positions=pos, widths=width * 0.95, showmedians=True, showextrema=False)
+        for body in parts["bodies"]:
+            body.set_facecolor(colour(label, j))
+            body.set_alpha(0.7)
+        parts["cmedians"].set_color("black")
+    ax.set_xticks(np.arange(len(contexts)), _context_ticks(contexts))
+    ax.set_xlabel(f"{cs.label} (grey: interpolation, inside C_train)")
+    ax.set_ylabel("episodic return (zero-shot)")
+    ax.set_title(f"{cs.env}: zero-shot returns per eval context")
+    handles = [Patch(color=colour(l, j), label=l) for j, l in enumerate(labels)]
+    ax.legend(handles=handles, loc="best", fontsize="small")
+    return fig
+
+
+def iqm_bars(intervals: dict[str, dict[str, tuple[float, float, float]]], env: str):
+    """IQM of normalised scores with 95% CIs, grouped by context subset."""
+    labels = list(intervals)
+    subsets = ["interpolation", "extrapolation", "all"]
+    width = 0.8 / len(labels)
+    fig, ax = plt.subplots(layout="constrained", figsize=(7, 4))
+    for j, label in enumerate(labels):
+        xs, ys, errs = [], [], [[], []]
+        for k, sub in enumerate(subsets):
+            if sub in intervals[label]:
+                p, lo, hi = intervals[label][sub]
+                xs.append(k - 0.4 + width * (j + 0.5))
+                ys.append(p)
+                errs[0].append(p - lo)
+                errs[1].append(hi - p)
+        ax.bar(xs, ys, width * 0.9, yerr=errs, capsize=3, color=colour(label, j), label=label)
+    ax.axhline(1.0, color="black", lw=0.8, ls="--")
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xticks(range(len(subsets)), subsets)
+    ax.set_xlabel("eval contexts")
+    ax.set_ylabel("IQM of normalised score (1 = default agent, 0 = random)")
+    ax.set_title(f"{env}: IQM with 95% stratified-bootstrap CIs")
+    ax.legend(fontsize="small")
+    return fig
+
+
+def profiles(taus: np.ndarray, curves: dict[str, np.ndarray], bands: dict[str, np.ndarray], env: str):
+    """Performance profiles: fraction of runs with normalised score > tau, with CI bands."""
+    fig, ax = plt.subplots(layout="constrained", figsize=(6, 4))
+    for j, label in enumerate(curves):
+        ax.plot(taus, curves[label], color=colour(label, j), label=label)
+        ax.fill_between(taus, bands[label][0], bands[label][1], color=colour(label, j), alpha=0.2)
+    ax.set_xlabel("normalised score threshold tau")
+    ax.set_ylabel("fraction of runs with score > tau")
+    ax.set_title(f"{env}: performance profiles (all eval contexts)")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize="small")
+    return fig
+
+
+def _band(ax, x, y, label, j):
+    """Mean over seeds (rows of y) with a 95% CI of the mean (normal approximation)."""
+    y = np.asarray(y, np.float64)
+    ok = np.isfinite(y).any(0)
+    with np.errstate(invalid="ignore"):
+        mean = np.nanmean(y[:, ok], 0)
+        n = np.maximum(np.isfinite(y[:, ok]).sum(0), 1)
+        half = 1.96 * np.nanstd(y[:, ok], 0) / np.sqrt(n)
+    ax.plot(x[ok], mean, color=colour(label, j), label=label, marker="o" if ok.sum() <= 3 else None)
+    ax.fill_between(x[ok], mean - half, mean + half, color=colour(label, j), alpha=0.2)
+
+
+def learning_curves(step: np.ndarray, returns: dict[str, np.ndarray], env: str):
+    """Mean training episodic return over seeds vs env steps, 95% CI band."""
+    fig, ax = plt.subplots(layout="constrained", figsize=(6.5, 4))
+    for j, label in enumerate(returns):
+        _band(ax, np.asarray(step), returns[label], label, j)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("training episodic return")
+    ax.set_title(f"{env}: learning curves (mean over seeds, 95% CI)")
+    ax.legend(fontsize="small")
+    return fig
+
+
+def loss_curves(step: np.ndarray, losses: dict[str, dict[str, np.ndarray]], env: str):
+    """Critic and actor loss per method vs env steps (mean over seeds, 95% CI)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
+    for ax, name in zip(axes, ("critic_loss", "actor_loss")):
+        for j, label in enumerate(losses):
+            _band(ax, np.asarray(step), losses[label][name], label, j)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(name.replace("_", " "))
+        ax.set_title(f"{env}: {name.replace('_', ' ')}")
+        ax.legend(fontsize="small")
+    if any(np.nanmax(np.abs(losses[l]["critic_loss"])) > 100 * max(np.nanmedian(np.abs(losses[l]["critic_loss"])), 1e-9)
+           for l in losses):
+        axes[0].set_yscale("log")
+    return fig
+
+
+def latent_scatter(latents: dict[str, np.ndarray], contexts: np.ndarray, cs: ContextSet, seed_index: int = 0):
+    """2-D latents at the end of each eval episode, coloured by context; one panel per method."""
+    labels = list(latents)
+    fig, axes = plt.subplots(1, len(labels), figsize=(4.5 * len(labels), 4), squeeze=False, layout="constrained")
+    contexts = np.asarray(contexts, np.float64)
+    positive = np.all(contexts > 0) and contexts.max() / contexts.min() > 50
+    norm = LogNorm(contexts.min(), contexts.max()) if positive else Normalize(contexts.min(), contexts.max())
+    for ax, label in zip(axes[0], labels):
+        z = np.asarray(latents[label])[seed_index]  # (C, E, 2)
+        c = np.broadcast_to(contexts[:, None], z.shape[:2])
+        sc = ax.scatter(z[..., 0].ravel(), z[..., 1].ravel(), c=c.ravel(), cmap="viridis", norm=norm, s=10)
+        ax.set_xlabel("latent 1")
+        ax.set_ylabel("latent 2")
+        ax.set_title(f"{cs.env} {label} (seed index {seed_index})")
+    fig.colorbar(sc, ax=axes[0].tolist(), label=cs.label)
+    return fig

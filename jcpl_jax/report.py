@@ -1,0 +1,188 @@
+"""From files on disk to the paper's tables and figures, per env and across envs.
+
+An env folder (as `experiments/reproduce.py` writes it):
+
+    <env dir>/train/          the sweep of every method: config.json, curves.npz, scores.npz, latents.npz
+    <env dir>/references/     random.npz, default.npz (see `references`)
+    <env dir>/summary.json    the measures (written by `env_report`)
+    <env dir>/tables.md       Tables 1, 2 and 4 of the paper for this env
+    <env dir>/figures/        violins, IQM bars, profiles, learning and loss curves, latents (PNG + PDF)
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from jcpl_jax import analysis, envs, metrics, plots, references, results
+
+PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
+
+
+def _grouped(array: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
+    """Rows of `array` grouped by run label, in first-seen order."""
+    labels = [str(l) for l in labels]
+    return {l: array[[i for i, x in enumerate(labels) if x == l]] for l in dict.fromkeys(labels)}
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, np.float64)
+    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
+
+
+def load_env(env_dir: str) -> dict:
+    """The sweep's scores, latents and curves, grouped by method label."""
+    train_dir = os.path.join(env_dir, "train")
+    with np.load(os.path.join(train_dir, "scores.npz")) as f:
+        scores = {k: f[k] for k in f.files}
+    with np.load(os.path.join(train_dir, "latents.npz")) as f:
+        latents = f["latents"]
+    with np.load(os.path.join(train_dir, "curves.npz")) as f:
+        curves = {k: f[k] for k in f.files}
+    labels = scores["methods"]
+    return dict(
+        env=str(scores["env"]), contexts=scores["contexts"], interpolation=scores["interpolation"],
+        train_steps=int(scores["train_steps"]), returns=_grouped(scores["returns"], labels),
+        latents=_grouped(latents, labels), step=curves["step"],
+        curves={name: _grouped(curves[name], curves["methods"]) for name in curves
+                if name not in ("step", "methods", "seeds")},
+    )
+
+
+def _normalised(d: dict, env_dir: str) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Normalised score matrices [N, C] per label, and the random and default means [C]."""
+    rand = references.load(env_dir, d["env"], "random", d["contexts"])
+    default = references.load(env_dir, d["env"], "default", d["contexts"], d["train_steps"])
+    normalised = {l: metrics.normalise(metrics.score_matrix(r), rand, default) for l, r in d["returns"].items()}
+    return normalised, rand, default
+
+
+def env_report(env_dir: str, reps: int = 2000, figures: bool = True) -> dict:
+    """Computes every measure of one env, writes summary.json, tables.md and the figures."""
+    d = load_env(env_dir)
+    env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
+    normalised, rand, default = _normalised(d, env_dir)
+    subsets = {"interpolation": interp, "extrapolation": ~interp, "all": np.ones_like(interp)}
+    intervals = metrics.iqm_intervals(normalised, subsets, reps=reps)
+    auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
+    mse = {l: analysis.latent_mse(z, contexts) for l, z in _with_latents(d["latents"]).items()}
+    summary = {
+        "env": env,
+        "contexts": contexts.tolist(),
+        "interpolation": interp.tolist(),
+        "degenerate_contexts": contexts[metrics.degenerate(rand, default)].tolist(),
+        "random_mean": rand.tolist(),
+        "default_mean": default.tolist(),
+        "iqm": intervals,
+        "auc": {l: {"mean": _nanmean(a), "per_seed": a.tolist()} for l, a in auc.items()},
+        "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
+        "raw_return_mean": {l: r.mean((0, 2)).tolist() for l, r in d["returns"].items()},
+        "seeds": {l: int(r.shape[0]) for l, r in d["returns"].items()},
+        "episodes": int(next(iter(d["returns"].values())).shape[2]),
+        "bootstrap_reps": reps,
+    }
+    results.write_json(os.path.join(env_dir, "summary.json"), summary)
+    tables = "\n\n".join([table1([summary]), table2([summary]), table4([summary])])
+    results.atomic_write(os.path.join(env_dir, "tables.md"), (tables + "\n").encode())
+    if figures:
+        summary["figures"] = make_figures(env_dir, d=d, summary=summary)
+        results.write_json(os.path.join(env_dir, "summary.json"), summary)
+    return summary
+
+
+def _with_latents(per_label: dict) -> dict:
+    """The labels whose method has a latent (predictive, jcpl and their variants)."""
+    return {l: v for l, v in per_label.items() if l.split("-")[0] in ("predictive", "jcpl")}
+
+
+# ---- the paper's figures: name -> function(d, summary, env_dir) -> Figure or None --------------
+
+def _fig_violins(d, summary, env_dir):
+    return plots.violins(d["returns"], envs.make(d["env"]).contexts, d["contexts"], d["interpolation"])
+
+
+def _fig_iqm(d, summary, env_dir):
+    return plots.iqm_bars(summary["iqm"], d["env"])
+
+
+def _fig_profiles(d, summary, env_dir):
+    taus = np.linspace(-0.5, 1.5, 41)
+    curves, bands = metrics.performance_profiles(_normalised(d, env_dir)[0], taus,
+                                                 reps=summary.get("bootstrap_reps", 2000))
+    return plots.profiles(taus, curves, bands, d["env"])
+
+
+def _fig_learning_curves(d, summary, env_dir):
+    return plots.learning_curves(d["step"], d["curves"]["episode_return"], d["env"])
+
+
+def _fig_losses(d, summary, env_dir):
+    losses = {l: {n: d["curves"][n][l] for n in ("critic_loss", "actor_loss")} for l in d["curves"]["critic_loss"]}
+    return plots.loss_curves(d["step"], losses, d["env"])
+
+
+def _fig_latents(d, summary, env_dir):
+    latents = _with_latents(d["latents"])
+    return plots.latent_scatter(latents, d["contexts"], envs.make(d["env"]).contexts) if latents else None
+
+
+FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,
+           "learning_curves": _fig_learning_curves, "losses": _fig_losses, "latents": _fig_latents}
+
+
+def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summary: dict | None = None) -> list[str]:
+    """Draws the figures `names` of one env into <env dir>/figures; returns the files written."""
+    d = load_env(env_dir) if d is None else d
+    summary = results.read_json(os.path.join(env_dir, "summary.json")) if summary is None else summary
+    files = []
+    for name in names:
+        fig = FIGURES[name](d, summary, env_dir)
+        if fig is not None:
+            files += plots.save(fig, os.path.join(env_dir, "figures", name))
+    return files
+
+
+# ---- the paper's tables, as Markdown -------------------------------------------------------------
+
+def _columns(summaries: list[dict], key: str, preferred=PAPER_METHODS) -> list[str]:
+    seen = dict.fromkeys(l for s in summaries for l in s[key])
+    return [m for m in preferred if m in seen] + [m for m in seen if m not in preferred and m != "default"]
+
+
+def table1(summaries: list[dict]) -> str:
+    """Table 1: area under the training curve of episodic return, mean over seeds."""
+    cols = _columns(summaries, "auc")
+    lines = ["**Table 1.** Area under the training curve of episodic return (return x 1000 env steps; "
+             "mean over seeds).", "", "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
+    for s in summaries:
+        cells = [f"{s['auc'][c]['mean']:.1f}" if c in s["auc"] else "" for c in cols]
+        lines.append(f"| {s['env']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table2(summaries: list[dict]) -> str:
+    """Table 2: IQM of normalised scores with 95% CIs on interpolation / extrapolation / all."""
+    lines = ["**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI] "
+             "(1 = default agent, 0 = random).", "",
+             "| env | method | interpolation | extrapolation | all |", "| --- | --- | --- | --- | --- |"]
+    for s in summaries:
+        for m in _columns([s], "iqm", PAPER_METHODS + ("default",)):
+            cells = []
+            for sub in metrics.SUBSETS:
+                v = s["iqm"][m].get(sub)
+                cells.append(f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if v else "")
+            lines.append(f"| {s['env']} | {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table4(summaries: list[dict]) -> str:
+    """Table 4: random-forest MSE of predicting the context from the latent, mean over seeds."""
+    cols = _columns(summaries, "latent_mse", ("predictive", "jcpl"))
+    lines = ["**Table 4.** Mean squared error of a random forest predicting the context from the latent "
+             "(5-fold CV, mean over seeds; context in its raw unit).", "",
+             "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
+    for s in summaries:
+        cells = [f"{s['latent_mse'][c]['mean']:.4g}" if c in s["latent_mse"] else "" for c in cols]
+        lines.append(f"| {s['env']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,78 @@
+"""Algorithm 2: latent 0 first, the episode's own transitions only, h with replacement after that."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jcpl_jax import evaluate, methods, networks, train
+from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+
+CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
+                   sac=SACConfig(batch_size=16, learning_starts=100, hidden_sizes=(16, 16)),
+                   encoder=EncoderConfig(context_list_size=4))
+
+
+def _trained():
+    sweep = train.make_sweep(CONFIG, ["jcpl"], [0, 1])
+    trainer = train.Trainer(CONFIG)
+    return trainer, sweep, train.run_sweep(trainer, sweep, progress=False).state
+
+
+TRAINER, SWEEP, STATE = _trained()
+
+
+def _evaluate(state, trace=True, episodes=2):
+    ev = evaluate.make_evaluator(TRAINER.env, TRAINER.agent, episodes, 4, trace=trace)
+    contexts = jnp.asarray([0.1, 1.0, 5.0])
+    return ev(state.agent.params, state.method, contexts, evaluate.eval_keys(SWEEP.seeds))
+
+
+def test_shapes_and_first_latent_is_zero():
+    out = _evaluate(STATE)
+    assert out.returns.shape == (2, 3, 2) and out.latents.shape == (2, 3, 2, 2)
+    assert out.trace.shape == (2, 3, 2, 200, 2)
+    assert np.all(np.asarray(out.trace[..., 0, :]) == 0)  # first step acts on latent 0
+    assert np.all(np.abs(np.asarray(out.trace[..., 1, :])) > 0)  # then on the episode's own list
+    assert np.all(np.asarray(out.lengths) == 200)
+
+
+def test_evaluation_never_reads_the_training_replay():
+    poisoned = STATE.replace(buffer=jax.tree.map(lambda x: jnp.full_like(x, 7) if x.dtype != bool else x,
+                                                 STATE.buffer))
+    a, b = _evaluate(STATE), _evaluate(poisoned)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_latent_is_the_mean_embedding_of_the_episode_so_far():
+    """Re-run one episode by hand: steps 1..h use the mean over all transitions so far."""
+    enc = TRAINER.agent.encoder
+    params = jax.tree.map(lambda x: x[0], STATE.agent.params)
+    method = methods.make_method("jcpl", TRAINER.contexts)
+    env = TRAINER.env
+    ev = evaluate.make_evaluator(env, TRAINER.agent, 1, 4, trace=True)
+    out = ev(jax.tree.map(lambda x: x[None], params), methods.stack([method]), jnp.asarray([0.5]),
+             evaluate.eval_keys([0]))
+    trace = np.asarray(out.trace[0, 0, 0])  # (T, 2) latent acted on at each step
+    # replay the same episode: same keys as the evaluator
+    key = jax.random.fold_in(evaluate.eval_keys([0])[0], 0)
+    key = jax.random.split(key, 1)[0]
+    k_reset, k_steps = jax.random.split(key)
+    state = env.reset(k_reset, jnp.float32(0.5))
+    embs = []
+    for t, k in enumerate(jax.random.split(k_steps, env.episode_length)[:4]):
+        k_act, _ = jax.random.split(k)
+        np.testing.assert_allclose(trace[t], np.mean(embs, 0) if embs else 0.0, rtol=1e-5, atol=1e-6)
+        s = TRAINER.agent.augment(state.obs, jnp.float32(0.5), jnp.asarray(trace[t]), method)
+        action = networks.sample_action(*TRAINER.agent.actor.apply(params.actor, s), k_act)[0]
+        nxt = env.step(state, action, jnp.float32(0.5))
+        embs.append(np.asarray(enc.apply(params.encoder, state.obs, action, nxt.obs)))
+        state = nxt
+
+
+def test_random_reference_is_reproducible_and_per_context():
+    a = evaluate.evaluate_random("pendulum", [0, 1], 3)
+    b = evaluate.evaluate_random("pendulum", [0, 1], 3)
+    np.testing.assert_array_equal(np.asarray(a.returns), np.asarray(b.returns))
+    assert a.returns.shape == (2, 10, 3)
+    assert not np.allclose(a.returns[0], a.returns[1])  # seeds differ

@@ -1,0 +1,106 @@
+"""Measures against direct NumPy computations; normalisation and references."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from jcpl_jax import analysis, metrics, references, results
+
+
+def test_iqm_matches_a_trimmed_mean():
+    x = np.random.default_rng(0).normal(size=(200, 10))
+    assert metrics.iqm(x) == pytest.approx(stats.trim_mean(x.ravel(), 0.25), rel=1e-12)
+    assert metrics.iqm(np.arange(8.0)) == pytest.approx(np.mean([2, 3, 4, 5]))
+
+
+def test_ci_contains_the_point_estimate_and_subsets_are_respected():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 6)) + np.arange(6)  # contexts of increasing score
+    subsets = {"interpolation": np.arange(6) < 3, "extrapolation": np.arange(6) >= 3, "all": np.ones(6, bool)}
+    out = metrics.iqm_intervals({"m": x}, subsets, reps=500)["m"]
+    for name, mask in subsets.items():
+        point, lo, hi = out[name]
+        assert lo < point < hi
+        assert point == pytest.approx(stats.trim_mean(x[:, mask].ravel(), 0.25))
+    assert out["interpolation"][0] < out["extrapolation"][0]
+
+
+def test_bootstrap_is_stratified_by_context():
+    """Context 0 always scores 0 and context 1 always 1: resampling runs *within* each context
+    keeps every bootstrap IQM at 0.5 (a pooled bootstrap would not)."""
+    x = np.stack([np.zeros(200), np.ones(200)], 1)
+    point, lo, hi = metrics.iqm_intervals({"m": x}, {"all": np.ones(2, bool)}, reps=300)["m"]["all"]
+    assert point == lo == hi == 0.5
+    pooled = np.random.default_rng(0).choice(x.ravel(), size=(300, 400))
+    assert np.std([stats.trim_mean(p, 0.25) for p in pooled]) > 0.01
+
+
+def test_bootstrap_is_reproducible():
+    x = np.random.default_rng(2).normal(size=(50, 4))
+    a = metrics.iqm_intervals({"m": x}, {"all": np.ones(4, bool)}, reps=200, seed=3)
+    b = metrics.iqm_intervals({"m": x}, {"all": np.ones(4, bool)}, reps=200, seed=3)
+    assert a == b
+
+
+def test_normalisation_maps_random_to_0_and_default_to_1():
+    rng = np.random.default_rng(3)
+    rand = rng.normal(-1000, 50, size=(10, 5, 20))
+    default = rng.normal(-200, 30, size=(10, 5, 20))
+    r_mean, d_mean = metrics.reference_mean(rand), metrics.reference_mean(default)
+    np.testing.assert_allclose(metrics.normalise(metrics.score_matrix(rand), r_mean, d_mean).mean(0), 0, atol=1e-12)
+    np.testing.assert_allclose(metrics.normalise(metrics.score_matrix(default), r_mean, d_mean).mean(0), 1, atol=1e-12)
+
+
+def test_degenerate_contexts_become_nan_not_infinite():
+    r, d = np.array([-10.0, 5.0]), np.array([-2.0, 5.0])
+    out = metrics.normalise(np.array([[-6.0, 7.0]]), r, d)
+    assert out[0, 0] == 0.5 and np.isnan(out[0, 1])
+    assert metrics.degenerate(r, d).tolist() == [False, True]
+
+
+def test_score_matrix_keeps_contexts_as_tasks():
+    r = np.arange(2 * 3 * 4).reshape(2, 3, 4)  # seeds, contexts, episodes
+    m = metrics.score_matrix(r)
+    assert m.shape == (8, 3)
+    np.testing.assert_array_equal(np.sort(m[:, 1]), np.sort(r[:, 1, :].ravel()))
+
+
+def test_auc_of_a_known_curve():
+    step = np.array([1000, 2000, 3000, 4000])
+    returns = np.array([[1.0, 2.0, np.nan, 4.0], [0.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(metrics.auc(step, returns), [np.trapezoid([1, 2, 4], [1, 2, 4]), 0.0])
+
+
+def _write_reference(tmp_path, kind, env="pendulum", contexts=(0.1, 1.0), steps=-1, value=0.0):
+    scores = tmp_path / f"{kind}-scores.npz"
+    results.write_npz(str(scores), returns=np.full((2, len(contexts), 3), value), lengths=np.zeros((2, len(contexts), 3)),
+                      env=np.array(env), contexts=np.array(contexts, np.float32), interpolation=np.ones(len(contexts), bool),
+                      methods=np.array([kind, kind]), seeds=np.array([0, 1]), episodes=np.int64(3),
+                      train_steps=np.int64(steps))
+    references.save(str(tmp_path), kind, str(scores))
+
+
+def test_missing_reference_names_the_command(tmp_path):
+    with pytest.raises(ValueError, match=r"`random` reference is missing .* make it with: python -m jcpl_jax.evaluate --random --env pendulum"):
+        references.load(str(tmp_path), "pendulum", "random", np.array([0.1, 1.0]))
+
+
+def test_stale_references_are_refused(tmp_path):
+    _write_reference(tmp_path, "random", value=-5.0)
+    np.testing.assert_allclose(references.load(str(tmp_path), "pendulum", "random", np.array([0.1, 1.0])), [-5, -5])
+    with pytest.raises(ValueError, match="other contexts"):
+        references.load(str(tmp_path), "pendulum", "random", np.array([0.1, 2.0]))
+    with pytest.raises(ValueError, match="reference of pendulum, not cartpole"):
+        references.load(str(tmp_path), "cartpole", "random", np.array([0.1, 1.0]))
+    _write_reference(tmp_path, "default", steps=30000)
+    with pytest.raises(ValueError, match="trained for 30000 env steps, the scores for 2000"):
+        references.load(str(tmp_path), "pendulum", "default", np.array([0.1, 1.0]), train_steps=2000)
+
+
+def test_random_forest_recovers_an_informative_latent_and_not_noise():
+    rng = np.random.default_rng(0)
+    contexts = np.linspace(0.1, 2.0, 8)
+    informative = np.stack([np.broadcast_to(contexts[:, None], (8, 10)), rng.normal(size=(8, 10))], -1)[None]
+    noise = rng.normal(size=(1, 8, 10, 2))
+    good, bad = analysis.latent_mse(informative, contexts)[0], analysis.latent_mse(noise, contexts)[0]
+    assert good < 0.01 < 0.2 < bad  # Var(contexts) ~ 0.37

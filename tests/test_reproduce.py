@@ -1,0 +1,90 @@
+"""experiments/reproduce.py end to end on a tiny budget: every promised file and figure."""
+
+import importlib.util
+import json
+import os
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(__file__)
+TINY = ["--seeds", "2", "--steps", "2100", "--learning-starts", "500", "--episodes", "3",
+        "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "250", "--bootstrap-reps", "200"]
+FIGURES = ["violins", "iqm", "profiles", "learning_curves", "losses", "latents"]
+
+
+def _reproduce():
+    spec = importlib.util.spec_from_file_location("reproduce", os.path.join(HERE, "..", "experiments", "reproduce.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    assert _reproduce().main(["--envs", "pendulum", "--out", str(out)] + TINY) == 0
+    return out
+
+
+def test_every_file_is_written(grid):
+    env = grid / "pendulum"
+    for name in ("summary.json", "tables.md", "references/random.npz", "references/default.npz",
+                 "train/config.json", "train/curves.npz", "train/scores.npz", "train/latents.npz",
+                 "train/summary.json", "train/status"):
+        assert (env / name).is_file(), name
+    assert (grid / "summary.md").is_file() and (grid / "timings.json").is_file()
+    assert (env / "train" / "status").read_text().strip() == "finished"
+    summary = json.load(open(env / "summary.json"))
+    for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
+        for subset in ("interpolation", "extrapolation", "all"):
+            point, lo, hi = summary["iqm"][method][subset]
+            assert lo <= point <= hi
+        assert np.isfinite(summary["auc"][method]["mean"])
+    assert set(summary["latent_mse"]) == {"predictive", "jcpl"}
+    tables = (env / "tables.md").read_text()
+    assert "**Table 1.**" in tables and "**Table 2.**" in tables and "**Table 4.**" in tables
+    scores = np.load(env / "train" / "scores.npz")
+    assert scores["returns"].shape == (10, 10, 3)  # 5 methods x 2 seeds, 10 eval contexts, 3 episodes
+
+
+def test_figures_are_non_empty_images(grid):
+    for name in FIGURES:
+        png = grid / "pendulum" / "figures" / f"{name}.png"
+        pdf = png.with_suffix(".pdf")
+        image = matplotlib.image.imread(str(png))
+        assert image.shape[0] > 200 and image.shape[1] > 200, name
+        assert image[..., :3].std() > 0.05, f"{name} is blank"
+        assert pdf.stat().st_size > 5000, name
+
+
+def test_rerun_skips_finished_parts(grid):
+    before = os.stat(grid / "pendulum" / "train" / "scores.npz").st_mtime_ns
+    assert _reproduce().main(["--envs", "pendulum", "--out", str(grid)] + TINY) == 0
+    assert os.stat(grid / "pendulum" / "train" / "scores.npz").st_mtime_ns == before
+    timings = json.load(open(grid / "timings.json"))
+    assert "pendulum: train" not in timings
+
+
+def test_a_different_config_is_not_silently_reused(grid):
+    with pytest.raises(SystemExit, match="was made with another config"):
+        _reproduce().main(["--envs", "pendulum", "--out", str(grid)] + TINY[:-2] + ["--bootstrap-reps", "200",
+                                                                                  "--tau", "0.01"])
+
+
+@pytest.mark.parametrize("script", sorted(f for f in os.listdir(os.path.join(HERE, "..", "experiments"))
+                                          if f.startswith(("table", "fig_"))))
+def test_each_table_and_figure_script_runs_from_disk(grid, script, monkeypatch, capsys):
+    import runpy
+    import sys
+
+    monkeypatch.setattr(sys, "argv", [script, "--results", str(grid), "--envs", "pendulum"])
+    monkeypatch.syspath_prepend(os.path.join(HERE, "..", "experiments"))
+    runpy.run_path(os.path.join(HERE, "..", "experiments", script), run_name="__main__")
+    out = capsys.readouterr().out
+    if script.startswith("table"):
+        assert out.startswith("**Table") and "| pendulum |" in out
+    else:
+        paths = out.split()
+        assert paths and all(os.path.getsize(p) > 1000 for p in paths)
