@@ -116,9 +116,9 @@ class AgentDef:
 
     def latent(self, encoder_params, lists: Transition, valid: jax.Array) -> jax.Array:
         """Context lists (..., h) -> latent (..., latent_size); 0 where `valid` is False."""
-        emb = self.encoder.apply(encoder_params, lists.obs, lists.action, lists.next_obs)
-        weights = jnp.broadcast_to(valid[..., None], lists.reward.shape).astype(emb.dtype)
-        return networks.mean_embedding(emb, weights)
+        weights = jnp.broadcast_to(valid[..., None], lists.reward.shape).astype(jnp.float32)
+        return self.encoder.apply(encoder_params, lists.obs, lists.action, lists.next_obs, weights,
+                                  method=networks.ContextEncoder.latent)
 
     def latent_for(self, encoder_params, lists: Transition, valid: jax.Array, method: Method) -> jax.Array:
         """The latent the policy sees: skipped (zeros) when a specialised method uses none."""

@@ -79,20 +79,39 @@ class DoubleCritic(nn.Module):
 
 
 class ContextEncoder(nn.Module):
-    """psi: each transition (s, a, s') -> embedding; a list's latent is the mean of its embeddings."""
+    """psi: each transition (s, a, s') -> embedding (ReLU MLP); a list's latent is the mean of its
+    transitions' embeddings.
+
+    `latent` computes that mean with the final (linear) layer applied after averaging the hidden
+    features, mean_j(W f_j + b) = W mean_j(f_j) + b, and runs the hidden layers on the list
+    flattened to one (rows, features) matrix: the same function, ~2x faster on a CPU.
+    """
 
     hidden_sizes: Sequence[int]
     latent_size: int
 
-    @nn.compact
+    def setup(self):
+        self.hidden = [nn.Dense(w, kernel_init=torch_like_kernel) for w in self.hidden_sizes]
+        self.out = nn.Dense(self.latent_size, kernel_init=torch_like_kernel)
+
+    def features(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
+        """(..., d) transitions -> (..., hidden_sizes[-1]) last hidden features."""
+        x = jnp.concatenate([obs, action, next_obs], -1)
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        for layer in self.hidden:
+            x = nn.relu(layer(x))
+        return x.reshape(lead + (x.shape[-1],))
+
     def __call__(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
-        return MLP(self.hidden_sizes, self.latent_size)(jnp.concatenate([obs, action, next_obs], -1))
+        """Per-transition embedding (..., latent_size)."""
+        return self.out(self.features(obs, action, next_obs))
 
-
-def mean_embedding(embeddings: jax.Array, weights: jax.Array) -> jax.Array:
-    """Weighted mean over the list axis: (..., h, latent), (..., h) -> (..., latent); 0 if empty."""
-    total = jnp.sum(weights, -1, keepdims=True)
-    return jnp.sum(embeddings * weights[..., None], -2) / jnp.maximum(total, 1.0)
+    def latent(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array, weights: jax.Array) -> jax.Array:
+        """Lists (..., h, d) with weights (..., h) -> weighted mean embedding (..., latent); 0 if empty."""
+        total = jnp.sum(weights, -1, keepdims=True)
+        mean = jnp.sum(self.features(obs, action, next_obs) * weights[..., None], -2) / jnp.maximum(total, 1.0)
+        return self.out(mean) * (total > 0)
 
 
 class DynamicsPredictor(nn.Module):

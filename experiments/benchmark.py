@@ -1,0 +1,199 @@
+"""Throughput against the hardware limit, on whatever device JAX sees.
+
+    python experiments/benchmark.py --env pendulum --seeds 1 10 50 --out bench.json
+
+Measures, each after a warm-up call (compile time reported apart):
+1. env ceiling: env-steps/s of the vectorised env alone (random actions, auto-reset) against the
+   number of instances;
+2. update ceiling: a bare SAC update (the same networks and batch, random data, no env, no
+   encoder) vmapped over S seeds: gradient updates/s summed over the sweep;
+3. the real training program (a learning chunk, warm-up excluded) for each method and S:
+   env-steps/s and gradient-updates/s per run and summed over the sweep, and the ratio of the
+   summed updates/s to the bare update's at the same S;
+4. peak device memory (where the backend reports it).
+Prints one table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jcpl_jax import agent as agent_lib  # noqa: E402
+from jcpl_jax import envs, methods, train  # noqa: E402
+from jcpl_jax.buffer import Transition  # noqa: E402
+from jcpl_jax.config import RunConfig  # noqa: E402
+
+
+def _timed(fn, *args, repeats=3):
+    """(compile seconds, median run seconds) of a jitted fn; outputs blocked on."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm-up run
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return compile_s, float(np.median(times))
+
+
+def _peak_memory() -> int | None:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def env_ceiling(env_name: str, instances: list[int], steps: int) -> list[dict]:
+    env = envs.make(env_name)
+    rows = []
+    for n in instances:
+        ctx = jnp.resize(jnp.asarray(env.contexts.train, jnp.float32), (n,))
+
+        @jax.jit
+        def rollout(key):
+            state = jax.vmap(env.reset)(jax.random.split(key, n), ctx)
+
+            def body(state, key):
+                ka, kr = jax.random.split(key)
+                a = jax.random.uniform(ka, (n, env.action_size), minval=-1, maxval=1)
+                state, reached = jax.vmap(lambda s, a, c, k: envs.step_auto_reset(env, s, a, c, k))(
+                    state, a, ctx, jax.random.split(kr, n))
+                return state, reached.reward
+            return jnp.sum(jax.lax.scan(body, state, jax.random.split(key, steps))[1])
+
+        compile_s, run_s = _timed(rollout, jax.random.PRNGKey(0))
+        rows.append({"instances": n, "env_steps_per_s": n * steps / run_s, "compile_s": compile_s})
+    return rows
+
+
+def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
+    """Bare SAC updates: hidden method (no encoder, no predictor), random batches, vmapped seeds."""
+    env = envs.make(config.env)
+    agent = agent_lib.AgentDef(env.observation_size, env.action_size, config.sac, config.encoder)
+    method = methods.make_method("hidden", env.contexts)
+    static = methods.specialise(method)
+    update = agent_lib.make_update(agent)
+    b, h = config.sac.batch_size, config.encoder.context_list_size
+    o, a = env.observation_size, env.action_size
+
+    def one_seed(key):
+        state = agent_lib.init(agent, key, method)
+        k = jax.random.split(key, 4)
+        pool = 16  # distinct random batches, cycled (no data loading in the ceiling)
+        data = Transition(obs=jax.random.normal(k[0], (pool, b, o)), action=jax.random.uniform(k[1], (pool, b, a)),
+                          reward=jax.random.normal(k[2], (pool, b)), next_obs=jax.random.normal(k[3], (pool, b, o)),
+                          terminated=jnp.zeros((pool, b), bool), context=jnp.ones((pool, b)))
+        lists = Transition(obs=jnp.zeros((b, h, o)), action=jnp.zeros((b, h, a)), reward=jnp.zeros((b, h)),
+                           next_obs=jnp.zeros((b, h, o)), terminated=jnp.zeros((b, h), bool), context=jnp.zeros((b, h)))
+
+        def body(state, i):
+            batch = jax.tree.map(lambda x: x[i % pool], data)
+            actor_step = i % config.sac.policy_frequency == config.sac.policy_frequency - 1
+            state, m = update(state, batch, lists, jnp.ones((b,), bool), static, jax.random.fold_in(key, i), actor_step)
+            return state, m.critic_loss
+        return jnp.sum(jax.lax.scan(body, state, jnp.arange(updates))[1])
+
+    run = jax.jit(jax.vmap(one_seed))
+    compile_s, run_s = _timed(run, jax.random.split(jax.random.PRNGKey(0), seeds))
+    return {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s}
+
+
+def training(config: RunConfig, label: str, seeds: int, chunks: int) -> dict:
+    """A learning chunk of the real program (after the warm-up), specialised to `label`."""
+    sweep = train.make_sweep(config, [label], list(range(seeds)))
+    trainer = train.Trainer(config, static_method=jax.tree.map(lambda x: x[0], sweep.methods))
+    b = trainer.budget
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds])
+    state = trainer.init(sweep.methods, jnp.asarray(sweep.train_contexts), keys)
+    state, _ = trainer.warmup(state)
+    t0 = time.perf_counter()
+    learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(b.chunk_iters)).compile()
+    compile_s = time.perf_counter() - t0
+    state, m = learn(state, jnp.int32(0), jnp.int32(b.chunk_iters))
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for c in range(chunks):
+        state, m = learn(state, jnp.int32((c + 1) * b.chunk_iters), jnp.int32(b.chunk_iters))
+    jax.block_until_ready(m)
+    run_s = time.perf_counter() - t0
+    iters = chunks * b.chunk_iters
+    return {
+        "method": label, "seeds": seeds, "compile_s": compile_s,
+        "env_steps_per_s_run": iters * b.num_envs / run_s,
+        "updates_per_s_run": iters * b.updates_per_iter / run_s,
+        "env_steps_per_s_sweep": seeds * iters * b.num_envs / run_s,
+        "updates_per_s_sweep": seeds * iters * b.updates_per_iter / run_s,
+        "peak_memory_bytes": _peak_memory(),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="pendulum")
+    p.add_argument("--methods", nargs="+", default=["hidden", "jcpl"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 10, 50])
+    p.add_argument("--instances", nargs="+", type=int, default=[1, 16, 256, 1024, 4096])
+    p.add_argument("--env-steps", type=int, default=1000, help="scan length of the env ceiling")
+    p.add_argument("--updates", type=int, default=1000, help="updates per timing of the update ceiling")
+    p.add_argument("--chunks", type=int, default=2, help="timed learning chunks per measurement")
+    p.add_argument("--chunk-steps", type=int, default=1000, help="env steps per learning chunk")
+    p.add_argument("--out", default=None, help="JSON file of every number")
+    args = p.parse_args(argv)
+    config = RunConfig(env=args.env, log_every=args.chunk_steps)
+    device = jax.devices()[0]
+    info = {"device": getattr(device, "device_kind", str(device)), "backend": jax.default_backend(),
+            "jax": jax.__version__, "env": args.env, "host": platform.node(),
+            "date": time.strftime("%Y-%m-%d")}
+    print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}", flush=True)
+
+    ceiling_env = env_ceiling(args.env, args.instances, args.env_steps)
+    for r in ceiling_env:
+        print(f"env ceiling  {r['instances']:>5d} instances  {r['env_steps_per_s']:>12.0f} env-steps/s", flush=True)
+    ceilings = {}
+    for s in args.seeds:
+        ceilings[s] = update_ceiling(config, s, args.updates)
+        print(f"update ceiling  S={s:<4d} {ceilings[s]['updates_per_s_sweep']:>10.0f} updates/s (sweep)", flush=True)
+    rows = []
+    for label in args.methods:
+        for s in args.seeds:
+            r = training(config, label, s, args.chunks)
+            r["ratio_to_update_ceiling"] = r["updates_per_s_sweep"] / ceilings[s]["updates_per_s_sweep"]
+            rows.append(r)
+            print(f"train {label:<10s} S={s:<4d} {r['updates_per_s_sweep']:>10.0f} updates/s (sweep) "
+                  f"ratio {r['ratio_to_update_ceiling']:.2f}", flush=True)
+
+    print()
+    print(f"| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
+          f"| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
+    print("| --- |" + " ---: |" * 9)
+    for r in rows:
+        mem = "n/a" if r["peak_memory_bytes"] is None else f"{r['peak_memory_bytes'] / 2**20:.0f}"
+        print(f"| {r['method']} | {r['seeds']} | {r['env_steps_per_s_run']:.0f} | {r['updates_per_s_run']:.0f} | "
+              f"{r['env_steps_per_s_sweep']:.0f} | {r['updates_per_s_sweep']:.0f} | "
+              f"{ceilings[r['seeds']]['updates_per_s_sweep']:.0f} | {r['ratio_to_update_ceiling']:.2f} | "
+              f"{r['compile_s']:.1f} | {mem} |")
+    print()
+    print("| env instances | env-steps/s (env alone) |")
+    print("| ---: | ---: |")
+    for r in ceiling_env:
+        print(f"| {r['instances']} | {r['env_steps_per_s']:.0f} |")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"info": info, "env_ceiling": ceiling_env, "update_ceiling": list(ceilings.values()),
+                       "training": rows}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
