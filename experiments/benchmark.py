@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 
 from jcpl_jax import agent as agent_lib  # noqa: E402
 from jcpl_jax import envs, methods, train  # noqa: E402
+from jcpl_jax import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.buffer import Transition  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
 
@@ -111,7 +112,7 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
 
 def training(config: RunConfig, label: str, seeds: int, chunks: int) -> dict:
     """A learning chunk of the real program (after the warm-up), specialised to `label`."""
-    sweep = train.make_sweep(config, [label], list(range(seeds)))
+    sweep = sweep_lib.make_sweep(config, [label], list(range(seeds)))
     trainer = train.Trainer(config, static_method=jax.tree.map(lambda x: x[0], sweep.methods))
     b = trainer.budget
     keys = jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds])

@@ -22,7 +22,9 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from jcpl_jax import envs, methods, references, report, results, train  # noqa: E402
+from jcpl_jax import sweep as sweep_lib  # noqa: E402
 from jcpl_jax import evaluate as evaluate_lib  # noqa: E402
+from jcpl_jax.checkpoint import Checkpointer  # noqa: E402
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments  # noqa: E402
 
 DEFAULT_METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
@@ -45,8 +47,12 @@ def parse(argv):
     p.add_argument("--out", default="results", help="results root (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="recompute parts already on disk")
     p.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications (default: %(default)s)")
+    p.add_argument("--checkpoint-every", type=int, default=10000,
+                   help="env steps between checkpoints of each sweep (default: %(default)s)")
     add_arguments(p, RunConfig, exclude=("env", "method", "seeds", "seed", "out", "eval_episodes"))
     args = p.parse_args(argv)
+    if args.checkpoint_every < 0:
+        p.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     for name in ("seeds", "episodes", "bootstrap_reps"):
         if getattr(args, name) <= 0:
             p.error(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -64,6 +70,11 @@ def parse(argv):
         except ValueError as err:
             p.error(str(err))
         configs[env] = config
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        results.check_writable(args.out)
+    except OSError as err:
+        p.error(f"cannot write --out {args.out}: {err.strerror or err}")
     return args, labels, configs
 
 
@@ -94,23 +105,37 @@ def run_env(env: str, config: RunConfig, labels: list[str], args, timings: dict)
     timings[f"{env}: random reference"] = time.perf_counter() - t0
 
     train_dir = os.path.join(env_dir, "train")
-    sweep = train.make_sweep(config, labels, seeds)
-    done = results.get_status(train_dir) == "finished"
-    if done and not args.force:
+    sweep = sweep_lib.make_sweep(config, labels, seeds)
+    status = results.get_status(train_dir)
+    if status is not None and not args.force:
         differs = _same_config(train_dir, config, sweep.labels, sweep.seeds)
         if differs:
             raise SystemExit(f"reproduce.py: {train_dir} was made with another config ({differs}); "
                              f"pass --force to redo it, or choose another --out")
-    if args.force or not done:
-        t0 = time.perf_counter()
+    if args.force or status != "finished":
+        # an unfinished sweep of the same config continues from its latest checkpoint
+        resume = status in ("running", "failed") and not args.force
         trainer = train.Trainer(config)  # method traced: one program for every method of the sweep
-        results.prepare_run_dir(train_dir, config, sweep.labels, sweep.seeds)
-        from jcpl_jax.checkpoint import Checkpointer
-
-        result = train.run_sweep(trainer, sweep, checkpointer=Checkpointer(os.path.join(train_dir, "checkpoint")))
+        if resume:
+            results.set_status(train_dir, "running")
+        else:
+            results.prepare_run_dir(train_dir, config, sweep.labels, sweep.seeds)
+        checkpointer = Checkpointer(os.path.join(train_dir, "checkpoint"))
+        start = None
+        if resume and checkpointer.latest_step() is not None:
+            start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
+        try:
+            result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer,
+                                         checkpoint_every=args.checkpoint_every, start=start)
+        except BaseException as err:
+            results.set_status(train_dir, "failed", f"{type(err).__name__}: {err}")
+            if isinstance(err, (sweep_lib.Interrupted, sweep_lib.NonFiniteError)):
+                raise SystemExit(f"reproduce.py: {env}: {err}; run the same command again to resume")
+            raise
         results.write_training(train_dir, config, sweep, result)
-        timings[f"{env}: compile (train)"] = result.timings["compile_warmup"] + result.timings["compile_learn"]
-        timings[f"{env}: train"] = result.timings["warmup"] + result.timings["learn"]
+        timings[f"{env}: compile (train)"] = result.timings.get("compile_warmup", 0) + result.timings["compile_learn"]
+        timings[f"{env}: train"] = result.timings.get("warmup", 0) + result.timings["learn"]
+        timings[f"{env}: checkpoints"] = result.timings["checkpoint"]
         t0 = time.perf_counter()
         evaluation = evaluate_lib.evaluate_sweep(trainer, result.state, sweep.seeds, args.episodes)
         evaluate_lib.write_scores(train_dir, env, evaluation, sweep.labels, sweep.seeds, args.episodes, config.steps)

@@ -11,6 +11,8 @@ leaves the previous checkpoint intact.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 from typing import Any
 
@@ -19,16 +21,29 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 
+@contextlib.contextmanager
+def _quiet_orbax():
+    """Orbax logs (through absl) every unreadable file it meets; callers report errors themselves."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 class Checkpointer:
     def __init__(self, directory: str, max_to_keep: int = 2):
         self.directory = os.path.abspath(directory)
-        self._manager = ocp.CheckpointManager(
+        with _quiet_orbax():
+            self._manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
-            item_handlers={"state": ocp.StandardCheckpointHandler(),
-                           "records": ocp.StandardCheckpointHandler(),
-                           "meta": ocp.JsonCheckpointHandler()},
-        )
+                options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+                item_handlers={"state": ocp.StandardCheckpointHandler(),
+                               "records": ocp.StandardCheckpointHandler(),
+                               "meta": ocp.JsonCheckpointHandler()},
+            )
 
     def save(self, step: int, state, metrics, meta: dict[str, Any]) -> None:
         """Saves (and waits: a checkpoint that returns is on disk)."""
@@ -40,19 +55,26 @@ class Checkpointer:
         self._manager.wait_until_finished()
 
     def latest_step(self) -> int | None:
-        return self._manager.latest_step()
+        with _quiet_orbax():
+            return self._manager.latest_step()
 
     def all_steps(self) -> list[int]:
-        return list(self._manager.all_steps())
+        with _quiet_orbax():
+            return list(self._manager.all_steps())
 
     def restore(self, step: int, abstract_state, abstract_metrics) -> tuple[Any, Any, dict]:
         """(state, metrics, meta) of checkpoint `step`; shapes and dtypes follow the abstract trees."""
-        out = self._manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract_state),
-            records=ocp.args.StandardRestore(abstract_metrics),
-            meta=ocp.args.JsonRestore(),
-        ))
+        with _quiet_orbax():
+            out = self._manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state),
+                records=ocp.args.StandardRestore(abstract_metrics),
+                meta=ocp.args.JsonRestore(),
+            ))
         return out.state, out.records, out.meta
+
+    def delete(self, step: int) -> None:
+        with _quiet_orbax():
+            self._manager.delete(step)
 
     def close(self) -> None:
         self._manager.close()

@@ -177,22 +177,34 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--seeds must be positive, got {args.seeds}")
         out = args.out or os.path.join("runs", f"{args.env}-random")
         seeds = list(range(args.seeds))
-        os.makedirs(out, exist_ok=True)
+        try:
+            os.makedirs(out, exist_ok=True)
+            results.check_writable(out)
+        except OSError as err:
+            parser.error(f"cannot write {out}: {err.strerror or err}")
         write_scores(out, args.env, evaluate_random(args.env, seeds, args.episodes), ["random"] * len(seeds),
                      seeds, args.episodes, None)
         print(f"random reference of {args.env} written to {out}", file=sys.stderr)
         return 0
     if args.run_dir is None:
         parser.error("give a RUN_DIR to re-evaluate, or --random --env ENV")
-    from jcpl_jax import train
+    from jcpl_jax import sweep as sweep_lib
 
     try:
-        trainer, sweep, state = train.load_run(args.run_dir)
+        trainer, sweep, _ = sweep_lib.load_run(args.run_dir)
+        status = results.get_status(args.run_dir)
+        if status != "finished":
+            raise ValueError(f"{args.run_dir} has not finished training (status: {status}); "
+                             f"resume it with: python -m jcpl_jax.train --resume {args.run_dir}")
+        state = sweep_lib.restore_state(trainer, sweep, args.run_dir)
     except (FileNotFoundError, ValueError) as err:
         parser.error(str(err))
     evaluation = evaluate_sweep(trainer, state, sweep.seeds, args.episodes)
-    write_scores(args.run_dir, trainer.config.env, evaluation, sweep.labels, sweep.seeds, args.episodes,
-                 trainer.config.steps)
+    try:
+        write_scores(args.run_dir, trainer.config.env, evaluation, sweep.labels, sweep.seeds, args.episodes,
+                     trainer.config.steps)
+    except OSError as err:
+        parser.exit(1, f"{parser.prog}: error: cannot write scores into {args.run_dir}: {err.strerror or err}\n")
     print(f"scores written to {os.path.join(args.run_dir, 'scores.npz')}", file=sys.stderr)
     return 0
 

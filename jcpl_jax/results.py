@@ -74,12 +74,20 @@ def get_status(out: str) -> str | None:
         return None
 
 
+def check_writable(folder: str) -> None:
+    """Raises OSError unless a file can be created in `folder` (root ignores permission bits)."""
+    fd, tmp = tempfile.mkstemp(prefix=".write-test-", dir=folder)
+    os.close(fd)
+    os.unlink(tmp)
+
+
 def prepare_run_dir(out: str, config, labels, seeds) -> None:
     """Creates the run folder and writes `config.json`: the config, each run's method label and
     seed, and the JAX version and backend."""
     import jax
 
     os.makedirs(out, exist_ok=True)
+    check_writable(out)
     set_status(out, "running")
     write_json(os.path.join(out, "config.json"),
                {"config": config.to_dict(), "labels": list(labels), "seeds": list(seeds),

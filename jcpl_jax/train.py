@@ -13,22 +13,23 @@ Programs (pure, vmapped over the runs of a sweep, jitted once each):
 - `learn_chunk(state, start, n) -> (state, metrics)`: `chunk_iters` learning iterations in one
   `lax.scan`, of which the first `n` run (the last chunk may be shorter; the rest are skipped by a
   `lax.cond` on the unbatched iteration index, so no second program is compiled).
-The driver (`run_sweep`) owns progress, timing and files; it only ever chunks the scan.
+The impure driver (`sweep.run_sweep`) owns progress, checkpoints and files; it only ever chunks
+the scan. `main` is the command line.
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import dataclasses
+import json
 import math
 import os
 import sys
-import time
 from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from jcpl_jax import agent as agent_lib
@@ -235,220 +236,165 @@ class Trainer:
         return jax.lax.scan(body, state, jnp.arange(self.budget.chunk_iters))
 
 
-# ---- the impure driver --------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class Sweep:
-    """What the CLI and the experiments hand to `run_sweep`: one row per run."""
-
-    labels: list[str]  # method label of each run
-    seeds: list[int]
-    methods: Method  # stacked, leading axis = runs
-    train_contexts: np.ndarray  # (runs, K)
-
-
-def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int]) -> Sweep:
-    """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`)."""
-    contexts = envs.make(config.env).contexts
-    names, run_seeds, specs, ctx = [], [], [], []
-    for label in labels:
-        name, options = methods.parse_label(
-            label, encoder_grad=config.encoder_grad, predictive_variant=config.predictive_variant,
-            explicit_context=config.explicit_context)
-        spec = methods.make_method(name, contexts, **options)
-        for seed in seeds:
-            names.append(label)
-            run_seeds.append(int(seed))
-            specs.append(spec)
-            ctx.append(methods.train_contexts(name, contexts))
-    return Sweep(names, run_seeds, methods.stack(specs), np.stack(ctx))
-
-
-class Progress:
-    """One status line per chunk on stderr: steps, throughput, latest return and losses."""
-
-    def __init__(self, label: str, total_steps: int, runs: int, enabled: bool = True):
-        self.label, self.total, self.runs, self.enabled = label, total_steps, runs, enabled
-        self.start = self.last_time = time.perf_counter()
-        self.last_steps = 0
-        self.tty = sys.stderr.isatty()
-
-    def show(self, steps: int, ret: float, critic_loss: float, final: bool = False) -> None:
-        """`steps` per run so far; the rate is that of the steps since the previous line."""
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        elapsed = now - self.start
-        rate = (steps - self.last_steps) * self.runs / max(now - self.last_time, 1e-9)
-        self.last_time, self.last_steps = now, steps
-        line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
-                f"| {rate:8.0f} steps/s (sweep) | return {ret:9.2f} | critic loss {critic_loss:8.3f} "
-                f"| {elapsed:6.1f} s")
-        end = "\n" if (final or not self.tty) else ""
-        print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
-
-
-def _tree_host(tree):
-    return jax.tree.map(np.asarray, tree)
-
-
-def _concat(chunks: list):
-    return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *chunks)
-
-
-def _recent_return(metrics: IterationMetrics, last: int = 50) -> float:
-    done = metrics.episode_done[:, -last:]
-    ret = metrics.episode_return[:, -last:]
-    return float(np.sum(ret * done) / max(np.sum(done), 1)) if np.any(done) else float("nan")
-
-
-@dataclasses.dataclass
-class SweepResult:
-    state: RunState  # final state of every run (on device)
-    metrics: IterationMetrics  # host arrays, [runs, iterations, ...]
-    budget: Budget
-    timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn
-
-
-def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True,
-              checkpointer: Checkpointer | None = None) -> SweepResult:
-    """Trains every run of `sweep` to the end of its budget (the impure driver).
-
-    With a `checkpointer`, the final state is saved (step = learning iterations done).
-    """
-    b = trainer.budget
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds])
-    label = f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}"
-    bar = Progress(label, b.env_steps, len(sweep.seeds), progress)
-    timings = {}
-    t0 = time.perf_counter()
-    state = trainer.init(sweep.methods, jnp.asarray(sweep.train_contexts), keys)
-    warm = trainer.warmup.lower(state).compile()
-    timings["compile_warmup"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, m = warm(state)
-    chunks = [_tree_host(m)]
-    timings["warmup"] = time.perf_counter() - t0
-    bar.show(b.warmup_iters * b.num_envs, _recent_return(chunks[-1]), 0.0)
-
-    t0 = time.perf_counter()
-    learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(0)).compile()
-    timings["compile_learn"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for start in range(0, b.learn_iters, b.chunk_iters):
-        n = min(b.chunk_iters, b.learn_iters - start)
-        state, m = learn(state, jnp.int32(start), jnp.int32(n))
-        m = jax.tree.map(lambda x: x[:, :n], _tree_host(m))
-        chunks.append(m)
-        steps = (b.warmup_iters + start + n) * b.num_envs
-        bar.show(steps, _recent_return(m), float(np.mean(m.update.critic_loss)), final=steps == b.env_steps)
-    timings["learn"] = time.perf_counter() - t0
-    metrics = _concat(chunks)
-    if checkpointer is not None:
-        t0 = time.perf_counter()
-        checkpointer.save(b.learn_iters, state, metrics, _meta(sweep, b.learn_iters))
-        timings["checkpoint"] = time.perf_counter() - t0
-    return SweepResult(state, metrics, b, timings)
-
-
-def _meta(sweep: Sweep, learn_iters_done: int) -> dict:
-    return {"learn_iters_done": learn_iters_done, "labels": sweep.labels, "seeds": sweep.seeds}
-
-
-def _specialised(sweep: Sweep) -> Method | None:
-    """The sweep's one method, if all its runs share one label (else None: keep it traced)."""
-    if len(set(sweep.labels)) != 1:
-        return None
-    return jax.tree.map(lambda x: x[0], sweep.methods)
-
-
-def abstract_metrics(trainer: Trainer, runs: int) -> IterationMetrics:
-    """Shapes of a sweep's full per-iteration metrics (to restore them from a checkpoint)."""
-    b = trainer.budget
-    it = b.iterations
-    f32 = lambda *shape: jax.ShapeDtypeStruct((runs, it) + shape, jnp.float32)
-    update = agent_lib.UpdateMetrics(*([f32()] * len(agent_lib.UpdateMetrics._fields)))
-    return IterationMetrics(f32(b.num_envs), jax.ShapeDtypeStruct((runs, it, b.num_envs), jnp.int32),
-                            jax.ShapeDtypeStruct((runs, it, b.num_envs), jnp.bool_), update)
-
-
-def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunState]:
-    """Rebuilds the trainer and sweep of a run folder and restores its latest checkpoint."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
-    try:
-        saved = results.read_json(path)
-        config = RunConfig.from_dict(saved["config"])
-        labels, seeds = saved["labels"], saved["seeds"]
-    except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{path} is corrupt: {err}") from None
-    sweep = make_sweep(config, sorted(set(labels), key=labels.index), sorted(set(seeds), key=seeds.index))
-    if sweep.labels != labels or sweep.seeds != seeds:
-        raise ValueError(f"{path}: runs are not a (label x seed) grid")
-    trainer = Trainer(config, static_method=_specialised(sweep))
-    ckpt_dir = os.path.join(run_dir, "checkpoint")
-    checkpointer = Checkpointer(ckpt_dir) if os.path.isdir(ckpt_dir) else None
-    step = None if checkpointer is None else checkpointer.latest_step()
-    if step is None:
-        raise FileNotFoundError(f"{run_dir} has no checkpoint to evaluate (train it first)")
-    abstract = jax.eval_shape(trainer.init, sweep.methods, jnp.asarray(sweep.train_contexts),
-                              jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds]))
-    try:
-        state, _, _ = checkpointer.restore(step, abstract, abstract_metrics(trainer, len(seeds)))
-    except Exception as err:  # orbax raises several types for a damaged checkpoint
-        raise ValueError(f"checkpoint {step} in {ckpt_dir} cannot be restored: {err}") from None
-    return trainer, sweep, state
-
-
 # ---- the command line ---------------------------------------------------------------------------
 
-def parse_args(argv: Sequence[str] | None = None) -> RunConfig:
-    parser = OneLineParser(
-        prog="python -m jcpl_jax.train",
-        description="Train SAC with one of the paper's context methods on a contextual env; "
-                    "every default reproduces the paper.")
-    add_arguments(parser, RunConfig)
-    ns = parser.parse_args(argv)
-    config = from_arguments(RunConfig, ns)
-    try:
-        validate(config)
-    except ValueError as err:
-        parser.error(str(err))
-    return config
+EXIT_USAGE, EXIT_FAILED, EXIT_NONFINITE = 2, 1, 3
+MAX_ITERATIONS = 2**31 - 1  # iteration indices are int32 inside the programs
 
 
 def validate(config: RunConfig) -> None:
-    """Checks everything the run will need before anything is written."""
+    """Checks everything the run will need before anything is written (raises ValueError)."""
     if config.env not in envs.REGISTRY:
         raise ValueError(f"unknown environment {config.env!r}; valid names: {', '.join(envs.REGISTRY)}")
-    contexts = envs.make(config.env).contexts
+    env = envs.make(config.env)
     name, options = methods.parse_label(config.method, encoder_grad=config.encoder_grad,
                                         predictive_variant=config.predictive_variant,
                                         explicit_context=config.explicit_context)
-    methods.make_method(name, contexts, **options)
-    make_budget(config, contexts)
+    methods.make_method(name, env.contexts, **options)
+    budget = make_budget(config, env.contexts)
+    if budget.iterations * budget.updates_per_iter > MAX_ITERATIONS:
+        raise ValueError(f"--steps {config.steps} x --updates-per-step {config.updates_per_step} is too large "
+                         f"(more than {MAX_ITERATIONS} gradient updates per run)")
+    check_memory(config, budget, env, config.seeds)
+
+
+def device_memory_bytes() -> int:
+    """Memory the default device can hold: the GPU's limit, or the host's RAM on a CPU."""
+    stats = jax.devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        return int(stats["bytes_limit"])
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(config: RunConfig, budget: Budget, env, runs: int) -> None:
+    """Refuses a sweep whose replay and update working set cannot fit the device."""
+    o, a = env.observation_size, env.action_size
+    replay_bytes = budget.num_partitions * budget.capacity * (2 * o + a + 3) * 4
+    h, b = config.encoder.context_list_size, config.sac.batch_size
+    widest = max(config.sac.hidden_sizes + config.encoder.encoder_hidden_sizes)
+    update_bytes = b * (h * (2 * o + a + widest) + 16 * widest) * 4 * 3  # activations + their gradients
+    widths = (o + a + 3,) + tuple(config.sac.hidden_sizes) + (2 * a,)
+    weights = sum(x * y for x, y in zip(widths[:-1], widths[1:]))
+    param_bytes = weights * 5 * 4 * 4  # actor + 2 critics + 2 targets; params, 2 Adam moments, gradient
+    need = runs * (replay_bytes + update_bytes + param_bytes)
+    have = device_memory_bytes()
+    if need > 0.9 * have:
+        raise ValueError(f"{runs} run(s) need about {need / 2**30:.1f} GiB (replay {replay_bytes / 2**20:.0f} MiB "
+                         f"per run), more than this device's {have / 2**30:.1f} GiB: lower --seeds, "
+                         f"--steps, --replay-size or --batch-size")
 
 
 def default_out(config: RunConfig) -> str:
     return config.out or os.path.join("runs", f"{config.env}-{config.method}-seed{config.seed}")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    config = parse_args(argv)
-    out = default_out(config)
-    sweep = make_sweep(config, [config.method], range(config.seed, config.seed + config.seeds))
-    trainer = Trainer(config, static_method=_specialised(sweep))
-    results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
-    result = run_sweep(trainer, sweep, checkpointer=Checkpointer(os.path.join(out, "checkpoint")))
-    summary = results.write_training(out, config, sweep, result)
-    if config.eval_episodes:
-        from jcpl_jax import evaluate
+def _parser() -> OneLineParser:
+    parser = OneLineParser(
+        prog="python -m jcpl_jax.train",
+        description="Train SAC with one of the paper's context methods on a contextual env; "
+                    "every default reproduces the paper.")
+    add_arguments(parser, RunConfig)
+    group = parser.add_argument_group("run control", "not part of the experiment's config")
+    group.add_argument("--checkpoint-every", type=int, default=5000, dest="checkpoint_every",
+                       help="env steps between checkpoints (0: after the warm-up and at the end only) "
+                            "(default: %(default)s)")
+    group.add_argument("--resume", default=None, metavar="DIR",
+                       help="continue the run in DIR from its latest checkpoint; flags given must match its config")
+    return parser
 
-        evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep.seeds, config.eval_episodes)
-        evaluate.write_scores(out, config.env, evaluation, sweep.labels, sweep.seeds, config.eval_episodes,
-                              config.steps)
-        summary = results.add_evaluation(out, evaluation)
+
+def _explicit_flags(parser: OneLineParser, argv: Sequence[str] | None) -> set[str]:
+    """The config fields set on the command line (not left at their defaults)."""
+    quiet = OneLineParser(prog=parser.prog, argument_default=argparse.SUPPRESS, add_help=False)
+    for action in parser._actions:
+        if action.option_strings and action.dest != "help":
+            quiet.add_argument(*action.option_strings, dest=action.dest, nargs=action.nargs, type=action.type,
+                               choices=action.choices, default=argparse.SUPPRESS)
+    return set(vars(quiet.parse_known_args(argv)[0]))
+
+
+def parse_args(argv: Sequence[str] | None = None) -> tuple[RunConfig, argparse.Namespace]:
+    """(config, namespace); with --resume the config is the saved one, and flags given must agree."""
+    parser = _parser()
+    ns = parser.parse_args(argv)
+    if ns.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every must be >= 0, got {ns.checkpoint_every}")
+    config = from_arguments(RunConfig, ns)
+    if ns.resume is not None:
+        from jcpl_jax import sweep as sweep_lib
+
+        try:
+            _, _, saved = sweep_lib.load_run(ns.resume)
+        except (FileNotFoundError, ValueError) as err:
+            parser.error(f"cannot resume: {err}")
+        given = _explicit_flags(parser, argv) - {"resume", "checkpoint_every"}
+        new, old = config.to_dict(), saved.to_dict()
+        flat = lambda d: {**{k: v for k, v in d.items() if not isinstance(v, dict)},
+                          **{k: v for sub in d.values() if isinstance(sub, dict) for k, v in sub.items()}}
+        new, old = flat(new), flat(old)
+        differ = sorted(k for k in given if k in new and json.dumps(new[k]) != json.dumps(old[k]) and k != "out")
+        if differ:
+            parser.error("cannot resume " + ns.resume + " with a different config: " + ", ".join(
+                f"{k} (saved {old[k]!r}, given {new[k]!r})" for k in differ))
+        config = dataclasses.replace(saved, out=ns.resume)
+    try:
+        validate(config)
+    except ValueError as err:
+        parser.error(str(err))
+    return config, ns
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    # The canonical modules (not `__main__`, when run as `python -m jcpl_jax.train`).
+    from jcpl_jax import evaluate, sweep as sweep_lib, train as train_lib
+
+    config, ns = parse_args(argv)
+    out = ns.resume or default_out(config)
+    prog = "python -m jcpl_jax.train"
+    sweep = sweep_lib.make_sweep(config, [config.method], range(config.seed, config.seed + config.seeds))
+    trainer = train_lib.Trainer(config, static_method=sweep_lib.specialised(sweep))
+    checkpointer, start = None, None
+    try:
+        if ns.resume is None:
+            results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
+            checkpointer = Checkpointer(os.path.join(out, "checkpoint"))
+        else:
+            if results.get_status(out) == "finished":
+                print(f"{prog}: {out} has already finished; nothing to resume", file=sys.stderr)
+                return 0
+            checkpointer = Checkpointer(os.path.join(out, "checkpoint"))
+            start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
+            results.set_status(out, "running")
+    except OSError as err:
+        print(f"{prog}: error: cannot write the run folder {out}: {err.strerror or err}", file=sys.stderr)
+        return EXIT_USAGE
+    except ValueError as err:
+        print(f"{prog}: error: cannot resume: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer,
+                                     checkpoint_every=ns.checkpoint_every, start=start)
+        summary = results.write_training(out, config, sweep, result)
+        if config.eval_episodes:
+            evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep.seeds, config.eval_episodes)
+            evaluate.write_scores(out, config.env, evaluation, sweep.labels, sweep.seeds, config.eval_episodes,
+                                  config.steps)
+            summary = results.add_evaluation(out, evaluation)
+    except sweep_lib.Interrupted as err:
+        results.set_status(out, "failed", f"{err}; resume with: {prog} --resume {out}")
+        print(f"{prog}: {err}; checkpoint saved, resume with: {prog} --resume {out}", file=sys.stderr)
+        return 128 + err.signum
+    except sweep_lib.NonFiniteError as err:
+        results.set_status(out, "failed", str(err))
+        print(f"{prog}: error: {err}; the last good checkpoint is kept in {out}/checkpoint", file=sys.stderr)
+        return EXIT_NONFINITE
+    except OSError as err:
+        results.set_status(out, "failed", f"{type(err).__name__}: {err}")
+        print(f"{prog}: error: writing results to {out} failed: {err}", file=sys.stderr)
+        return EXIT_FAILED
+    except BaseException as err:
+        results.set_status(out, "failed", f"{type(err).__name__}: {err}")
+        raise
     results.set_status(out, "finished")
     final = summary["final_return_mean"]
     final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import evaluate, methods, networks, train
+from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
 CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
@@ -13,9 +14,9 @@ CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
 
 
 def _trained():
-    sweep = train.make_sweep(CONFIG, ["jcpl"], [0, 1])
+    sweep = sweep_lib.make_sweep(CONFIG, ["jcpl"], [0, 1])
     trainer = train.Trainer(CONFIG)
-    return trainer, sweep, train.run_sweep(trainer, sweep, progress=False).state
+    return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False).state
 
 
 TRAINER, SWEEP, STATE = _trained()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from jcpl_jax import metrics, train
+from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
 TINY = RunConfig(env="pendulum", method="jcpl", steps=500, log_every=100,
@@ -20,13 +21,13 @@ _TRAINERS = {}
 
 def _run(config, names, seeds, static=True):
     """Trains a sweep; trainers (and so their compiled programs) are shared between tests."""
-    sweep = train.make_sweep(config, names, seeds)
+    sweep = sweep_lib.make_sweep(config, names, seeds)
     key = (config, tuple(names) if static else None, len(seeds))
     if key not in _TRAINERS:
         method = jax.tree.map(lambda x: x[0], sweep.methods) if static else None
         _TRAINERS[key] = train.Trainer(config, static_method=method)
     trainer = _TRAINERS[key]
-    return trainer, sweep, train.run_sweep(trainer, sweep, progress=False)
+    return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False)
 
 
 def test_budget_matches_the_paper():
@@ -126,7 +127,8 @@ def test_cli_writes_a_run_folder(tmp_path):
     argv = ["--steps", "500", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
             "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "0"]
     assert train.main(argv) == 0
-    assert sorted(os.listdir(out)) == ["config.json", "curves.npz", "summary.json"]
+    assert sorted(os.listdir(out)) == ["checkpoint", "config.json", "curves.npz", "status", "summary.json"]
+    assert (out / "status").read_text() == "finished\n"
     config = json.load(open(out / "config.json"))
     assert config["seeds"] == [0, 1] and config["config"]["sac"]["batch_size"] == 16
     curves = np.load(out / "curves.npz")

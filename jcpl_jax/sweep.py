@@ -1,0 +1,311 @@
+"""The impure driver of a sweep: progress, checkpoints, exact resume, non-finite guard, signals.
+
+`run_sweep` owns everything that is not a pure function: it calls the compiled programs of a
+`train.Trainer` chunk by chunk, records per-iteration metrics on the host, checks losses and
+parameters for NaN/Inf after each chunk, saves orbax checkpoints (after the warm-up, every
+`checkpoint_every` env steps and at the end), and turns SIGINT/SIGTERM into a checkpoint at the
+next chunk boundary. The programs are deterministic, so a run resumed from any checkpoint ends
+bitwise where the uninterrupted run ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jcpl_jax import agent as agent_lib
+from jcpl_jax import envs, methods, results
+from jcpl_jax.checkpoint import Checkpointer
+from jcpl_jax.config import RunConfig
+from jcpl_jax.methods import Method
+from jcpl_jax.train import Budget, IterationMetrics, RunState, Trainer
+
+
+class Interrupted(Exception):
+    """SIGINT/SIGTERM arrived; the sweep was checkpointed at the last chunk boundary."""
+
+    def __init__(self, signum: int, step: int):
+        self.signum, self.step = signum, step
+        super().__init__(f"interrupted by {signal.Signals(signum).name} at env step {step}")
+
+
+class NonFiniteError(Exception):
+    """A loss or parameter went NaN/Inf; the last good checkpoint was kept."""
+
+
+@dataclasses.dataclass
+class Sweep:
+    """What the CLI and the experiments hand to `run_sweep`: one row per run."""
+
+    labels: list[str]  # method label of each run
+    seeds: list[int]
+    methods: Method  # stacked, leading axis = runs
+    train_contexts: np.ndarray  # (runs, K)
+
+    def keys(self) -> jax.Array:
+        return jnp.stack([jax.random.PRNGKey(s) for s in self.seeds])
+
+    def run_name(self, i: int) -> str:
+        return f"run {i} (method {self.labels[i]}, seed {self.seeds[i]})"
+
+
+def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int]) -> Sweep:
+    """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`)."""
+    contexts = envs.make(config.env).contexts
+    names, run_seeds, specs, ctx = [], [], [], []
+    for label in labels:
+        name, options = methods.parse_label(
+            label, encoder_grad=config.encoder_grad, predictive_variant=config.predictive_variant,
+            explicit_context=config.explicit_context)
+        spec = methods.make_method(name, contexts, **options)
+        for seed in seeds:
+            names.append(label)
+            run_seeds.append(int(seed))
+            specs.append(spec)
+            ctx.append(methods.train_contexts(name, contexts))
+    return Sweep(names, run_seeds, methods.stack(specs), np.stack(ctx))
+
+
+def specialised(sweep: Sweep) -> Method | None:
+    """The sweep's one method, if all its runs share one label (else None: keep it traced)."""
+    if len(set(sweep.labels)) != 1:
+        return None
+    return jax.tree.map(lambda x: x[0], sweep.methods)
+
+
+class Progress:
+    """One status line per chunk on stderr: steps, throughput, latest return and losses."""
+
+    def __init__(self, label: str, total_steps: int, runs: int, enabled: bool = True):
+        self.label, self.total, self.runs, self.enabled = label, total_steps, runs, enabled
+        self.start = self.last_time = time.perf_counter()
+        self.last_steps: int | None = None  # the first line has no rate
+        self.tty = sys.stderr.isatty()
+
+    def show(self, steps: int, ret: float, critic_loss: float, final: bool = False) -> None:
+        """`steps` per run so far; the rate is that of the steps since the previous line."""
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        rate = "       -" if self.last_steps is None else \
+            f"{(steps - self.last_steps) * self.runs / max(now - self.last_time, 1e-9):8.0f}"
+        self.last_time, self.last_steps = now, steps
+        line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
+                f"| {rate} steps/s (sweep) | return {ret:9.2f} | critic loss {critic_loss:8.3f} "
+                f"| {now - self.start:6.1f} s")
+        end = "\n" if (final or not self.tty) else ""
+        print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
+
+
+def _recent_return(metrics: IterationMetrics, upto: int) -> float:
+    """Mean return of the episodes that ended in the latest iteration (before `upto`) where any did."""
+    ended = np.flatnonzero(np.any(metrics.episode_done[:, :upto], (0, 2)))
+    if ended.size == 0:
+        return float("nan")
+    t = ended[-1]
+    done = metrics.episode_done[:, t]
+    return float(np.sum(metrics.episode_return[:, t] * done) / np.sum(done))
+
+
+def abstract_records(trainer: Trainer, runs: int) -> IterationMetrics:
+    """Shapes of a sweep's full per-iteration metrics, [runs, iterations, ...]."""
+    it, n = trainer.budget.iterations, trainer.budget.num_envs
+    f32 = lambda *shape: jax.ShapeDtypeStruct((runs, it) + shape, jnp.float32)
+    update = agent_lib.UpdateMetrics(*([f32()] * len(agent_lib.UpdateMetrics._fields)))
+    return IterationMetrics(f32(n), jax.ShapeDtypeStruct((runs, it, n), jnp.int32),
+                            jax.ShapeDtypeStruct((runs, it, n), jnp.bool_), update)
+
+
+def _store(records: IterationMetrics, chunk: IterationMetrics, at: int, n: int) -> None:
+    for r, c in zip(jax.tree.leaves(records), jax.tree.leaves(chunk)):
+        r[:, at:at + n] = np.asarray(c)[:, :n]
+
+
+@jax.jit
+def _finite_params(params: agent_lib.AgentParams) -> dict[str, jax.Array]:
+    """Per run (leading axis), whether every parameter of each network is finite."""
+    def all_finite(tree):
+        leaves = [jnp.all(jnp.isfinite(x).reshape(x.shape[0], -1), 1) for x in jax.tree.leaves(tree)]
+        return jnp.all(jnp.stack(leaves), 0)
+    return {f.name: all_finite(getattr(params, f.name)) for f in dataclasses.fields(params)}
+
+
+def check_finite(sweep: Sweep, state: RunState, chunk: IterationMetrics, n: int, step: int) -> None:
+    """Raises NonFiniteError naming the step, every affected run and the quantities that went bad."""
+    bad: dict[int, list[str]] = {}
+    for name, value in chunk.update._asdict().items():
+        for run in np.flatnonzero(~np.all(np.isfinite(np.asarray(value)[:, :n]), 1)):
+            bad.setdefault(int(run), []).append(name)
+    for run in np.flatnonzero(~np.all(np.isfinite(np.asarray(chunk.episode_return)[:, :n]), (1, 2))):
+        bad.setdefault(int(run), []).append("episode_return")
+    for name, ok in _finite_params(state.agent.params).items():
+        for run in np.flatnonzero(~np.asarray(ok)):
+            bad.setdefault(int(run), []).append(f"{name} parameters")
+    if bad:
+        which = "; ".join(f"{sweep.run_name(r)}: {', '.join(q)}" for r, q in sorted(bad.items()))
+        raise NonFiniteError(f"non-finite values by env step {step} in {len(bad)} of {len(sweep.seeds)} runs: {which}")
+
+
+class _Signals:
+    """Turns SIGINT/SIGTERM into a flag the driver checks between chunks."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.received is not None:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.received = signum
+        print(f"\n{signal.Signals(signum).name} received: checkpointing at the end of this chunk "
+              f"(send it again to stop at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+@dataclasses.dataclass
+class SweepResult:
+    state: RunState  # final state of every run (on device)
+    metrics: IterationMetrics  # host arrays, [runs, iterations, ...]
+    budget: Budget
+    timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
+
+
+@dataclasses.dataclass
+class Resumed:
+    """Where a sweep stands in a checkpoint: state, records and learning iterations done."""
+
+    state: RunState
+    records: IterationMetrics
+    learn_iters_done: int
+
+
+def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer) -> Resumed:
+    """The newest readable checkpoint of `sweep` (falling back to the one before if the newest is
+    damaged); raises ValueError if none can be read."""
+    steps = sorted(checkpointer.all_steps(), reverse=True)
+    if not steps:
+        raise ValueError(f"{checkpointer.directory} holds no checkpoint")
+    abstract = jax.eval_shape(trainer.init, sweep.methods, jnp.asarray(sweep.train_contexts), sweep.keys())
+    errors = []
+    for step in steps:
+        try:
+            state, records, meta = checkpointer.restore(step, abstract, abstract_records(trainer, len(sweep.seeds)))
+            break
+        except Exception as err:  # orbax raises many types for a damaged checkpoint
+            first = str(err).splitlines()[0] if str(err) else ""
+            errors.append(f"checkpoint {step} ({type(err).__name__}: {first})")
+    else:
+        raise ValueError(f"no checkpoint in {checkpointer.directory} can be restored: {'; '.join(errors)}")
+    for damaged in steps[:len(errors)]:  # newer than the one restored, and unreadable
+        checkpointer.delete(damaged)
+    if errors:
+        print(f"warning: {errors[0]} is damaged and was deleted; resuming from checkpoint {step}", file=sys.stderr)
+    if meta.get("labels") != sweep.labels or meta.get("seeds") != sweep.seeds:
+        raise ValueError(f"the checkpoint in {checkpointer.directory} holds other runs "
+                         f"({meta.get('labels')}, seeds {meta.get('seeds')})")
+    return Resumed(state, jax.tree.map(np.array, records), int(meta["learn_iters_done"]))
+
+
+def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointer: Checkpointer | None = None,
+              checkpoint_every: int = 0, start: Resumed | None = None, check: bool = True) -> SweepResult:
+    """Trains every run of `sweep` to the end of its budget.
+
+    checkpoint_every: env steps between checkpoints (0: only after the warm-up and at the end);
+    start: continue from a checkpoint (`restore_checkpoint`) instead of starting afresh;
+    check: stop with NonFiniteError when a loss or parameter goes NaN/Inf.
+    """
+    b = trainer.budget
+    runs = len(sweep.seeds)
+    bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, runs, progress)
+    timings = {"checkpoint": 0.0}
+    every = math.ceil(checkpoint_every / b.num_envs) if checkpoint_every > 0 else 0
+
+    def save(done: int, state, records):
+        if checkpointer is not None:
+            t0 = time.perf_counter()
+            checkpointer.save(done, state, records, {"learn_iters_done": done, "labels": sweep.labels,
+                                                     "seeds": sweep.seeds})
+            timings["checkpoint"] += time.perf_counter() - t0
+
+    if start is not None:
+        state, records, done = start.state, start.records, start.learn_iters_done
+    else:
+        records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), abstract_records(trainer, runs))
+        t0 = time.perf_counter()
+        state = trainer.init(sweep.methods, jnp.asarray(sweep.train_contexts), sweep.keys())
+        warm = trainer.warmup.lower(state).compile()
+        timings["compile_warmup"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        state, m = warm(state)
+        _store(records, m, 0, b.warmup_iters)
+        timings["warmup"] = time.perf_counter() - t0
+        done = 0
+        save(0, state, records)
+    bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records, b.warmup_iters + done), 0.0)
+
+    t0 = time.perf_counter()
+    learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(0)).compile()
+    timings["compile_learn"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with _Signals() as signals:
+        for start in range(done, b.learn_iters, b.chunk_iters):
+            n = min(b.chunk_iters, b.learn_iters - start)
+            state, m = learn(state, jnp.int32(start), jnp.int32(n))
+            at = b.warmup_iters + start
+            _store(records, m, at, n)
+            steps = (at + n) * b.num_envs
+            if check:
+                check_finite(sweep, state, m, n, steps)  # before saving: the last checkpoint stays good
+            finished = start + n == b.learn_iters
+            if finished or signals.received or (every and (start + n) // every > start // every):
+                save(start + n, state, records)
+            bar.show(steps, _recent_return(records, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
+                     final=finished)
+            if signals.received and not finished:
+                raise Interrupted(signals.received, steps)
+    timings["learn"] = time.perf_counter() - t0
+    return SweepResult(state, records, b, timings)
+
+
+def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
+    """The trainer, sweep and config of a run folder (raises ValueError/FileNotFoundError)."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
+    try:
+        saved = results.read_json(path)
+        config = RunConfig.from_dict(saved["config"])
+        labels, seeds = saved["labels"], saved["seeds"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path} is corrupt: {err}") from None
+    sweep = make_sweep(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)))
+    if sweep.labels != labels or sweep.seeds != seeds:
+        raise ValueError(f"{path}: its runs are not a (label x seed) grid")
+    return Trainer(config, static_method=specialised(sweep)), sweep, config
+
+
+def restore_state(trainer: Trainer, sweep: Sweep, run_dir: str) -> RunState:
+    """The latest state of a run folder (raises FileNotFoundError or ValueError)."""
+    ckpt_dir = os.path.join(run_dir, "checkpoint")
+    if not os.path.isdir(ckpt_dir):
+        raise FileNotFoundError(f"{run_dir} has no checkpoint (train it first)")
+    return restore_checkpoint(trainer, sweep, Checkpointer(ckpt_dir)).state

@@ -1,0 +1,160 @@
+"""Every CLI on bad input: non-zero exit, one clear line on stderr, no traceback, nothing touched."""
+
+import importlib.util
+import os
+import shutil
+
+import pytest
+
+from jcpl_jax import evaluate, train
+
+HERE = os.path.dirname(__file__)
+TINY = ["--steps", "600", "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16",
+        "--log-every", "100", "--eval-episodes", "1"]
+
+
+def _reproduce_main(argv):
+    spec = importlib.util.spec_from_file_location("reproduce", os.path.join(HERE, "..", "experiments", "reproduce.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main(argv)
+
+
+MAINS = {"train": train.main, "evaluate": evaluate.main, "reproduce": _reproduce_main}
+
+
+def _snapshot(folder):
+    return {os.path.join(d, f): os.stat(os.path.join(d, f)).st_mtime_ns
+            for d, _, files in os.walk(folder) for f in files}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("done") / "run"
+    assert train.main(TINY + ["--out", str(out)]) == 0
+    return out
+
+
+def _copy(run, tmp_path, name):
+    dst = tmp_path / name
+    shutil.copytree(run, dst)
+    return dst
+
+
+def _expect_failure(capsys, which, argv, fragment, untouched=None):
+    before = _snapshot(untouched) if untouched else None
+    try:
+        code = MAINS[which](argv)
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert code not in (0, None), f"{which} {argv} exited 0"
+    assert "Traceback" not in err, err
+    assert len(lines) == 1, err
+    assert fragment in lines[0], lines[0]
+    if untouched:
+        assert _snapshot(untouched) == before, "existing results were modified"
+    return lines[0]
+
+
+TRAIN_CASES = [
+    (["--env", "hopper"], "unknown environment 'hopper'"),
+    (["--method", "oracle"], "unknown method 'oracle'"),
+    (["--steps", "0"], "--steps must be positive, got 0"),
+    (["--steps", "-5"], "--steps must be positive, got -5"),
+    (["--steps", "1000000000000000"], "too large"),
+    (["--steps", "abc"], "not an integer: 'abc'"),
+    (["--steps", "4000"], "must exceed the warm-up"),
+    (["--seeds", "0"], "--seeds must be positive, got 0"),
+    (["--seeds", "10000000"], "more than this device's"),
+    (["--batch-size", "0"], "--batch-size must be positive"),
+    (["--batch-size", "1000000000"], "more than this device's"),
+    (["--hidden-sizes", "0"], "must be a positive integer"),
+    (["--tau", "fast"], "not a number: 'fast'"),
+    (["--num-envs", "7"], "multiple of |C_train| = 5"),
+    (["--encoder-grad", "policy"], "invalid choice: 'policy'"),
+    (["--eval-episodes", "-1"], "--eval-episodes must be >= 0"),
+    (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0"),
+    (["--out", "/proc/jcpl-run"], "cannot write the run folder /proc/jcpl-run"),
+    (["--resume", "/nonexistent/run"], "not a run folder"),
+]
+
+
+@pytest.mark.parametrize("argv, fragment", TRAIN_CASES, ids=[" ".join(a)[:40] for a, _ in TRAIN_CASES])
+def test_train_rejects(capsys, tmp_path, argv, fragment):
+    out = tmp_path / "new"
+    extra = [] if "--out" in argv or "--resume" in argv else ["--out", str(out)]
+    _expect_failure(capsys, "train", argv + extra, fragment)
+    assert not out.exists()
+
+
+def test_train_resume_of_a_corrupt_config(capsys, finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path, "corrupt-config")
+    (run / "config.json").write_text("{not json")
+    _expect_failure(capsys, "train", ["--resume", str(run)], "config.json is corrupt", untouched=run)
+
+
+def test_train_resume_of_a_corrupt_checkpoint(capsys, finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path, "corrupt-checkpoint")
+    (run / "status").write_text("failed: killed\n")
+    for f in (run / "checkpoint").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    _expect_failure(capsys, "train", ["--resume", str(run)], "can be restored", untouched=run)
+
+
+def test_train_resume_with_another_config(capsys, finished_run):
+    _expect_failure(capsys, "train", ["--resume", str(finished_run), "--batch-size", "64"],
+                    "batch_size (saved 16, given 64)", untouched=finished_run)
+
+
+EVAL_CASES = [
+    (["/nonexistent/run"], "not a run folder"),
+    ([], "give a RUN_DIR"),
+    (["--random"], "--random needs --env"),
+    (["--random", "--env", "hopper"], "--random needs --env"),
+    (["--random", "--env", "pendulum", "--seeds", "0"], "--seeds must be positive"),
+    (["--random", "--env", "pendulum", "--out", "/proc/jcpl-ref"], "cannot write /proc/jcpl-ref"),
+    (["--episodes", "0", "x"], "--episodes must be positive"),
+    (["--episodes", "many", "x"], "invalid int value: 'many'"),
+]
+
+
+@pytest.mark.parametrize("argv, fragment", EVAL_CASES, ids=[" ".join(a)[:40] for a, _ in EVAL_CASES])
+def test_evaluate_rejects(capsys, argv, fragment):
+    _expect_failure(capsys, "evaluate", argv, fragment)
+
+
+def test_evaluate_corrupt_run_folders(capsys, finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path, "bad-config")
+    (run / "config.json").write_text("[]")
+    _expect_failure(capsys, "evaluate", [str(run)], "config.json is corrupt", untouched=run)
+    run = _copy(finished_run, tmp_path, "bad-checkpoint")
+    for f in (run / "checkpoint").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    _expect_failure(capsys, "evaluate", [str(run)], "can be restored", untouched=run)
+    run = _copy(finished_run, tmp_path, "unfinished")
+    (run / "status").write_text("running\n")
+    _expect_failure(capsys, "evaluate", [str(run)], "has not finished training", untouched=run)
+
+
+REPRO_CASES = [
+    (["--envs", "hopper"], "unknown environment 'hopper'"),
+    (["--methods", "oracle", "default"], "unknown method 'oracle'"),
+    (["--methods", "hidden", "jcpl"], "must include default"),
+    (["--seeds", "0"], "--seeds must be positive"),
+    (["--seeds", "ten"], "invalid int value: 'ten'"),
+    (["--steps", "100"], "must exceed the warm-up"),
+    (["--ablations", "bigger-networks"], "invalid choice: 'bigger-networks'"),
+    (["--out", "/proc/jcpl-results"], "cannot write --out /proc/jcpl-results"),
+]
+
+
+@pytest.mark.parametrize("argv, fragment", REPRO_CASES, ids=[" ".join(a)[:40] for a, _ in REPRO_CASES])
+def test_reproduce_rejects(capsys, tmp_path, argv, fragment):
+    out = tmp_path / "results"
+    extra = [] if "--out" in argv else ["--out", str(out)]
+    _expect_failure(capsys, "reproduce", argv + extra, fragment)
+    assert not out.exists()

@@ -1,0 +1,134 @@
+"""Checkpoints and bitwise-exact resume, crash-safe status, the non-finite guard, determinism."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jcpl_jax import methods, results, train
+from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.checkpoint import Checkpointer
+from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+
+TINY = ["--steps", "1200", "--learning-starts", "400", "--hidden-sizes", "32", "32", "--batch-size", "32",
+        "--log-every", "100", "--checkpoint-every", "100", "--eval-episodes", "2", "--seeds", "2"]
+
+
+def _final(run_dir):
+    trainer, sweep, _ = sweep_lib.load_run(str(run_dir))
+    state = sweep_lib.restore_state(trainer, sweep, str(run_dir))
+    curves = dict(np.load(run_dir / "curves.npz"))
+    scores = dict(np.load(run_dir / "scores.npz"))
+    return state, curves, scores
+
+
+def _assert_bitwise(a, b):
+    state_a, curves_a, scores_a = a
+    state_b, curves_b, scores_b = b
+    for x, y in zip(jax.tree.leaves(state_a), jax.tree.leaves(state_b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for k in curves_a:
+        np.testing.assert_array_equal(curves_a[k], curves_b[k], err_msg=k)
+    np.testing.assert_array_equal(scores_a["returns"], scores_b["returns"])
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("a") / "run"
+    assert train.main(TINY + ["--out", str(out)]) == 0
+    return out
+
+
+def test_checkpoints_keep_the_last_two_and_the_run_is_finished(uninterrupted):
+    steps = Checkpointer(str(uninterrupted / "checkpoint")).all_steps()
+    assert steps == [140, 160]  # learning iterations done; the final one last
+    assert results.get_status(str(uninterrupted)) == "finished"
+
+
+def test_same_seed_same_numbers(uninterrupted, tmp_path):
+    out = tmp_path / "again"
+    assert train.main(TINY + ["--out", str(out)]) == 0
+    _assert_bitwise(_final(uninterrupted), _final(out))
+
+
+def test_sigint_then_resume_is_bitwise_identical(uninterrupted, tmp_path):
+    out = tmp_path / "interrupted"
+    ckpt = out / "checkpoint"
+
+    def interrupt_after_a_checkpoint():
+        while not (ckpt.exists() and any(p.name.isdigit() and int(p.name) >= 60 for p in ckpt.iterdir())):
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt_after_a_checkpoint, daemon=True).start()
+    assert train.main(TINY + ["--out", str(out)]) == 128 + signal.SIGINT
+    status = (out / "status").read_text()
+    assert status.startswith("failed: interrupted by SIGINT") and f"--resume {out}" in status
+    assert not (out / "scores.npz").exists()
+    assert train.main(["--resume", str(out)]) == 0
+    _assert_bitwise(_final(uninterrupted), _final(out))
+
+
+def test_killed_process_resumes_from_its_last_checkpoint(uninterrupted, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "jcpl_jax.train", *TINY, "--out", str(out)],
+                            stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    ckpt = out / "checkpoint"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (ckpt.exists() and any(p.name.isdigit() and int(p.name) >= 40
+                                                                for p in ckpt.iterdir())):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert results.get_status(str(out)) == "running"  # a killed run cannot say more
+    assert train.main(["--resume", str(out)]) == 0
+    _assert_bitwise(_final(uninterrupted), _final(out))
+
+
+def test_resume_with_another_config_names_the_fields(uninterrupted, capsys):
+    before = (uninterrupted / "curves.npz").stat().st_mtime_ns
+    with pytest.raises(SystemExit) as e:
+        train.main(["--resume", str(uninterrupted), "--steps", "5000", "--tau", "0.01"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "steps (saved 1200, given 5000)" in err and "tau (saved 0.005, given 0.01)" in err
+    assert (uninterrupted / "curves.npz").stat().st_mtime_ns == before
+
+
+def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(uninterrupted, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "damaged"
+    shutil.copytree(uninterrupted, run)
+    (run / "status").write_text("running\n")
+    for f in (run / "checkpoint" / "160").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    assert train.main(["--resume", str(run)]) == 0
+    assert "checkpoint 160" in capsys.readouterr().err
+    _assert_bitwise(_final(uninterrupted), _final(run))
+
+
+def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):
+    config = RunConfig(env="pendulum", method="explicit", steps=1200, log_every=100,
+                       sac=SACConfig(batch_size=16, learning_starts=400, hidden_sizes=(16, 16)),
+                       encoder=EncoderConfig(context_list_size=4))
+    sweep = sweep_lib.make_sweep(config, ["explicit"], [0, 1, 2])
+    # run 1 feeds its policy a NaN context feature: it diverges from its first learning step on
+    bad = jax.tree.map(lambda x: x, sweep.methods)
+    sweep.methods = bad.replace(context_scale=bad.context_scale.at[1].set(jnp.nan))
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    with pytest.raises(sweep_lib.NonFiniteError) as err:
+        sweep_lib.run_sweep(train.Trainer(config), sweep, progress=False, checkpointer=checkpointer,
+                            checkpoint_every=100)
+    msg = str(err.value)
+    assert "1 of 3 runs" in msg and "run 1 (method explicit, seed 1)" in msg and "by env step 500" in msg
+    assert "critic_loss" in msg
+    assert checkpointer.all_steps() == [0]  # the warm-up checkpoint, the last good one
