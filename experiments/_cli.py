@@ -21,11 +21,11 @@ def parse(description: str) -> argparse.Namespace:
                  if os.path.exists(os.path.join(args.results, e, "summary.json"))]
         args.envs = found
     if not args.envs:
-        sys.exit(f"no results under {args.results}/: make them with `python experiments/reproduce.py`")
+        sys.exit(f"no results under {args.results}/: make them with `python -m jcpl_jax.reproduce`")
     for env in args.envs:
         if not os.path.exists(os.path.join(args.results, env, "summary.json")):
             sys.exit(f"no results for {env} under {args.results}/{env}: make them with "
-                     f"`python experiments/reproduce.py --envs {env} --out {args.results}`")
+                     f"`python -m jcpl_jax.reproduce --envs {env} --out {args.results}`")
     return args
 
 

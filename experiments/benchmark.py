@@ -112,11 +112,11 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
 
 def training(config: RunConfig, label: str, seeds: int, chunks: int) -> dict:
     """A learning chunk of the real program (after the warm-up), specialised to `label`."""
-    sweep = sweep_lib.make_sweep(config, [label], list(range(seeds)))
-    trainer = train.Trainer(config, static_method=jax.tree.map(lambda x: x[0], sweep.methods))
+    method = sweep_lib.specialised(sweep_lib.make_sweep(config, [label], [0]))
+    trainer = train.Trainer(config, static_method=method)
+    sweep = sweep_lib.for_trainer(config, [label], list(range(seeds)), trainer)
     b = trainer.budget
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in sweep.seeds])
-    state = trainer.init(sweep.methods, jnp.asarray(sweep.train_contexts), keys)
+    state = trainer.init(*sweep_lib.init_inputs(trainer, sweep))
     state, _ = trainer.warmup(state)
     t0 = time.perf_counter()
     learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(b.chunk_iters)).compile()

@@ -28,6 +28,7 @@ from jcpl_jax import agent as agent_lib
 from jcpl_jax import contexts as contexts_lib
 from jcpl_jax import envs, methods, networks, results
 from jcpl_jax.methods import Method, is_off
+from jcpl_jax.parallel import RunsAxis
 
 EVAL_STREAM = 0x5EED_E7A1  # folded into a run's seed: evaluation never reuses training randomness
 
@@ -45,8 +46,9 @@ def eval_keys(seeds: Sequence[int]) -> jax.Array:
 
 def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int,
                    static_method: Method | None = None, random_policy: bool = False,
-                   trace: bool = False):
-    """`evaluate(params, method, contexts, keys) -> Evaluation`, jitted, vmapped over runs.
+                   trace: bool = False, runs_axis: RunsAxis | None = None):
+    """`evaluate(params, method, contexts, keys) -> Evaluation`, jitted, vmapped over runs
+    (and sharded over `runs_axis`'s devices, if given).
 
     params / method / keys carry a leading runs axis; `contexts` (C,) is shared by all runs.
     `random_policy` acts uniformly at random (the `random` reference); `trace` also returns the
@@ -102,21 +104,26 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
             return jax.vmap(episode, (None, None, None, 0))(params, method, context, keys)
         return jax.vmap(per_context)(contexts, c_keys)
 
+    over_runs = (runs_axis or RunsAxis([jax.devices()[0]])).map(per_run, (True, True, False, True))
+
     @jax.jit
     def evaluate(params, method, contexts, keys) -> Evaluation:
-        out = jax.vmap(per_run, (0, 0, None, 0))(params, method, contexts, keys)
+        out = over_runs(params, method, contexts, keys)
         return Evaluation(out[0], out[1], out[2], out[3] if trace else None)
 
     return evaluate
 
 
-def evaluate_sweep(trainer, state, seeds: Sequence[int], episodes: int, contexts=None) -> Evaluation:
-    """Evaluates every run of a trained sweep (`trainer`, final `state`) on C_eval."""
+def evaluate_sweep(trainer, state, sweep, episodes: int, contexts=None) -> Evaluation:
+    """Evaluates every run of a trained sweep (`trainer`, final `state`) on C_eval (host arrays,
+    padded runs dropped)."""
     cs = trainer.contexts
     contexts = np.asarray(cs.eval if contexts is None else contexts, np.float32)
     evaluator = make_evaluator(trainer.env, trainer.agent, episodes, trainer.config.encoder.context_list_size,
-                               static_method=trainer.static_method)
-    return evaluator(state.agent.params, state.method, jnp.asarray(contexts), eval_keys(seeds))
+                               static_method=trainer.static_method, runs_axis=trainer.runs)
+    keys = trainer.runs.put(np.asarray(eval_keys(sweep.seeds + sweep.seeds[-1:] * sweep.padding)))
+    out = trainer.runs.host(evaluator(state.agent.params, state.method, jnp.asarray(contexts), keys))
+    return Evaluation(*(None if x is None else x[:sweep.runs] for x in out))
 
 
 def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int) -> Evaluation:
@@ -199,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         state = sweep_lib.restore_state(trainer, sweep, args.run_dir)
     except (FileNotFoundError, ValueError) as err:
         parser.error(str(err))
-    evaluation = evaluate_sweep(trainer, state, sweep.seeds, args.episodes)
+    evaluation = evaluate_sweep(trainer, state, sweep, args.episodes)
     try:
         write_scores(args.run_dir, trainer.config.env, evaluation, sweep.labels, sweep.seeds, args.episodes,
                      trainer.config.steps)

@@ -7,15 +7,12 @@ from __future__ import annotations
 
 import os
 
-import matplotlib
+import matplotlib.pyplot as plt  # headless, matplotlib picks Agg by itself; in a notebook, inline
+import numpy as np
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")  # files only; no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.colors import LogNorm, Normalize  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-
-from jcpl_jax.contexts import ContextSet  # noqa: E402
+from jcpl_jax.contexts import ContextSet
 
 COLOURS = {"hidden": "#7f7f7f", "explicit": "#2ca02c", "predictive": "#1f77b4", "jcpl": "#d62728",
            "default": "#9467bd", "random": "#bcbd22"}

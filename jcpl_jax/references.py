@@ -26,9 +26,9 @@ def path(env_dir: str, kind: str) -> str:
 
 def command(env: str, kind: str) -> str:
     if kind == "random":
-        return f"python -m jcpl_jax.evaluate --random --env {env} --out <dir>  (or experiments/reproduce.py --envs {env})"
+        return f"python -m jcpl_jax.evaluate --random --env {env} --out <dir>  (or python -m jcpl_jax.reproduce --envs {env})"
     return (f"python -m jcpl_jax.train --env {env} --method default --seeds 10  "
-            f"(or experiments/reproduce.py --envs {env})")
+            f"(or python -m jcpl_jax.reproduce --envs {env})")
 
 
 def save(env_dir: str, kind: str, scores_file: str, rows: np.ndarray | None = None) -> None:

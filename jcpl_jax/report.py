@@ -1,6 +1,6 @@
 """From files on disk to the paper's tables and figures, per env and across envs.
 
-An env folder (as `experiments/reproduce.py` writes it):
+An env folder (as `python -m jcpl_jax.reproduce` writes it):
 
     <env dir>/train/          the sweep of every method: config.json, curves.npz, scores.npz, latents.npz
     <env dir>/references/     random.npz, default.npz (see `references`)
@@ -20,7 +20,7 @@ from jcpl_jax import analysis, envs, metrics, plots, references, results
 PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
 
 
-def _grouped(array: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
+def group_by_label(array: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
     """Rows of `array` grouped by run label, in first-seen order."""
     labels = [str(l) for l in labels]
     return {l: array[[i for i, x in enumerate(labels) if x == l]] for l in dict.fromkeys(labels)}
@@ -43,9 +43,9 @@ def load_env(env_dir: str) -> dict:
     labels = scores["methods"]
     return dict(
         env=str(scores["env"]), contexts=scores["contexts"], interpolation=scores["interpolation"],
-        train_steps=int(scores["train_steps"]), returns=_grouped(scores["returns"], labels),
-        latents=_grouped(latents, labels), step=curves["step"],
-        curves={name: _grouped(curves[name], curves["methods"]) for name in curves
+        train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
+        latents=group_by_label(latents, labels), step=curves["step"],
+        curves={name: group_by_label(curves[name], curves["methods"]) for name in curves
                 if name not in ("step", "methods", "seeds")},
     )
 

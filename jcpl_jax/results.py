@@ -17,8 +17,18 @@ import numpy as np
 from jcpl_jax import metrics
 
 
+_WRITES = {"enabled": True}
+
+
+def disable_writes() -> None:
+    """Makes every writer below a no-op: the processes of a multi-host job other than process 0."""
+    _WRITES["enabled"] = False
+
+
 def atomic_write(path: str, data: bytes) -> None:
     """Writes `data` to `path` so that a crash leaves either the old file or the new one."""
+    if not _WRITES["enabled"]:
+        return
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
     try:
@@ -86,6 +96,8 @@ def prepare_run_dir(out: str, config, labels, seeds) -> None:
     seed, and the JAX version and backend."""
     import jax
 
+    if not _WRITES["enabled"]:
+        return
     os.makedirs(out, exist_ok=True)
     check_writable(out)
     set_status(out, "running")

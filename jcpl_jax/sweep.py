@@ -45,22 +45,35 @@ class NonFiniteError(Exception):
 
 @dataclasses.dataclass
 class Sweep:
-    """What the CLI and the experiments hand to `run_sweep`: one row per run."""
+    """What the CLI and the experiments hand to `run_sweep`: one row per run.
+
+    `labels` and `seeds` name the real runs; `methods` and `train_contexts` hold `padding` more
+    rows, copies of the last run, so that the runs axis divides by the device count. Padded runs
+    are computed and never reported.
+    """
 
     labels: list[str]  # method label of each run
     seeds: list[int]
-    methods: Method  # stacked, leading axis = runs
-    train_contexts: np.ndarray  # (runs, K)
+    methods: Method  # stacked, leading axis = runs + padding
+    train_contexts: np.ndarray  # (runs + padding, K)
+    padding: int = 0
 
-    def keys(self) -> jax.Array:
-        return jnp.stack([jax.random.PRNGKey(s) for s in self.seeds])
+    @property
+    def runs(self) -> int:
+        return len(self.seeds)
+
+    def keys(self) -> np.ndarray:
+        """(runs + padding, 2) training keys: PRNGKey(seed) of each run."""
+        seeds = self.seeds + [self.seeds[-1]] * self.padding
+        return np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
 
     def run_name(self, i: int) -> str:
         return f"run {i} (method {self.labels[i]}, seed {self.seeds[i]})"
 
 
-def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int]) -> Sweep:
-    """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`)."""
+def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], multiple_of: int = 1) -> Sweep:
+    """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`),
+    padded to a multiple of `multiple_of` runs (the device count)."""
     contexts = envs.make(config.env).contexts
     names, run_seeds, specs, ctx = [], [], [], []
     for label in labels:
@@ -73,7 +86,20 @@ def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int]) -
             run_seeds.append(int(seed))
             specs.append(spec)
             ctx.append(methods.train_contexts(name, contexts))
-    return Sweep(names, run_seeds, methods.stack(specs), np.stack(ctx))
+    padding = -len(specs) % multiple_of
+    specs += specs[-1:] * padding
+    ctx += ctx[-1:] * padding
+    return Sweep(names, run_seeds, methods.stack(specs), np.stack(ctx), padding)
+
+
+def for_trainer(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], trainer: Trainer) -> Sweep:
+    """`make_sweep`, padded for the devices of `trainer`."""
+    return make_sweep(config, labels, seeds, multiple_of=trainer.runs.size)
+
+
+def init_inputs(trainer: Trainer, sweep: Sweep):
+    """The init program's arguments, placed on the trainer's devices."""
+    return trainer.runs.put((sweep.methods, np.asarray(sweep.train_contexts), sweep.keys()))
 
 
 def specialised(sweep: Sweep) -> Method | None:
@@ -118,7 +144,7 @@ def _recent_return(metrics: IterationMetrics, upto: int) -> float:
 
 
 def abstract_records(trainer: Trainer, runs: int) -> IterationMetrics:
-    """Shapes of a sweep's full per-iteration metrics, [runs, iterations, ...]."""
+    """Shapes of a sweep's full per-iteration metrics, [runs, iterations, ...] (padding included)."""
     it, n = trainer.budget.iterations, trainer.budget.num_envs
     f32 = lambda *shape: jax.ShapeDtypeStruct((runs, it) + shape, jnp.float32)
     update = agent_lib.UpdateMetrics(*([f32()] * len(agent_lib.UpdateMetrics._fields)))
@@ -140,20 +166,24 @@ def _finite_params(params: agent_lib.AgentParams) -> dict[str, jax.Array]:
     return {f.name: all_finite(getattr(params, f.name)) for f in dataclasses.fields(params)}
 
 
-def check_finite(sweep: Sweep, state: RunState, chunk: IterationMetrics, n: int, step: int) -> None:
-    """Raises NonFiniteError naming the step, every affected run and the quantities that went bad."""
+def check_finite(sweep: Sweep, params_ok: dict, chunk: IterationMetrics, n: int, step: int) -> None:
+    """Raises NonFiniteError naming the step, every affected run and the quantities that went bad.
+
+    params_ok: `_finite_params` of the state, on the host; chunk: the chunk's metrics, on the host.
+    """
     bad: dict[int, list[str]] = {}
     for name, value in chunk.update._asdict().items():
         for run in np.flatnonzero(~np.all(np.isfinite(np.asarray(value)[:, :n]), 1)):
             bad.setdefault(int(run), []).append(name)
     for run in np.flatnonzero(~np.all(np.isfinite(np.asarray(chunk.episode_return)[:, :n]), (1, 2))):
         bad.setdefault(int(run), []).append("episode_return")
-    for name, ok in _finite_params(state.agent.params).items():
+    for name, ok in params_ok.items():
         for run in np.flatnonzero(~np.asarray(ok)):
             bad.setdefault(int(run), []).append(f"{name} parameters")
+    bad = {r: q for r, q in bad.items() if r < sweep.runs}  # padded runs copy the last real one
     if bad:
         which = "; ".join(f"{sweep.run_name(r)}: {', '.join(q)}" for r, q in sorted(bad.items()))
-        raise NonFiniteError(f"non-finite values by env step {step} in {len(bad)} of {len(sweep.seeds)} runs: {which}")
+        raise NonFiniteError(f"non-finite values by env step {step} in {len(bad)} of {sweep.runs} runs: {which}")
 
 
 class _Signals:
@@ -183,8 +213,8 @@ class _Signals:
 
 @dataclasses.dataclass
 class SweepResult:
-    state: RunState  # final state of every run (on device)
-    metrics: IterationMetrics  # host arrays, [runs, iterations, ...]
+    state: RunState  # final state of every run, padding included (on device)
+    metrics: IterationMetrics  # host arrays, [runs, iterations, ...], real runs only
     budget: Budget
     timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
 
@@ -204,11 +234,12 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
     steps = sorted(checkpointer.all_steps(), reverse=True)
     if not steps:
         raise ValueError(f"{checkpointer.directory} holds no checkpoint")
-    abstract = jax.eval_shape(trainer.init, sweep.methods, jnp.asarray(sweep.train_contexts), sweep.keys())
+    abstract = trainer.runs.abstract(jax.eval_shape(trainer.init, *init_inputs(trainer, sweep)))
     errors = []
     for step in steps:
         try:
-            state, records, meta = checkpointer.restore(step, abstract, abstract_records(trainer, len(sweep.seeds)))
+            state, records, meta = checkpointer.restore(step, abstract,
+                                                        abstract_records(trainer, sweep.runs + sweep.padding))
             break
         except Exception as err:  # orbax raises many types for a damaged checkpoint
             first = str(err).splitlines()[0] if str(err) else ""
@@ -222,6 +253,9 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
     if meta.get("labels") != sweep.labels or meta.get("seeds") != sweep.seeds:
         raise ValueError(f"the checkpoint in {checkpointer.directory} holds other runs "
                          f"({meta.get('labels')}, seeds {meta.get('seeds')})")
+    if meta.get("padding", 0) != sweep.padding:
+        raise ValueError(f"the checkpoint in {checkpointer.directory} was written on another number of devices "
+                         f"(padding {meta.get('padding', 0)} runs, now {sweep.padding})")
     return Resumed(state, jax.tree.map(np.array, records), int(meta["learn_iters_done"]))
 
 
@@ -234,8 +268,7 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
     check: stop with NonFiniteError when a loss or parameter goes NaN/Inf.
     """
     b = trainer.budget
-    runs = len(sweep.seeds)
-    bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, runs, progress)
+    bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs, progress)
     timings = {"checkpoint": 0.0}
     every = math.ceil(checkpoint_every / b.num_envs) if checkpoint_every > 0 else 0
 
@@ -243,20 +276,21 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
         if checkpointer is not None:
             t0 = time.perf_counter()
             checkpointer.save(done, state, records, {"learn_iters_done": done, "labels": sweep.labels,
-                                                     "seeds": sweep.seeds})
+                                                     "seeds": sweep.seeds, "padding": sweep.padding})
             timings["checkpoint"] += time.perf_counter() - t0
 
     if start is not None:
         state, records, done = start.state, start.records, start.learn_iters_done
     else:
-        records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), abstract_records(trainer, runs))
+        records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype),
+                               abstract_records(trainer, sweep.runs + sweep.padding))
         t0 = time.perf_counter()
-        state = trainer.init(sweep.methods, jnp.asarray(sweep.train_contexts), sweep.keys())
+        state = trainer.init(*init_inputs(trainer, sweep))
         warm = trainer.warmup.lower(state).compile()
         timings["compile_warmup"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         state, m = warm(state)
-        _store(records, m, 0, b.warmup_iters)
+        _store(records, trainer.runs.host(m), 0, b.warmup_iters)
         timings["warmup"] = time.perf_counter() - t0
         done = 0
         save(0, state, records)
@@ -270,11 +304,12 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
         for start in range(done, b.learn_iters, b.chunk_iters):
             n = min(b.chunk_iters, b.learn_iters - start)
             state, m = learn(state, jnp.int32(start), jnp.int32(n))
+            m = trainer.runs.host(m)
             at = b.warmup_iters + start
             _store(records, m, at, n)
             steps = (at + n) * b.num_envs
-            if check:
-                check_finite(sweep, state, m, n, steps)  # before saving: the last checkpoint stays good
+            if check:  # before saving: the last checkpoint stays a good one
+                check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n, steps)
             finished = start + n == b.learn_iters
             if finished or signals.received or (every and (start + n) // every > start // every):
                 save(start + n, state, records)
@@ -283,7 +318,8 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
             if signals.received and not finished:
                 raise Interrupted(signals.received, steps)
     timings["learn"] = time.perf_counter() - t0
-    return SweepResult(state, records, b, timings)
+    real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
+    return SweepResult(state, real, b, timings)
 
 
 def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
@@ -300,7 +336,8 @@ def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
     sweep = make_sweep(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)))
     if sweep.labels != labels or sweep.seeds != seeds:
         raise ValueError(f"{path}: its runs are not a (label x seed) grid")
-    return Trainer(config, static_method=specialised(sweep)), sweep, config
+    trainer = Trainer(config, static_method=specialised(sweep))
+    return trainer, for_trainer(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)), trainer), config
 
 
 def restore_state(trainer: Trainer, sweep: Sweep, run_dir: str) -> RunState:

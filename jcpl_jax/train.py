@@ -7,7 +7,7 @@ writes to replay partition i mod K) and one agent. One *iteration* steps all N i
 then takes N x `updates_per_step` gradient updates, so the paper's budget (30 000 env steps, one
 update per env step) is 30 000 / N iterations. Warm-up iterations act at random and do not learn.
 
-Programs (pure, vmapped over the runs of a sweep, jitted once each):
+Programs (pure, vmapped over the runs of a sweep and sharded over the devices, jitted once each):
 - `init(method, train_contexts, key) -> RunState`
 - `warmup(state) -> (state, metrics)`: every warm-up iteration in one `lax.scan`;
 - `learn_chunk(state, start, n) -> (state, metrics)`: `chunk_iters` learning iterations in one
@@ -41,6 +41,7 @@ from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_argume
 from jcpl_jax.contexts import ContextSet
 from jcpl_jax.envs.base import EnvState
 from jcpl_jax.methods import Method
+from jcpl_jax.parallel import RunsAxis
 
 
 @struct.dataclass
@@ -129,9 +130,11 @@ class Trainer:
     serves sweeps that mix methods.
     """
 
-    def __init__(self, config: RunConfig, static_method: Method | None = None):
+    def __init__(self, config: RunConfig, static_method: Method | None = None,
+                 runs_axis: RunsAxis | None = None):
         self.config = config
         self.static_method = None if static_method is None else methods.specialise(static_method)
+        self.runs = RunsAxis() if runs_axis is None else runs_axis  # devices the runs are spread over
         self.env = envs.make(config.env)
         self.contexts = self.env.contexts
         self.budget = make_budget(config, self.contexts)
@@ -141,9 +144,9 @@ class Trainer:
         b = self.budget
         self.partition = jnp.arange(b.num_envs, dtype=jnp.int32) % b.num_partitions  # (N,)
         self.traces = collections.Counter()  # how often each program was traced (tests assert 1)
-        self.init = jax.jit(jax.vmap(self._init))
-        self.warmup = jax.jit(jax.vmap(self._warmup), donate_argnums=0)
-        self.learn_chunk = jax.jit(jax.vmap(self._learn_chunk, in_axes=(0, None, None)), donate_argnums=0)
+        self.init = jax.jit(self.runs.map(self._init, (True, True, True)))
+        self.warmup = jax.jit(self.runs.map(self._warmup, (True,)), donate_argnums=0)
+        self.learn_chunk = jax.jit(self.runs.map(self._learn_chunk, (True, False, False)), donate_argnums=0)
 
     # ---- pure pieces ----------------------------------------------------------------------------
 
@@ -300,6 +303,9 @@ def _parser() -> OneLineParser:
                             "(default: %(default)s)")
     group.add_argument("--resume", default=None, metavar="DIR",
                        help="continue the run in DIR from its latest checkpoint; flags given must match its config")
+    group.add_argument("--distributed", action="store_true",
+                       help="join a multi-host job (jax.distributed, from the standard environment variables) "
+                            "and spread the seeds over every host's devices; run the same command on each host")
     return parser
 
 
@@ -346,13 +352,19 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[RunConfig, argparse.N
 
 def main(argv: Sequence[str] | None = None) -> int:
     # The canonical modules (not `__main__`, when run as `python -m jcpl_jax.train`).
-    from jcpl_jax import evaluate, sweep as sweep_lib, train as train_lib
+    from jcpl_jax import evaluate, parallel, sweep as sweep_lib, train as train_lib
 
+    if "--distributed" in (sys.argv[1:] if argv is None else argv):
+        parallel.initialize()  # before anything asks JAX for its devices
     config, ns = parse_args(argv)
+    if not parallel.is_writer():  # multi-host: process 0 writes the run folder
+        results.disable_writes()
     out = ns.resume or default_out(config)
     prog = "python -m jcpl_jax.train"
-    sweep = sweep_lib.make_sweep(config, [config.method], range(config.seed, config.seed + config.seeds))
-    trainer = train_lib.Trainer(config, static_method=sweep_lib.specialised(sweep))
+    seeds = list(range(config.seed, config.seed + config.seeds))
+    method = sweep_lib.specialised(sweep_lib.make_sweep(config, [config.method], seeds[:1]))
+    trainer = train_lib.Trainer(config, static_method=method)
+    sweep = sweep_lib.for_trainer(config, [config.method], seeds, trainer)
     checkpointer, start = None, None
     try:
         if ns.resume is None:
@@ -376,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      checkpoint_every=ns.checkpoint_every, start=start)
         summary = results.write_training(out, config, sweep, result)
         if config.eval_episodes:
-            evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep.seeds, config.eval_episodes)
+            evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
             evaluate.write_scores(out, config.env, evaluation, sweep.labels, sweep.seeds, config.eval_episodes,
                                   config.steps)
             summary = results.add_evaluation(out, evaluation)

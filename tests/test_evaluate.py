@@ -14,8 +14,8 @@ CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
 
 
 def _trained():
-    sweep = sweep_lib.make_sweep(CONFIG, ["jcpl"], [0, 1])
     trainer = train.Trainer(CONFIG)
+    sweep = sweep_lib.for_trainer(CONFIG, ["jcpl"], [0, 1], trainer)
     return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False).state
 
 

@@ -21,12 +21,12 @@ _TRAINERS = {}
 
 def _run(config, names, seeds, static=True):
     """Trains a sweep; trainers (and so their compiled programs) are shared between tests."""
-    sweep = sweep_lib.make_sweep(config, names, seeds)
     key = (config, tuple(names) if static else None, len(seeds))
     if key not in _TRAINERS:
-        method = jax.tree.map(lambda x: x[0], sweep.methods) if static else None
+        method = sweep_lib.specialised(sweep_lib.make_sweep(config, names, seeds[:1])) if static else None
         _TRAINERS[key] = train.Trainer(config, static_method=method)
     trainer = _TRAINERS[key]
+    sweep = sweep_lib.for_trainer(config, names, seeds, trainer)
     return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False)
 
 

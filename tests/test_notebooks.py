@@ -1,0 +1,41 @@
+"""Both notebooks run top to bottom on a tiny budget; the committed copies carry no outputs."""
+
+import os
+
+import nbformat
+import pytest
+
+HERE = os.path.dirname(__file__)
+NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
+TINY = {"JCPL_NOTEBOOK_STEPS": "1500", "JCPL_NOTEBOOK_SEEDS": "2", "JCPL_NOTEBOOK_EPISODES": "2",
+        "JCPL_NOTEBOOK_TINY": "1"}
+NAMES = sorted(f for f in os.listdir(NOTEBOOKS) if f.endswith(".ipynb"))
+
+
+def test_both_notebooks_exist():
+    assert NAMES == ["01_quickstart.ipynb", "02_paper_figures.ipynb"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_committed_notebook_has_no_outputs(name):
+    nb = nbformat.read(os.path.join(NOTEBOOKS, name), as_version=4)
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            assert cell.outputs == [] and cell.execution_count is None, f"{name}: strip outputs before committing"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_notebook_executes(name, tmp_path, monkeypatch):
+    import nbclient
+
+    for k, v in {**TINY, "JCPL_NOTEBOOK_FIGURES": str(tmp_path / "figures"),
+                 "JCPL_RESULTS": str(tmp_path / "no-results")}.items():
+        monkeypatch.setenv(k, v)
+    nb = nbformat.read(os.path.join(NOTEBOOKS, name), as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                                     resources={"metadata": {"path": NOTEBOOKS}})
+    client.execute()  # raises CellExecutionError on any failing cell
+    images = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    assert len(images) >= 4, f"{name} drew {len(images)} figures"
+    if name.startswith("01"):
+        assert sorted(os.listdir(tmp_path / "figures")) == ["quickstart_latents.png", "quickstart_violins.png"]
