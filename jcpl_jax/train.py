@@ -313,7 +313,12 @@ def _explicit_flags(parser: OneLineParser, argv: Sequence[str] | None) -> set[st
     """The config fields set on the command line (not left at their defaults)."""
     quiet = OneLineParser(prog=parser.prog, argument_default=argparse.SUPPRESS, add_help=False)
     for action in parser._actions:
-        if action.option_strings and action.dest != "help":
+        if not action.option_strings or action.dest == "help":
+            continue
+        if action.nargs == 0:  # a switch such as --distributed
+            quiet.add_argument(*action.option_strings, dest=action.dest, action="store_true",
+                               default=argparse.SUPPRESS)
+        else:
             quiet.add_argument(*action.option_strings, dest=action.dest, nargs=action.nargs, type=action.type,
                                choices=action.choices, default=argparse.SUPPRESS)
     return set(vars(quiet.parse_known_args(argv)[0]))
