@@ -47,10 +47,6 @@ class RunsAxis:
     def size(self) -> int:
         return len(self.devices)
 
-    def padded(self, runs: int) -> int:
-        """The smallest multiple of the device count that holds `runs`."""
-        return -(-runs // self.size) * self.size
-
     def map(self, fn: Callable, batched: Sequence[bool]) -> Callable:
         """vmap of `fn` over the arguments marked `batched`, sharded over the runs axis."""
         mapped = jax.vmap(fn, in_axes=tuple(0 if b else None for b in batched))

@@ -17,9 +17,6 @@ import numpy as np
 
 from jcpl_jax import metrics
 
-KINDS = ("random", "default")
-
-
 def path(env_dir: str, kind: str) -> str:
     return os.path.join(env_dir, "references", f"{kind}.npz")
 

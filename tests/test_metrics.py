@@ -104,3 +104,21 @@ def test_random_forest_recovers_an_informative_latent_and_not_noise():
     noise = rng.normal(size=(1, 8, 10, 2))
     good, bad = analysis.latent_mse(informative, contexts)[0], analysis.latent_mse(noise, contexts)[0]
     assert good < 0.01 < 0.2 < bad  # Var(contexts) ~ 0.37
+
+
+def test_claim_verdicts_follow_the_intervals():
+    from jcpl_jax import paper
+
+    def summary(jcpl, predictive, mse_j, mse_p):
+        return {"iqm": {"jcpl": {"all": jcpl}, "predictive": {"all": predictive}},
+                "latent_mse": {"jcpl": {"per_seed": mse_j}, "predictive": {"per_seed": mse_p}}}
+
+    verdicts = {c: v for c, v, _ in paper.claims({
+        "cartpole": summary((1.0, 0.9, 1.1), (0.5, 0.4, 0.6), [0.1, 0.11], [0.5, 0.52]),   # jcpl clearly better
+        "pendulum": summary((0.5, 0.4, 0.6), (1.0, 0.9, 1.1), [0.5, 0.5], [0.5, 0.5]),     # the other way round
+        "mountaincar": summary((0.5, 0.2, 0.8), (0.6, 0.3, 0.9), [1.0, 3.0], [1.5, 2.5]),  # overlapping
+    })}
+    assert verdicts["jcpl beats predictive identification in IQM on cartpole (all eval contexts)"] == "reproduced"
+    assert verdicts["jcpl beats predictive identification in IQM on pendulum (all eval contexts)"] == "not reproduced"
+    assert verdicts["predictive identification beats jcpl in IQM on mountaincar"].startswith("inconclusive")
+    assert verdicts["jcpl's latents predict the context better than predictive's on cartpole"] == "reproduced"
