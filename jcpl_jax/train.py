@@ -1,4 +1,4 @@
-"""Algorithm 1 of the paper as compiled programs, the impure driver around them, and the CLI.
+"""Algorithm 1 of the paper as compiled programs, and the `train` command line.
 
     python -m jcpl_jax.train --env pendulum --method jcpl --seeds 10
 
