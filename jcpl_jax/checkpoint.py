@@ -6,7 +6,9 @@ One checkpoint step = the number of learning iterations done. A checkpoint holds
   (orbax reserves the item name `metrics` for its own use);
 - `meta`: JSON (iterations done, labels, seeds).
 Orbax writes each step to a temporary folder and renames it when complete, so a crash mid-save
-leaves the previous checkpoint intact.
+leaves the previous checkpoint intact. Orbax cannot store zero-size arrays (MJX's `Data.act` of a
+model without activations is (N, 0)); they are saved as one-element placeholders and rebuilt as
+empty arrays of their abstract shape on restore.
 """
 
 from __future__ import annotations
@@ -17,8 +19,27 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+
+
+def _is_empty(x) -> bool:
+    return int(np.prod(x.shape)) == 0
+
+
+def _encode(tree):
+    """Zero-size leaves -> one-element placeholders (orbax refuses empty arrays)."""
+    return jax.tree.map(lambda x: np.zeros((1,), x.dtype) if _is_empty(x) else x, tree)
+
+
+def _encode_abstract(tree):
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct((1,), s.dtype, sharding=one) if _is_empty(s) else s, tree)
+
+
+def _decode(restored, abstract):
+    return jax.tree.map(lambda r, s: jnp.zeros(s.shape, s.dtype) if _is_empty(s) else r, restored, abstract)
 
 
 @contextlib.contextmanager
@@ -48,8 +69,8 @@ class Checkpointer:
     def save(self, step: int, state, metrics, meta: dict[str, Any]) -> None:
         """Saves (and waits: a checkpoint that returns is on disk)."""
         self._manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            records=ocp.args.StandardSave(jax.tree.map(np.asarray, metrics)),
+            state=ocp.args.StandardSave(_encode(state)),
+            records=ocp.args.StandardSave(_encode(jax.tree.map(np.asarray, metrics))),
             meta=ocp.args.JsonSave(meta),
         ), force=True)
         self._manager.wait_until_finished()
@@ -66,11 +87,11 @@ class Checkpointer:
         """(state, metrics, meta) of checkpoint `step`; shapes and dtypes follow the abstract trees."""
         with _quiet_orbax():
             out = self._manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract_state),
-                records=ocp.args.StandardRestore(abstract_metrics),
+                state=ocp.args.StandardRestore(_encode_abstract(abstract_state)),
+                records=ocp.args.StandardRestore(_encode_abstract(abstract_metrics)),
                 meta=ocp.args.JsonRestore(),
             ))
-        return out.state, out.records, out.meta
+        return _decode(out.state, abstract_state), _decode(out.records, abstract_metrics), out.meta
 
     def delete(self, step: int) -> None:
         with _quiet_orbax():

@@ -132,3 +132,21 @@ def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):
     assert "1 of 3 runs" in msg and "run 1 (method explicit, seed 1)" in msg and "by env step 500" in msg
     assert "critic_loss" in msg
     assert checkpointer.all_steps() == [0]  # the warm-up checkpoint, the last good one
+
+
+def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
+    """MJX's state holds zero-size arrays (Data.act), which orbax cannot store as they are."""
+    config = RunConfig(env="ant", method="jcpl", steps=3000, sac=SACConfig(learning_starts=600))
+    trainer = train.Trainer(config)
+    sweep = sweep_lib.for_trainer(config, ["jcpl"], [0, 1], trainer)
+    state = trainer.init(*sweep_lib.init_inputs(trainer, sweep))
+    assert any(x.size == 0 for x in jax.tree.leaves(state))  # the case this test is about
+    records = jax.tree.map(lambda a: np.ones(a.shape, a.dtype), sweep_lib.abstract_records(trainer, 2))
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    checkpointer.save(0, state, records, {"learn_iters_done": 0, "labels": sweep.labels, "seeds": sweep.seeds,
+                                          "padding": 0})
+    restored = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored.state)):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(restored.records.episode_return, records.episode_return)
