@@ -1,4 +1,5 @@
-"""Prints the paper's IQM of normalised scores with CIs (Table 2) from results on disk, as Markdown."""
+"""Prints the paper's IQM of normalised scores with CIs (Table 2) from results on disk, as Markdown:
+the paper's CIs (seeds x episodes as runs), then seed-level ones (trained agents as runs)."""
 
 import _cli
 
@@ -6,4 +7,5 @@ from jcpl_jax import report
 
 if __name__ == "__main__":
     args = _cli.parse(__doc__)
-    print(report.table2(_cli.summaries(args)))
+    summaries = _cli.summaries(args)
+    print(report.table2(summaries) + "\n\n" + report.table2(summaries, seed_level=True))

@@ -5,6 +5,11 @@ Zero-shot scores arrive as returns [seeds, contexts, episodes]. For rliable a me
 a matrix [N, C]: N = seeds x episodes "runs" (200 in the paper) per task, the tasks being eval
 contexts. The stratified bootstrap resamples runs within each context.
 
+The paper's N = 200 treats the 20 episodes of one trained agent as independent runs. They are not:
+they share the agent, so that CI measures the episodes' noise, not the seeds'. `seed_matrix`
+gives the seed-level alternative, [seeds, C] of per-seed mean scores, whose bootstrap resamples
+trained agents (N = 10): wider intervals, the ones to trust when comparing methods.
+
 Training metrics arrive per iteration, shaped [runs, iterations, ...]; iteration t ends at env
 step (t + 1) * N. Curves average them over windows of `log_every` env steps.
 """
@@ -20,6 +25,11 @@ def score_matrix(returns: np.ndarray) -> np.ndarray:
     """[seeds, contexts, episodes] -> [seeds * episodes, contexts] (rliable's runs x tasks)."""
     r = np.asarray(returns, np.float64)
     return np.transpose(r, (0, 2, 1)).reshape(-1, r.shape[1])
+
+
+def seed_matrix(returns: np.ndarray) -> np.ndarray:
+    """[seeds, contexts, episodes] -> [seeds, contexts]: each trained agent's mean over episodes."""
+    return np.asarray(returns, np.float64).mean(2)
 
 
 def reference_mean(returns: np.ndarray) -> np.ndarray:

@@ -63,8 +63,10 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True) -> dict:
     d = load_env(env_dir)
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
     normalised, rand, default = _normalised(d, env_dir)
+    per_seed = {l: metrics.normalise(metrics.seed_matrix(r), rand, default) for l, r in d["returns"].items()}
     subsets = {"interpolation": interp, "extrapolation": ~interp, "all": np.ones_like(interp)}
     intervals = metrics.iqm_intervals(normalised, subsets, reps=reps)
+    seed_intervals = metrics.iqm_intervals(per_seed, subsets, reps=reps)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
     mse = {l: analysis.latent_mse(z, contexts) for l, z in _with_latents(d["latents"]).items()}
     summary = {
@@ -74,7 +76,8 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True) -> dict:
         "degenerate_contexts": contexts[metrics.degenerate(rand, default)].tolist(),
         "random_mean": rand.tolist(),
         "default_mean": default.tolist(),
-        "iqm": intervals,
+        "iqm": intervals,  # the paper's protocol: seeds x episodes as runs
+        "iqm_seed": seed_intervals,  # seed-level: per-seed means as runs (metrics.seed_matrix)
         "auc": {l: {"mean": _nanmean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
         "raw_return_mean": {l: r.mean((0, 2)).tolist() for l, r in d["returns"].items()},
@@ -83,8 +86,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True) -> dict:
         "bootstrap_reps": reps,
     }
     results.write_json(os.path.join(env_dir, "summary.json"), summary)
-    tables = "\n\n".join([table1([summary]), table2([summary]), table4([summary])])
-    results.atomic_write(os.path.join(env_dir, "tables.md"), (tables + "\n").encode())
+    results.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
     if figures:
         summary["figures"] = make_figures(env_dir, d=d, summary=summary)
         results.write_json(os.path.join(env_dir, "summary.json"), summary)
@@ -161,19 +163,33 @@ def table1(summaries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def table2(summaries: list[dict]) -> str:
-    """Table 2: IQM of normalised scores with 95% CIs on interpolation / extrapolation / all."""
-    lines = ["**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI] "
-             "(1 = default agent, 0 = random).", "",
+def table2(summaries: list[dict], seed_level: bool = False) -> str:
+    """Table 2: IQM of normalised scores with 95% CIs on interpolation / extrapolation / all.
+
+    `seed_level`: the IQM of per-seed mean scores, its CI resampling seeds (`metrics.seed_matrix`)
+    instead of the paper's seeds x episodes.
+    """
+    key = "iqm_seed" if seed_level else "iqm"
+    title = ("**Table 2 (seed level).** IQM of per-seed mean normalised scores [95% stratified-bootstrap CI "
+             "over seeds]" if seed_level else
+             "**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI over seeds x episodes]")
+    lines = [title + " (1 = default agent, 0 = random).", "",
              "| env | method | interpolation | extrapolation | all |", "| --- | --- | --- | --- | --- |"]
     for s in summaries:
-        for m in _columns([s], "iqm", PAPER_METHODS + ("default",)):
+        if key not in s:  # a summary written before seed-level intervals existed
+            continue
+        for m in _columns([s], key, PAPER_METHODS + ("default",)):
             cells = []
             for sub in metrics.SUBSETS:
-                v = s["iqm"][m].get(sub)
+                v = s[key][m].get(sub)
                 cells.append(f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if v else "")
             lines.append(f"| {s['env']} | {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def tables(summaries: list[dict]) -> str:
+    """Tables 1, 2 (the paper's CIs, then seed-level ones) and 4, as Markdown."""
+    return "\n\n".join([table1(summaries), table2(summaries), table2(summaries, seed_level=True), table4(summaries)])
 
 
 def table4(summaries: list[dict]) -> str:

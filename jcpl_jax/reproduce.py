@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     summaries = [run_env(env, configs[env], labels, args, timings) for env in args.envs]
     if not parallel.is_writer():
         return 0
-    tables = "\n\n".join([report.table1(summaries), report.table2(summaries), report.table4(summaries)])
+    tables = report.tables(summaries)
     results.atomic_write(os.path.join(args.out, "summary.md"), (tables + "\n").encode())
     total = time.perf_counter() - start
     print("\n" + tables + "\n")

@@ -126,8 +126,9 @@ class Progress:
         rate = "       -" if self.last_steps is None else \
             f"{(steps - self.last_steps) * self.runs / max(now - self.last_time, 1e-9):8.0f}"
         self.last_time, self.last_steps = now, steps
+        shown = "        -" if np.isnan(ret) else f"{ret:9.2f}"  # nan: no episode has ended yet
         line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
-                f"| {rate} steps/s (sweep) | return {ret:9.2f} | critic loss {critic_loss:8.3f} "
+                f"| {rate} steps/s (sweep) | return {shown} | critic loss {critic_loss:8.3f} "
                 f"| {now - self.start:6.1f} s")
         end = "\n" if (final or not self.tty) else ""
         print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)

@@ -42,6 +42,22 @@ def test_bootstrap_is_reproducible():
     assert a == b
 
 
+def test_seed_level_intervals_resample_agents_not_episodes():
+    """Two trained agents per context, each with its own offset and 20 low-noise episodes: the
+    paper's seeds x episodes CI is narrow, the seed-level CI spans the agents' spread."""
+    rng = np.random.default_rng(4)
+    offsets = rng.normal(0, 1.0, size=(10, 3, 1))  # per-agent, per-context quality
+    returns = offsets + rng.normal(0, 0.01, size=(10, 3, 20))
+    assert metrics.seed_matrix(returns).shape == (10, 3)
+    np.testing.assert_allclose(metrics.seed_matrix(returns), returns.mean(2))
+    mask = {"all": np.ones(3, bool)}
+    _, lo_ep, hi_ep = metrics.iqm_intervals({"m": metrics.score_matrix(returns)}, mask, reps=500)["m"]["all"]
+    point, lo, hi = metrics.iqm_intervals({"m": metrics.seed_matrix(returns)}, mask, reps=500)["m"]["all"]
+    assert lo < point < hi
+    assert point == pytest.approx(stats.trim_mean(metrics.seed_matrix(returns).ravel(), 0.25))
+    assert hi - lo > 1.5 * (hi_ep - lo_ep)
+
+
 def test_normalisation_maps_random_to_0_and_default_to_1():
     rng = np.random.default_rng(3)
     rand = rng.normal(-1000, 50, size=(10, 5, 20))
@@ -122,3 +138,31 @@ def test_claim_verdicts_follow_the_intervals():
     assert verdicts["jcpl beats predictive identification in IQM on pendulum (all eval contexts)"] == "not reproduced"
     assert verdicts["predictive identification beats jcpl in IQM on mountaincar"].startswith("inconclusive")
     assert verdicts["jcpl's latents predict the context better than predictive's on cartpole"] == "reproduced"
+
+
+def test_claim_verdicts_add_the_seed_level_interval_and_name_the_variant():
+    from jcpl_jax import paper
+
+    s = {"iqm": {"jcpl-critic": {"all": (1.0, 0.95, 1.05)}, "predictive": {"all": (0.8, 0.75, 0.85)}},
+         "iqm_seed": {"jcpl-critic": {"all": (1.0, 0.7, 1.2)}, "predictive": {"all": (0.8, 0.6, 0.9)}},
+         "latent_mse": {}}
+    (claim, verdict, evidence), = paper.claims({"cartpole": s}, jcpl="jcpl-critic")
+    assert claim.startswith("jcpl-critic beats predictive")
+    assert verdict == "reproduced; seed level: inconclusive (CIs overlap)"
+    assert "seed level: jcpl-critic 1.000 [0.700, 1.200]" in evidence
+
+
+def test_ablation_tables_put_each_variant_beside_its_base_method():
+    from jcpl_jax import paper
+
+    def entry(v):
+        return {"all": (v, v - 0.1, v + 0.1)}
+
+    labels = {"jcpl": 0.5, "jcpl-critic": 1.0, "jcpl-actor": -1.0, "predictive": 0.9}
+    s = {"iqm": {l: entry(v) for l, v in labels.items()}, "iqm_seed": {l: entry(v) for l, v in labels.items()},
+         "auc": {l: {"mean": 10.0 * v} for l, v in labels.items()},
+         "latent_mse": {l: {"mean": 0.25} for l in ("jcpl", "jcpl-critic", "jcpl-actor", "predictive")}}
+    text = paper.ablation_tables({"ant": s})
+    assert "`--ablations encoder-grad`" in text
+    assert "| ant | jcpl-critic | 1.000 [0.900, 1.100] | 1.000 [0.900, 1.100] | 10.0 | 0.25 |" in text
+    assert "predictive-variant" not in text  # predictive-code was not run: no table

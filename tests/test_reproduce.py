@@ -39,12 +39,14 @@ def test_every_file_is_written(grid):
     summary = json.load(open(env / "summary.json"))
     for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
         for subset in ("interpolation", "extrapolation", "all"):
-            point, lo, hi = summary["iqm"][method][subset]
-            assert lo <= point <= hi
+            for key in ("iqm", "iqm_seed"):  # the paper's CI and the seed-level one
+                point, lo, hi = summary[key][method][subset]
+                assert lo <= point <= hi
         assert np.isfinite(summary["auc"][method]["mean"])
     assert set(summary["latent_mse"]) == {"predictive", "jcpl"}
     tables = (env / "tables.md").read_text()
-    assert "**Table 1.**" in tables and "**Table 2.**" in tables and "**Table 4.**" in tables
+    for title in ("**Table 1.**", "**Table 2.**", "**Table 2 (seed level).**", "**Table 4.**"):
+        assert title in tables
     scores = np.load(env / "train" / "scores.npz")
     assert scores["returns"].shape == (10, 10, 3)  # 5 methods x 2 seeds, 10 eval contexts, 3 episodes
 
@@ -88,3 +90,27 @@ def test_each_table_and_figure_script_runs_from_disk(grid, script, monkeypatch, 
     else:
         paths = out.split()
         assert paths and all(os.path.getsize(p) > 1000 for p in paths)
+
+
+def _run_script(script, argv, monkeypatch, capsys) -> str:
+    import runpy
+    import sys
+
+    monkeypatch.setattr(sys, "argv", [script] + argv)
+    with pytest.raises(SystemExit) as exit_info:  # the script ends with sys.exit(main())
+        runpy.run_path(os.path.join(HERE, "..", "experiments", script), run_name="__main__")
+    assert exit_info.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_results_md_sets_our_tables_beside_the_papers_with_a_verdict_per_claim(grid, monkeypatch, capsys):
+    out = _run_script("results_md.py", ["--results", str(grid), "--title", "tiny"], monkeypatch, capsys)
+    assert out.startswith("## tiny") and "all, seed-level CI" in out
+    assert "| jcpl beats predictive identification in IQM on pendulum (all eval contexts) | **" in out
+    assert "seed level:" in out and "### Ablations" not in out  # no --ablations in this grid
+
+
+def test_replicate_cis_of_a_grid_with_itself_always_overlap(grid, monkeypatch, capsys):
+    out = _run_script("replicate_cis.py", [str(grid), str(grid)], monkeypatch, capsys)
+    assert out.strip().endswith("paper's 5/5, seed-level 5/5")
+    assert out.count("| pendulum |") == 5
