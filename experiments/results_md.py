@@ -18,6 +18,8 @@ def main() -> int:
     p.add_argument("--results", required=True, help="a folder written by python -m jcpl_jax.reproduce")
     p.add_argument("--title", default="Reproduction", help="section title (say where and how it ran)")
     p.add_argument("--command", default="", help="the exact command that made the results")
+    p.add_argument("--jcpl", default="jcpl", help="the label that stands for the paper's method in the claims "
+                   "(e.g. jcpl-critic, the authors' code's variant, in an --ablations encoder-grad run)")
     args = p.parse_args()
     summaries = {e: results.read_json(os.path.join(args.results, e, "summary.json"))
                  for e in envs.REGISTRY if os.path.exists(os.path.join(args.results, e, "summary.json"))}
@@ -29,12 +31,18 @@ def main() -> int:
     if args.command:
         print(f"Command: `{args.command}`\n")
     if timings:
+        stages = {k: v for k, v in timings.items() if k != "total" and isinstance(v, (int, float))}
         print(f"Wall time of the whole grid: {timings.get('total', float('nan')):.0f} s "
-              f"(per stage: {', '.join(f'{k} {v:.0f} s' for k, v in timings.items() if k != 'total')}).\n")
+              f"(per stage: {', '.join(f'{k} {v:.0f} s' for k, v in stages.items())}).\n")
+        if "note" in timings:
+            print(f"Note on the timings: {timings['note']}\n")
     seeds = {e: max(s["seeds"].values()) for e, s in summaries.items()}
     print(f"Seeds per method: {seeds}; eval episodes per context: "
           f"{ {e: s['episodes'] for e, s in summaries.items()} }.\n")
-    print(paper.compare(summaries))
+    print(paper.compare(summaries, args.jcpl))
+    ablations = paper.ablation_tables(summaries)
+    if ablations:
+        print("\n### Ablations\n\n" + ablations)
     return 0
 
 

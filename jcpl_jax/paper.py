@@ -50,39 +50,51 @@ def _seed_interval(values, reps: int = 2000, seed: int = 0) -> tuple[float, floa
     return float(v.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def claims(summaries: dict[str, dict]) -> list[tuple[str, str, str]]:
-    """(claim, verdict, evidence) for each of the paper's claims our results can speak to."""
+def claims(summaries: dict[str, dict], jcpl: str = "jcpl") -> list[tuple[str, str, str]]:
+    """(claim, verdict, evidence) for each of the paper's claims our results can speak to.
+
+    The verdict uses the paper's CIs (seeds x episodes as runs) and, where the summaries have them,
+    adds the seed-level one (per-seed means as runs; `metrics.seed_matrix`). `jcpl` names the label
+    that stands for the paper's method (e.g. `jcpl-critic`, the authors' code's variant).
+    """
     out = []
 
-    def iqm(env, method):
-        return summaries[env]["iqm"][method]["all"]  # (point, low, high)
+    def verdict(env, better, worse):
+        v = _verdict(summaries[env]["iqm"][better]["all"][1:], summaries[env]["iqm"][worse]["all"][1:])
+        if "iqm_seed" in summaries[env]:
+            v += "; seed level: " + _verdict(summaries[env]["iqm_seed"][better]["all"][1:],
+                                            summaries[env]["iqm_seed"][worse]["all"][1:])
+        return v
 
     def line(env, a, b):
-        pa, pb = iqm(env, a), iqm(env, b)
-        return f"{env}: {a} {pa[0]:.3f} [{pa[1]:.3f}, {pa[2]:.3f}] vs {b} {pb[0]:.3f} [{pb[1]:.3f}, {pb[2]:.3f}]"
+        text = []
+        for key, name in (("iqm", ""), ("iqm_seed", "seed level: ")):
+            if key in summaries[env]:
+                pa, pb = summaries[env][key][a]["all"], summaries[env][key][b]["all"]
+                text.append(f"{name}{a} {pa[0]:.3f} [{pa[1]:.3f}, {pa[2]:.3f}] vs {b} {pb[0]:.3f} [{pb[1]:.3f}, {pb[2]:.3f}]")
+        return f"{env}: " + "; ".join(text)
 
     for env in ("cartpole", "pendulum", "ant"):
         if env in summaries:
-            out.append((f"jcpl beats predictive identification in IQM on {env} (all eval contexts)",
-                        _verdict(iqm(env, "jcpl")[1:], iqm(env, "predictive")[1:]), line(env, "jcpl", "predictive")))
+            out.append((f"{jcpl} beats predictive identification in IQM on {env} (all eval contexts)",
+                        verdict(env, jcpl, "predictive"), line(env, jcpl, "predictive")))
     if "mountaincar" in summaries:
-        env = "mountaincar"
-        out.append(("predictive identification beats jcpl in IQM on mountaincar",
-                    _verdict(iqm(env, "predictive")[1:], iqm(env, "jcpl")[1:]), line(env, "predictive", "jcpl")))
+        out.append((f"predictive identification beats {jcpl} in IQM on mountaincar",
+                    verdict("mountaincar", "predictive", jcpl), line("mountaincar", "predictive", jcpl)))
     if "ant" in summaries:
-        out.append(("explicit context is worse than jcpl on ant (IQM, all eval contexts)",
-                    _verdict(iqm("ant", "jcpl")[1:], iqm("ant", "explicit")[1:]), line("ant", "jcpl", "explicit")))
+        out.append((f"explicit context is worse than {jcpl} on ant (IQM, all eval contexts)",
+                    verdict("ant", jcpl, "explicit"), line("ant", jcpl, "explicit")))
     for env, s in summaries.items():
-        if env not in LATENT_MSE or not {"jcpl", "predictive"} <= set(s["latent_mse"]):
+        if env not in LATENT_MSE or not {jcpl, "predictive"} <= set(s["latent_mse"]):
             continue
-        j = _seed_interval(s["latent_mse"]["jcpl"]["per_seed"])
+        j = _seed_interval(s["latent_mse"][jcpl]["per_seed"])
         p = _seed_interval(s["latent_mse"]["predictive"]["per_seed"])
-        evidence = f"{env}: MSE jcpl {j[0]:.4g} [{j[1]:.4g}, {j[2]:.4g}] vs predictive {p[0]:.4g} [{p[1]:.4g}, {p[2]:.4g}]"
+        evidence = f"{env}: MSE {jcpl} {j[0]:.4g} [{j[1]:.4g}, {j[2]:.4g}] vs predictive {p[0]:.4g} [{p[1]:.4g}, {p[2]:.4g}]"
         if env == "pendulum":  # the paper: predictive's latents are (slightly) better here
-            out.append(("predictive's latents predict the context better than jcpl's on pendulum",
+            out.append((f"predictive's latents predict the context better than {jcpl}'s on pendulum",
                         _verdict((-p[2], -p[1]), (-j[2], -j[1])), evidence))
         else:
-            out.append((f"jcpl's latents predict the context better than predictive's on {env}",
+            out.append((f"{jcpl}'s latents predict the context better than predictive's on {env}",
                         _verdict((-j[2], -j[1]), (-p[2], -p[1])), evidence))
     return out
 
@@ -90,33 +102,57 @@ def claims(summaries: dict[str, dict]) -> list[tuple[str, str, str]]:
 def comparison_tables(summaries: dict[str, dict]) -> str:
     """Our Tables 1, 2 and 4 beside the paper's, as Markdown."""
     lines = ["### Table 2: IQM of normalised scores, ours [95% CI] vs the paper", "",
-             "| env | method | interpolation | extrapolation | all | paper (interp / extrap / all) |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "| env | method | interpolation | extrapolation | all | all, seed-level CI | paper (interp / extrap / all) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for env, s in summaries.items():
-        for m in ("hidden", "explicit", "predictive", "jcpl"):
-            if m not in s["iqm"]:
-                continue
+        for m in [m for m in s["iqm"] if m != "default"]:
             cells = [f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if (v := s["iqm"][m].get(k)) else ""
                      for k in ("interpolation", "extrapolation", "all")]
+            v = s.get("iqm_seed", {}).get(m, {}).get("all")
+            cells.append(f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if v else "-")
             ref = IQM.get(env, {}).get(m)
             lines.append(f"| {env} | {m} | " + " | ".join(cells) + f" | {' / '.join(f'{x:.3f}' for x in ref) if ref else '-'} |")
     lines += ["", "### Table 1: area under the training curve (ours: return x 1000 env steps; the paper's units are undefined)", "",
               "| env | method | ours (mean over seeds) | paper |", "| --- | --- | --- | --- |"]
     for env, s in summaries.items():
-        for m in ("hidden", "explicit", "predictive", "jcpl"):
-            if m in s["auc"]:
-                lines.append(f"| {env} | {m} | {s['auc'][m]['mean']:.1f} | {AUC.get(env, {}).get(m, '-')} |")
+        for m in [m for m in s["auc"] if m != "default"]:
+            lines.append(f"| {env} | {m} | {s['auc'][m]['mean']:.1f} | {AUC.get(env, {}).get(m, '-')} |")
     lines += ["", "### Table 4: random-forest MSE of the context from the latent", "",
               "| env | method | ours (mean over seeds) | paper |", "| --- | --- | --- | --- |"]
     for env, s in summaries.items():
-        for m in ("predictive", "jcpl"):
-            if m in s["latent_mse"]:
-                lines.append(f"| {env} | {m} | {s['latent_mse'][m]['mean']:.4g} | {LATENT_MSE.get(env, {}).get(m, '-')} |")
+        for m in s["latent_mse"]:
+            lines.append(f"| {env} | {m} | {s['latent_mse'][m]['mean']:.4g} | {LATENT_MSE.get(env, {}).get(m, '-')} |")
     return "\n".join(lines)
 
 
-def compare(summaries: dict[str, dict]) -> str:
+def ablation_tables(summaries: dict[str, dict]) -> str:
+    """One Markdown table per ablation of `reproduce --ablations` that the summaries hold: each
+    variant beside its base method, per env (IQM with both CIs, AUC, latent MSE)."""
+    from jcpl_jax.reproduce import ABLATIONS
+
+    out = []
+    for flag, extra in ABLATIONS.items():
+        labels = [extra[0].split("-")[0], *extra]  # e.g. jcpl, jcpl-critic, jcpl-actor
+        envs = [e for e, s in summaries.items() if all(l in s["iqm"] for l in labels)]
+        if not envs:
+            continue
+        out += [f"#### `--ablations {flag}`", "",
+                "| env | method | IQM, all [paper CI] | IQM, all [seed-level CI] | AUC | latent MSE |",
+                "| --- | --- | --- | --- | ---: | ---: |"]
+        for env in envs:
+            s = summaries[env]
+            for l in labels:
+                p, q = s["iqm"][l]["all"], s.get("iqm_seed", {}).get(l, {}).get("all")
+                seed_ci = f"{q[0]:.3f} [{q[1]:.3f}, {q[2]:.3f}]" if q else "-"
+                mse = f"{s['latent_mse'][l]['mean']:.4g}" if l in s["latent_mse"] else "-"
+                out.append(f"| {env} | {l} | {p[0]:.3f} [{p[1]:.3f}, {p[2]:.3f}] | {seed_ci} | "
+                           f"{s['auc'][l]['mean']:.1f} | {mse} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def compare(summaries: dict[str, dict], jcpl: str = "jcpl") -> str:
     """The comparison section of RESULTS.md: tables and one line per claim."""
     rows = ["| claim | verdict | evidence |", "| --- | --- | --- |"]
-    rows += [f"| {c} | **{v}** | {e} |" for c, v, e in claims(summaries)]
+    rows += [f"| {c} | **{v}** | {e} |" for c, v, e in claims(summaries, jcpl)]
     return comparison_tables(summaries) + "\n\n### The paper's claims\n\n" + "\n".join(rows)
