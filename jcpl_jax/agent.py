@@ -204,7 +204,9 @@ def make_losses(agent: AgentDef) -> Losses:
         s = agent.augment(batch.obs, batch.context, latent, method)
         mean, log_std = agent.actor.apply(actor_params, s)
         action, logp = networks.sample_action(mean, log_std, key)
-        q = jnp.min(agent.critic.apply(params.critic, s, action), 0)
+        # the critic's copy of the latent passes the actor loss's gradient only where the method says
+        s_q = agent.augment(batch.obs, batch.context, gate(latent, method.actor_through_critic), method)
+        q = jnp.min(agent.critic.apply(params.critic, s_q, action), 0)
         return jnp.mean(jnp.exp(params.log_alpha) * logp - q), jax.lax.stop_gradient(latent)
 
     def alpha_loss(log_alpha, log_prob):

@@ -53,7 +53,7 @@ class EncoderConfig:
     predictor_hidden_sizes: tuple[int, ...] = _field((8, 4), "hidden widths of the dynamics predictor")
 
 
-ENCODER_GRADS = ("both", "critic", "actor")
+ENCODER_GRADS = ("both", "critic", "actor", "policy")
 PREDICTIVE_VARIANTS = ("paper", "code")
 EXPLICIT_CONTEXTS = ("raw", "normalised")
 
@@ -71,7 +71,8 @@ class RunConfig:
     num_envs: int = _field(0, "env instances per run, a multiple of |C_train|; 0 means one per training context")
     updates_per_step: int = _field(1, "gradient updates per env step (update-to-data ratio)")
     encoder_grad: str = _field(
-        "both", "losses that train the jcpl encoder: both (Algorithm 1), critic (authors' code), actor (paper's prose)",
+        "both", "losses that train the jcpl encoder: both (Algorithm 1), critic (authors' code), actor (paper's "
+                "prose), policy (critic, plus the actor loss through the policy's input only)",
         ENCODER_GRADS)
     predictive_variant: str = _field(
         "paper", "predictive encoder: paper (trained by the prediction loss) or code (authors' frozen random encoder)",

@@ -14,7 +14,11 @@ sweep can vmap over methods as it does over seeds. All networks have the same in
 weights get zero gradient and never move (and are initialised to zero, see `agent.init`).
 
 Options where the paper and the authors' code disagree (PAPER.md):
-- `encoder_grad`: `both` (Algorithm 1, the default), `critic` (authors' code), `actor` (prose);
+- `encoder_grad`: `both` (Algorithm 1, the default), `critic` (authors' code), `actor` (prose),
+  or `policy`: the critic loss, plus the actor loss through the *policy's* copy of the latent
+  only. In `both` and `actor` the actor loss -Q(s + l, pi(s + l)) also reaches psi through the
+  critic's input l, so minimising it can move l to where Q overestimates (RESULTS.md, finding 2);
+  `policy` detaches the critic's copy;
 - `predictive_variant`: `paper` (the prediction loss trains the encoder) or `code` (the latent is
   computed under no_grad, so the encoder stays at its random initialisation);
 - `explicit_context`: `raw` (paper) or `normalised` (context / default).
@@ -38,6 +42,7 @@ VARIANTS = {
     "jcpl-both": ("jcpl", "encoder_grad", "both"),
     "jcpl-critic": ("jcpl", "encoder_grad", "critic"),
     "jcpl-actor": ("jcpl", "encoder_grad", "actor"),
+    "jcpl-policy": ("jcpl", "encoder_grad", "policy"),
     "predictive-paper": ("predictive", "predictive_variant", "paper"),
     "predictive-code": ("predictive", "predictive_variant", "code"),
     "explicit-raw": ("explicit", "explicit_context", "raw"),
@@ -65,6 +70,7 @@ class Method:
     use_latent: jax.Array  # policy/critic input includes the latent (predictive, jcpl)
     critic_trains_encoder: jax.Array  # critic loss reaches the encoder
     actor_trains_encoder: jax.Array  # actor loss reaches the encoder
+    actor_through_critic: jax.Array  # ... also through the critic's copy of the latent (not `policy`)
     train_predictor: jax.Array  # the dynamics predictor is trained (predictive)
     predictor_trains_encoder: jax.Array  # the prediction loss reaches the encoder
 
@@ -80,7 +86,7 @@ def make_method(
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
     for option, value, valid in (
-        ("encoder_grad", encoder_grad, ("both", "critic", "actor")),
+        ("encoder_grad", encoder_grad, ("both", "critic", "actor", "policy")),
         ("predictive_variant", predictive_variant, ("paper", "code")),
         ("explicit_context", explicit_context, ("raw", "normalised")),
     ):
@@ -92,8 +98,9 @@ def make_method(
         use_context=name == "explicit",
         context_scale=1.0 / contexts.default if explicit_context == "normalised" else 1.0,
         use_latent=jcpl or predictive,
-        critic_trains_encoder=jcpl and encoder_grad in ("both", "critic"),
-        actor_trains_encoder=jcpl and encoder_grad in ("both", "actor"),
+        critic_trains_encoder=jcpl and encoder_grad in ("both", "critic", "policy"),
+        actor_trains_encoder=jcpl and encoder_grad in ("both", "actor", "policy"),
+        actor_through_critic=jcpl and encoder_grad in ("both", "actor"),
         train_predictor=predictive,
         predictor_trains_encoder=predictive and predictive_variant == "paper",
     )

@@ -1,5 +1,6 @@
 """Which parameters each method's losses reach, and which never move."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,6 +41,7 @@ CASES = {  # method, options -> (critic reaches encoder, actor reaches encoder, 
     ("jcpl", ()): (True, True, False),
     ("jcpl", (("encoder_grad", "critic"),)): (True, False, False),
     ("jcpl", (("encoder_grad", "actor"),)): (False, True, False),
+    ("jcpl", (("encoder_grad", "policy"),)): (True, True, False),
 }
 
 
@@ -69,6 +71,36 @@ def test_gradient_routing(case, specialised):
     assert reached == expected
     assert _norm(g_critic) > 0 and _norm(g_actor) > 0
     assert (_norm(g_pred) > 0) == (name == "predictive")  # only predictive trains D
+
+
+@pytest.mark.parametrize("encoder_grad, through_critic", [("both", True), ("actor", True), ("policy", False)])
+def test_the_actor_loss_reaches_the_encoder_through_the_critics_input_only_where_the_option_says(
+        encoder_grad, through_critic):
+    """Oracle: the actor loss written out, with the critic's copy of the latent detached or not."""
+    method = _method("jcpl", encoder_grad=encoder_grad)
+    p = agent_lib.init(AGENT, jax.random.PRNGKey(0), method).params
+    batch, lists, valid = _data(jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
+
+    def oracle(encoder_params, through_critic=through_critic):
+        from jcpl_jax import networks
+
+        latent = AGENT.latent(encoder_params, lists, valid)
+        s_pi = AGENT.augment(batch.obs, batch.context, latent, method)
+        action, logp = networks.sample_action(*AGENT.actor.apply(p.actor, s_pi), key)
+        critic_latent = latent if through_critic else jax.lax.stop_gradient(latent)
+        q = jnp.min(AGENT.critic.apply(p.critic, AGENT.augment(batch.obs, batch.context, critic_latent, method),
+                                       action), 0)
+        return jnp.mean(jnp.exp(p.log_alpha) * logp - q)
+
+    losses = agent_lib.make_losses(AGENT)
+    (_, _), g_enc = jax.value_and_grad(losses.actor, 1, has_aux=True)(
+        p.actor, p.encoder, p, batch, lists, valid, method, key)
+    expected = jax.grad(oracle)(p.encoder)
+    chex.assert_trees_all_close(g_enc, expected, rtol=1e-5, atol=1e-7)
+    # the two routes differ here, so the check above tells them apart
+    flipped = jax.grad(lambda e: oracle(e, not through_critic))(p.encoder)
+    assert _norm(jax.tree.map(lambda a, b: a - b, expected, flipped)) > 1e-3 * _norm(expected)
 
 
 def test_policy_ignores_the_encoder_unless_the_method_uses_a_latent():

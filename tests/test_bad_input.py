@@ -73,7 +73,7 @@ TRAIN_CASES = [
     (["--hidden-sizes", "0"], "must be a positive integer"),
     (["--tau", "fast"], "not a number: 'fast'"),
     (["--num-envs", "7"], "multiple of |C_train| = 5"),
-    (["--encoder-grad", "policy"], "invalid choice: 'policy'"),
+    (["--encoder-grad", "value"], "invalid choice: 'value'"),
     (["--eval-episodes", "-1"], "--eval-episodes must be >= 0"),
     (["--checkpoint-every", "-1"], "--checkpoint-every must be >= 0"),
     (["--out", "/proc/jcpl-run"], "cannot write the run folder /proc/jcpl-run"),

@@ -114,3 +114,16 @@ def test_replicate_cis_of_a_grid_with_itself_always_overlap(grid, monkeypatch, c
     out = _run_script("replicate_cis.py", [str(grid), str(grid)], monkeypatch, capsys)
     assert out.strip().endswith("paper's 5/5, seed-level 5/5")
     assert out.count("| pendulum |") == 5
+
+
+def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypatch, capsys):
+    env = grid / "pendulum"
+    out = _run_script("score_run.py", [str(env / "train"), "--references", str(env)], monkeypatch, capsys)
+    for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
+        assert out.count(f"| {method} | ") == 3 and f"  {method}: Q estimate" in out
+    import runpy
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["score_run.py", str(grid / "missing"), "--references", str(env)])
+    with pytest.raises(SystemExit, match="score_run.py: .*missing"):
+        runpy.run_path(os.path.join(HERE, "..", "experiments", "score_run.py"), run_name="__main__")

@@ -98,7 +98,7 @@ def test_sac_learns_pendulum_at_the_default_context():
     (["--seeds", "0"], "--seeds must be positive, got 0"),
     (["--batch-size", "-3"], "--batch-size must be positive"),
     (["--num-envs", "7"], "multiple of |C_train| = 5"),
-    (["--encoder-grad", "policy"], "invalid choice: 'policy'"),
+    (["--encoder-grad", "value"], "invalid choice: 'value'"),
     (["--hidden-sizes", "0"], "must be a positive integer"),
 ])
 def test_cli_rejects_bad_input_in_one_line(tmp_path, capsys, argv, message):

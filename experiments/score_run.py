@@ -1,0 +1,54 @@
+"""Scores a `python -m jcpl_jax.train` run folder against the references of a reproduce env folder:
+normalised IQM with the paper's and the seed-level CIs, raw-return IQM, and the last training
+window's Q estimate, temperature and return (median over seeds).
+
+    python experiments/score_run.py results/cpu-ablation/cartpole-jcpl-policy --references results/paper/cartpole
+"""
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from jcpl_jax import metrics, references  # noqa: E402
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", help="a run folder with scores.npz and curves.npz")
+    p.add_argument("--references", required=True, help="an env folder of python -m jcpl_jax.reproduce (references/)")
+    args = p.parse_args()
+    try:
+        scores, curves = (np.load(os.path.join(args.run_dir, f)) for f in ("scores.npz", "curves.npz"))
+        env, contexts, interp = str(scores["env"]), scores["contexts"], scores["interpolation"].astype(bool)
+        rand = references.load(args.references, env, "random", contexts)
+        default = references.load(args.references, env, "default", contexts, int(scores["train_steps"]))
+    except (OSError, KeyError, ValueError) as err:
+        sys.exit(f"score_run.py: {err}")
+    subsets = {"interpolation": interp, "extrapolation": ~interp, "all": np.ones_like(interp)}
+    labels = scores["methods"].astype(str)
+    print(f"{env}: {args.run_dir}, references from {args.references}\n")
+    print("| method | IQM [95% CI] | " + " | ".join(subsets) + " |\n| --- | --- | --- | --- | --- |")
+    for label in dict.fromkeys(labels):
+        returns = scores["returns"][labels == label]
+        rows = {"normalised, paper CI": metrics.normalise(metrics.score_matrix(returns), rand, default),
+                "normalised, seed-level CI": metrics.normalise(metrics.seed_matrix(returns), rand, default),
+                "raw return, paper CI": metrics.score_matrix(returns)}
+        for name, matrix in rows.items():
+            iqm = metrics.iqm_intervals({label: matrix}, subsets)[label]
+            print(f"| {label} | {name} | " + " | ".join(
+                f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if (v := iqm.get(s)) else "" for s in subsets) + " |")
+    print("\nlast training window, median over seeds:")
+    run_labels = curves["methods"].astype(str)
+    for label in dict.fromkeys(run_labels):
+        last = lambda name: float(np.nanmedian(curves[name][run_labels == label, -1]))
+        ret = float(np.nanmedian(curves["episode_return"][run_labels == label, -3:]))
+        print(f"  {label}: Q estimate {last('q'):.1f}, alpha {last('alpha'):.3g}, training return {ret:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
