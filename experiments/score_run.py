@@ -28,7 +28,7 @@ def main() -> int:
         default = references.load(args.references, env, "default", contexts, int(scores["train_steps"]))
     except (OSError, KeyError, ValueError) as err:
         sys.exit(f"score_run.py: {err}")
-    subsets = {"interpolation": interp, "extrapolation": ~interp, "all": np.ones_like(interp)}
+    subsets = metrics.subset_masks(interp)
     labels = scores["methods"].astype(str)
     print(f"{env}: {args.run_dir}, references from {args.references}\n")
     print("| method | IQM [95% CI] | " + " | ".join(subsets) + " |\n| --- | --- | --- | --- | --- |")
@@ -39,8 +39,7 @@ def main() -> int:
                 "raw return, paper CI": metrics.score_matrix(returns)}
         for name, matrix in rows.items():
             iqm = metrics.iqm_intervals({label: matrix}, subsets)[label]
-            print(f"| {label} | {name} | " + " | ".join(
-                f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if (v := iqm.get(s)) else "" for s in subsets) + " |")
+            print(f"| {label} | {name} | " + " | ".join(metrics.format_interval(iqm.get(s)) for s in subsets) + " |")
     print("\nlast training window, median over seeds:")
     run_labels = curves["methods"].astype(str)
     for label in dict.fromkeys(run_labels):

@@ -21,6 +21,17 @@ import numpy as np
 SUBSETS = ("interpolation", "extrapolation", "all")
 
 
+def subset_masks(interpolation: np.ndarray) -> dict[str, np.ndarray]:
+    """[C] bool interpolation mask -> the masks of SUBSETS (interpolation, extrapolation, all)."""
+    interp = np.asarray(interpolation, bool)
+    return {"interpolation": interp, "extrapolation": ~interp, "all": np.ones_like(interp)}
+
+
+def format_interval(v, missing: str = "") -> str:
+    """(point, low, high) -> "point [low, high]" at 3 decimals; `missing` where v is None."""
+    return missing if v is None else f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]"
+
+
 def score_matrix(returns: np.ndarray) -> np.ndarray:
     """[seeds, contexts, episodes] -> [seeds * episodes, contexts] (rliable's runs x tasks)."""
     r = np.asarray(returns, np.float64)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from jcpl_jax.metrics import format_interval
+
 # Table 2: IQM of normalised scores, (interpolation, extrapolation, all)
 IQM = {
     "cartpole": {"jcpl": (1.053, 1.085, 1.030), "predictive": (1.037, 1.005, 1.017)},
@@ -71,7 +73,7 @@ def claims(summaries: dict[str, dict], jcpl: str = "jcpl") -> list[tuple[str, st
         for key, name in (("iqm", ""), ("iqm_seed", "seed level: ")):
             if key in summaries[env]:
                 pa, pb = summaries[env][key][a]["all"], summaries[env][key][b]["all"]
-                text.append(f"{name}{a} {pa[0]:.3f} [{pa[1]:.3f}, {pa[2]:.3f}] vs {b} {pb[0]:.3f} [{pb[1]:.3f}, {pb[2]:.3f}]")
+                text.append(f"{name}{a} {format_interval(pa)} vs {b} {format_interval(pb)}")
         return f"{env}: " + "; ".join(text)
 
     for env in ("cartpole", "pendulum", "ant"):
@@ -106,10 +108,8 @@ def comparison_tables(summaries: dict[str, dict]) -> str:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for env, s in summaries.items():
         for m in [m for m in s["iqm"] if m != "default"]:
-            cells = [f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if (v := s["iqm"][m].get(k)) else ""
-                     for k in ("interpolation", "extrapolation", "all")]
-            v = s.get("iqm_seed", {}).get(m, {}).get("all")
-            cells.append(f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if v else "-")
+            cells = [format_interval(s["iqm"][m].get(k)) for k in ("interpolation", "extrapolation", "all")]
+            cells.append(format_interval(s.get("iqm_seed", {}).get(m, {}).get("all"), "-"))
             ref = IQM.get(env, {}).get(m)
             lines.append(f"| {env} | {m} | " + " | ".join(cells) + f" | {' / '.join(f'{x:.3f}' for x in ref) if ref else '-'} |")
     lines += ["", "### Table 1: area under the training curve (ours: return x 1000 env steps; the paper's units are undefined)", "",
@@ -128,11 +128,12 @@ def comparison_tables(summaries: dict[str, dict]) -> str:
 def ablation_tables(summaries: dict[str, dict]) -> str:
     """One Markdown table per ablation of `reproduce --ablations` that the summaries hold: each
     variant beside its base method, per env (IQM with both CIs, AUC, latent MSE)."""
+    from jcpl_jax.methods import VARIANTS
     from jcpl_jax.reproduce import ABLATIONS
 
     out = []
     for flag, extra in ABLATIONS.items():
-        labels = [extra[0].split("-")[0], *extra]  # e.g. jcpl, jcpl-critic, jcpl-actor
+        labels = [VARIANTS[extra[0]][0], *extra]  # the base method, then its variants
         envs = [e for e, s in summaries.items() if all(l in s["iqm"] for l in labels)]
         if not envs:
             continue
@@ -142,10 +143,9 @@ def ablation_tables(summaries: dict[str, dict]) -> str:
         for env in envs:
             s = summaries[env]
             for l in labels:
-                p, q = s["iqm"][l]["all"], s.get("iqm_seed", {}).get(l, {}).get("all")
-                seed_ci = f"{q[0]:.3f} [{q[1]:.3f}, {q[2]:.3f}]" if q else "-"
+                seed_ci = format_interval(s.get("iqm_seed", {}).get(l, {}).get("all"), "-")
                 mse = f"{s['latent_mse'][l]['mean']:.4g}" if l in s["latent_mse"] else "-"
-                out.append(f"| {env} | {l} | {p[0]:.3f} [{p[1]:.3f}, {p[2]:.3f}] | {seed_ci} | "
+                out.append(f"| {env} | {l} | {format_interval(s['iqm'][l]['all'])} | {seed_ci} | "
                            f"{s['auc'][l]['mean']:.1f} | {mse} |")
         out.append("")
     return "\n".join(out)

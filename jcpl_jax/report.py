@@ -64,7 +64,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True) -> dict:
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
     normalised, rand, default = _normalised(d, env_dir)
     per_seed = {l: metrics.normalise(metrics.seed_matrix(r), rand, default) for l, r in d["returns"].items()}
-    subsets = {"interpolation": interp, "extrapolation": ~interp, "all": np.ones_like(interp)}
+    subsets = metrics.subset_masks(interp)
     intervals = metrics.iqm_intervals(normalised, subsets, reps=reps)
     seed_intervals = metrics.iqm_intervals(per_seed, subsets, reps=reps)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
@@ -182,7 +182,7 @@ def table2(summaries: list[dict], seed_level: bool = False) -> str:
             cells = []
             for sub in metrics.SUBSETS:
                 v = s[key][m].get(sub)
-                cells.append(f"{v[0]:.3f} [{v[1]:.3f}, {v[2]:.3f}]" if v else "")
+                cells.append(metrics.format_interval(v))
             lines.append(f"| {s['env']} | {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
