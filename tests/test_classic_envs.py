@@ -112,11 +112,13 @@ def _resets(name, n=4000):
 
 
 def test_pendulum_reset_follows_carl():
+    """CARL's CustomPendulum.reset: theta ~ U(-pi, pi), theta_dot ~ U(-1, 1) (both signs)."""
     s = _resets("pendulum")
     th, thdot = np.asarray(s.physics).T
-    assert th.min() >= 0 and th.max() <= np.pi and thdot.min() >= 0 and thdot.max() <= 1
-    assert abs(th.mean() - np.pi / 2) < 0.05 and abs(thdot.mean() - 0.5) < 0.02
-    assert th.max() > 3.0 and th.min() < 0.1  # spans the whole range, not gymnasium's [-pi, pi]
+    assert th.min() >= -np.pi and th.max() <= np.pi and thdot.min() >= -1 and thdot.max() <= 1
+    assert th.min() < -3.0 and th.max() > 3.0 and thdot.min() < -0.98 and thdot.max() > 0.98
+    assert abs(np.mean(th < 0) - 0.5) < 0.03 and abs(np.mean(thdot < 0) - 0.5) < 0.03  # not half the states
+    assert abs(th.std() - np.pi / np.sqrt(3)) < 0.05 and abs(thdot.std() - 1 / np.sqrt(3)) < 0.02
     np.testing.assert_allclose(np.asarray(s.obs), np.stack([np.cos(th), np.sin(th), thdot], 1), atol=1e-6)
 
 

@@ -78,7 +78,8 @@ class Pendulum:
 
     theta_ddot = 3g/(2l) sin(theta) + 3/(m l^2) u, u = 2a clipped to [-2, 2], Euler step dt;
     theta_dot clipped to [-8, 8]. Reward -(theta^2 + 0.1 theta_dot^2 + 0.001 u^2) with theta
-    normalised to [-pi, pi). Never terminates. CARL resets theta ~ U(0, pi), theta_dot ~ U(0, 1).
+    normalised to [-pi, pi). Never terminates. CARL's `CustomPendulum.reset` draws theta ~ U(-pi, pi),
+    theta_dot ~ U(-1, 1) (`uniform(-high, high)`, high = (pi, 1)), as gymnasium does.
     Observation (cos theta, sin theta, theta_dot).
     """
 
@@ -102,7 +103,7 @@ class Pendulum:
 
     def reset(self, key: jax.Array, context: jax.Array) -> EnvState:
         high = jnp.array([self.initial_angle_max, self.initial_velocity_max], jnp.float32)
-        s = jax.random.uniform(key, (2,), jnp.float32) * high
+        s = jax.random.uniform(key, (2,), jnp.float32, -high, high)  # (theta, theta_dot)
         return initial_state(s, self.observe(s))
 
     def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState:
