@@ -81,7 +81,7 @@ def env_ceiling(env_name: str, instances: list[int], steps: int) -> list[dict]:
 def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
     """Bare SAC updates: hidden method (no encoder, no predictor), random batches, vmapped seeds."""
     env = envs.make(config.env)
-    agent = agent_lib.AgentDef(env.observation_size, env.action_size, config.sac, config.encoder)
+    agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
     method = methods.make_method("hidden", env.contexts)
     static = methods.specialise(method)
     update = agent_lib.make_update(agent)

@@ -15,8 +15,12 @@ One gradient update (CleanRL's order, Algorithm 1 of the paper):
 The encoder psi has its own Adam (the paper's encoder optimiser, lr 1e-3). It takes a step after
 each loss that may train it (critic, actor, prediction), with that loss's gradient; a method's
 flags gate both the gradient (`methods.gate`) and the step itself, so a loss that must not train
-psi neither moves it nor touches its optimiser state. The temperature step uses the latent of the actor step it follows (a constant, as in CleanRL, where
-the augmented observation is fixed per batch).
+psi neither moves it nor touches its optimiser state. The temperature step uses the latent of the
+actor step it follows (a constant, as in CleanRL, where the augmented observation is fixed per batch).
+
+log pi is in the env's action units (`AgentDef.action_scale`, CleanRL's convention): for the
+pendulum, whose torque is 2a, it is log 2 lower than the unit box's, which shifts both the soft
+value and what the temperature's target -|A| means.
 """
 
 from __future__ import annotations
@@ -69,6 +73,11 @@ class AgentDef:
     action_size: int
     sac: SACConfig
     encoder_cfg: EncoderConfig
+    action_scale: float = 1.0  # the env applies action_scale * a; log pi is in those units
+
+    @classmethod
+    def for_env(cls, env, sac: SACConfig, encoder_cfg: EncoderConfig) -> "AgentDef":
+        return cls(env.observation_size, env.action_size, sac, encoder_cfg, env.action_scale)
 
     @property
     def input_size(self) -> int:
@@ -126,11 +135,15 @@ class AgentDef:
             return jnp.zeros(valid.shape + (self.encoder_cfg.latent_size,))
         return self.latent(encoder_params, lists, valid)
 
+    def policy(self, actor_params, s: jax.Array, key) -> tuple[jax.Array, jax.Array]:
+        """(action in [-1, 1], log pi in the env's action units) ~ pi(. | s) for augmented states s."""
+        mean, log_std = self.actor.apply(actor_params, s)
+        return networks.sample_action(mean, log_std, key, self.action_scale)
+
     def act(self, params: AgentParams, obs, context, lists, valid, method: Method, key) -> jax.Array:
         """A sampled action in [-1, 1] for s + [c] + [psi(lists)]."""
         latent = self.latent_for(params.encoder, lists, valid, method)
-        mean, log_std = self.actor.apply(params.actor, self.augment(obs, context, latent, method))
-        return networks.sample_action(mean, log_std, key)[0]
+        return self.policy(params.actor, self.augment(obs, context, latent, method), key)[0]
 
 
 def _fit_first_layer(params: dict, mlp: str, mask: jax.Array) -> dict:
@@ -188,8 +201,7 @@ def make_losses(agent: AgentDef) -> Losses:
         latent = agent.latent_for(encoder_params, lists, valid, method)  # (B, latent)
         s = agent.augment(batch.obs, batch.context, gate(latent, method.critic_trains_encoder), method)
         s_next = agent.augment(batch.next_obs, batch.context, jax.lax.stop_gradient(latent), method)
-        mean, log_std = agent.actor.apply(params.actor, s_next)
-        a_next, logp_next = networks.sample_action(mean, log_std, key)
+        a_next, logp_next = agent.policy(params.actor, s_next, key)
         alpha = jnp.exp(params.log_alpha)
         q_next = jnp.min(agent.critic.apply(params.critic_target, s_next, a_next), 0) - alpha * logp_next
         target_q = jax.lax.stop_gradient(batch.reward + gamma * (1.0 - batch.terminated) * q_next)
@@ -202,8 +214,7 @@ def make_losses(agent: AgentDef) -> Losses:
         if latent is None:
             latent = gate(agent.latent_for(encoder_params, lists, valid, method), method.actor_trains_encoder)
         s = agent.augment(batch.obs, batch.context, latent, method)
-        mean, log_std = agent.actor.apply(actor_params, s)
-        action, logp = networks.sample_action(mean, log_std, key)
+        action, logp = agent.policy(actor_params, s, key)
         # the critic's copy of the latent passes the actor loss's gradient only where the method says
         s_q = agent.augment(batch.obs, batch.context, gate(latent, method.actor_through_critic), method)
         q = jnp.min(agent.critic.apply(params.critic, s_q, action), 0)
@@ -274,7 +285,7 @@ def make_update(agent: AgentDef) -> Callable:
             params = params.replace(actor=actor, encoder=encoder)
             # temperature, with log pi of the updated actor on the same augmented states (CleanRL)
             s = agent.augment(batch.obs, batch.context, latent, method)
-            _, logp = networks.sample_action(*agent.actor.apply(params.actor, s), k_alpha)
+            _, logp = agent.policy(params.actor, s, k_alpha)
             a_loss, g_alpha = jax.value_and_grad(losses.alpha)(params.log_alpha, logp)
             log_alpha, opt_state = step("alpha", opt_state, params.log_alpha, g_alpha)
             params = params.replace(log_alpha=log_alpha)

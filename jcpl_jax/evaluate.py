@@ -26,7 +26,7 @@ import numpy as np
 
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import contexts as contexts_lib
-from jcpl_jax import envs, methods, networks, results
+from jcpl_jax import envs, methods, results
 from jcpl_jax.methods import Method, is_off
 from jcpl_jax.parallel import RunsAxis
 
@@ -71,8 +71,7 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
                 action = jax.random.uniform(k_act, (env.action_size,), minval=-1.0, maxval=1.0)
             else:
                 s = agent.augment(state.obs, context, latent, method)
-                mean, log_std = agent.actor.apply(params.actor, s)
-                action = networks.sample_action(mean, log_std, k_act)[0]
+                action = agent.policy(params.actor, s, k_act)[0]
             nxt = env.step(state, action, context)
             acted_on = latent
             if uses_latent:
@@ -132,7 +131,7 @@ def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int) -> Evalu
 
     env = envs.make(env_name)
     config = RunConfig(env=env_name)
-    agent = agent_lib.AgentDef(env.observation_size, env.action_size, config.sac, config.encoder)
+    agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
     method = methods.make_method("hidden", env.contexts)
     runs = len(seeds)
     params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(

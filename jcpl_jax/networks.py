@@ -6,6 +6,7 @@ U(-1/sqrt(fan_in), 1/sqrt(fan_in)), i.e. variance scaling 1/3, fan-in, uniform. 
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import flax.linen as nn
@@ -49,11 +50,15 @@ class Actor(nn.Module):
         return mean, log_std
 
 
-def sample_action(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Reparameterised tanh-Gaussian sample in [-1, 1] and its log-probability (summed over |A|).
+def sample_action(mean: jax.Array, log_std: jax.Array, key: jax.Array,
+                  action_scale: float = 1.0) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised tanh-Gaussian sample in [-1, 1] and its log-probability (summed over |A|)
+    in the env's action units.
 
-    log pi(a) = log N(x; mean, std) - sum log(1 - tanh(x)^2 + 1e-6), CleanRL's formula with
-    action scale 1.
+    The env applies action_scale * a (the pendulum's torque is 2a), so the density of the applied
+    action is that of a divided by action_scale per dimension, as CleanRL (the authors' code) has it:
+    log pi = log N(x; mean, std) - sum log(1 - tanh(x)^2 + 1e-6) - |A| log(action_scale).
+    (CleanRL writes log(action_scale (1 - tanh(x)^2) + 1e-6): the same up to where the 1e-6 sits.)
     """
     std = jnp.exp(log_std)
     noise = jax.random.normal(key, mean.shape)
@@ -61,6 +66,8 @@ def sample_action(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> tuple[
     action = jnp.tanh(x)
     log_normal = -0.5 * noise**2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
     log_prob = jnp.sum(log_normal - jnp.log(1 - action**2 + 1e-6), axis=-1)
+    if action_scale != 1.0:
+        log_prob = log_prob - mean.shape[-1] * math.log(action_scale)
     return action, log_prob
 
 

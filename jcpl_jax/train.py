@@ -138,8 +138,7 @@ class Trainer:
         self.env = envs.make(config.env)
         self.contexts = self.env.contexts
         self.budget = make_budget(config, self.contexts)
-        self.agent = agent_lib.AgentDef(self.env.observation_size, self.env.action_size,
-                                        config.sac, config.encoder)
+        self.agent = agent_lib.AgentDef.for_env(self.env, config.sac, config.encoder)
         self._update = agent_lib.make_update(self.agent)
         b = self.budget
         self.partition = jnp.arange(b.num_envs, dtype=jnp.int32) % b.num_partitions  # (N,)

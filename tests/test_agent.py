@@ -163,3 +163,31 @@ def test_unused_input_weights_stay_zero_through_training():
         state, _ = update(state, batch, lists, valid, method, jax.random.PRNGKey(i), True)
     kernel = np.asarray(state.params.critic["params"]["VmapMLP_0"]["Dense_0"]["kernel"])  # (2, in, out)
     assert np.all(kernel[:, 3:6] == 0) and np.all(kernel[:, 6] != 0)  # context+latent rows; action row
+
+
+def test_log_pi_is_in_the_envs_action_units():
+    """Pendulum's torque is 2a: log pi lies log 2 per dimension below the unit box's (CleanRL's
+    convention); the other envs act in [-1, 1] and keep the unit box's log pi."""
+    import dataclasses
+    import math
+
+    import gymnasium
+
+    from jcpl_jax import envs
+
+    pendulum = envs.make("pendulum")
+    assert pendulum.action_scale == float(gymnasium.make("Pendulum-v1").action_space.high[0]) == 2.0
+    assert envs.make("mountaincar").action_scale == float(
+        gymnasium.make("MountainCarContinuous-v0").action_space.high[0]) == 1.0
+    assert envs.make("cartpole").action_scale == 1.0  # CARL's continuous cart-pole: a in [-1, 1]
+    assert envs.make("ant").action_scale == 1.0  # brax's ctrl range
+    unit = agent_lib.AgentDef.for_env(envs.make("cartpole"), AGENT.sac, AGENT.encoder_cfg)
+    scaled = dataclasses.replace(unit, action_scale=pendulum.action_scale)
+    actor = unit.actor.init(jax.random.PRNGKey(0), jnp.zeros((1, unit.input_size)))
+    s = jax.random.normal(jax.random.PRNGKey(1), (64, unit.input_size))
+    a_unit, logp_unit = unit.policy(actor, s, jax.random.PRNGKey(2))
+    a_env, logp_env = scaled.policy(actor, s, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(a_unit, a_env)  # the same sample in [-1, 1]
+    np.testing.assert_allclose(logp_env - logp_unit, -math.log(2.0), rtol=0, atol=2e-6)
+    np.testing.assert_array_equal(logp_unit, agent_lib.networks.sample_action(
+        *unit.actor.apply(actor, s), jax.random.PRNGKey(2))[1])  # scale 1: exactly the unit box

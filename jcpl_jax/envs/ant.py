@@ -48,6 +48,7 @@ class Ant:
 
     name = "ant"
     episode_length = 1000
+    action_scale = 1.0  # brax's ant: ctrl in [-1, 1], the motors' gear does the rest
     contexts: ContextSet = CONTEXT_SETS["ant"]
     physics_uses_context = True
 

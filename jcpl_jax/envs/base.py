@@ -76,6 +76,7 @@ class ContextualEnv(Protocol):
     name: str
     observation_size: int
     action_size: int
+    action_scale: float  # the env's own action space is action_scale * [-1, 1] (log pi's units)
     episode_length: int
     contexts: ContextSet  # the paper's context sets and the default context
 

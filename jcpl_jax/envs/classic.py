@@ -3,7 +3,9 @@
 Each copies gymnasium's dynamics line by line (float32 here, float64 there), with CARL's resets
 and defaults, and takes its context feature as an argument instead of an attribute. Actions are
 in [-1, 1]^|A| for every env; each env scales its own (the pendulum's torque is 2a, the
-cart's force 10a, the car's force a * power). `tests/test_classic_envs.py` checks each against
+cart's force 10a, the car's force a * power). `action_scale` is the factor between a and the
+env's own action space (gymnasium's Box): 2 for the pendulum's torque, 1 for the cart (CARL's
+continuous cart-pole acts in [-1, 1]) and the car; SAC's log pi is in those units (`agent`). `tests/test_classic_envs.py` checks each against
 gymnasium on identical states and actions.
 """
 
@@ -31,6 +33,7 @@ class CartPole:
     name: str = "cartpole"
     observation_size: int = 4
     action_size: int = 1
+    action_scale: float = 1.0  # CARL's continuous cart-pole: action in [-1, 1], force_mag * a
     episode_length: int = 200
     contexts: ContextSet = CONTEXT_SETS["cartpole"]
     gravity: float = 9.8
@@ -86,6 +89,7 @@ class Pendulum:
     name: str = "pendulum"
     observation_size: int = 3
     action_size: int = 1
+    action_scale: float = 2.0  # gymnasium's Box(-max_torque, max_torque): the torque is 2a
     episode_length: int = 200
     contexts: ContextSet = CONTEXT_SETS["pendulum"]
     g: float = 10.0
@@ -130,6 +134,7 @@ class MountainCar:
     name: str = "mountaincar"
     observation_size: int = 2
     action_size: int = 1
+    action_scale: float = 1.0  # gymnasium's Box(-1, 1)
     episode_length: int = 999
     contexts: ContextSet = CONTEXT_SETS["mountaincar"]
     min_position: float = -1.2
