@@ -6,7 +6,9 @@ l = psi(list) the mean of their embeddings, the *augmented state* s + [c] + [l] 
 One gradient update (CleanRL's order, Algorithm 1 of the paper):
 1. critic: y = r + gamma (1 - terminated) (min_i Qtarget_i(s' + l, a') - alpha log pi(a'|s' + l)),
    a' ~ pi(s' + l) with l detached on the s' side; loss sum_i mean (Q_i(s + l, a) - y)^2;
-2. predictor (predictive): mean (D(s, a, l) - s')^2;
+2. predictor (predictive, `concurrent` and `code`): mean (D(s, a, l) - s')^2; in the paper's
+   `two-phase` variant psi and D are instead fitted on the warm-up transitions (`make_identify`,
+   called by the compiled warm-up) and stay frozen in every update;
 3. on every `policy_frequency`-th update, `policy_frequency` actor steps, each
    loss mean(alpha log pi(a|s + l) - min_i Q_i(s + l, a)), a ~ pi(s + l), followed by a
    temperature step on -(log alpha (log pi + target_entropy)), log pi from the updated actor;
@@ -26,6 +28,7 @@ value and what the temperature's target -|A| means.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, NamedTuple
 
@@ -224,10 +227,11 @@ def make_losses(agent: AgentDef) -> Losses:
         return -jnp.mean(jnp.exp(log_alpha) * jax.lax.stop_gradient(log_prob + agent.target_entropy))
 
     def predictor_loss(predictor_params, encoder_params, batch: Transition, lists: Transition,
-                       valid, method: Method):
-        latent = gate(agent.latent(encoder_params, lists, valid), method.predictor_trains_encoder)
+                       valid, trains_encoder):
+        """Next-state MSE of D(s, a, l); `trains_encoder` (a method flag) gates its gradient to psi."""
+        latent = gate(agent.latent(encoder_params, lists, valid), trains_encoder)
         predicted = agent.predictor.apply(predictor_params, batch.obs, batch.action, latent)
-        return method.train_predictor * jnp.mean((predicted - batch.next_obs) ** 2)
+        return jnp.mean((predicted - batch.next_obs) ** 2)
 
     return Losses(critic_loss, actor_loss, alpha_loss, predictor_loss)
 
@@ -243,6 +247,41 @@ class UpdateMetrics(NamedTuple):
     actor_steps: jax.Array  # actor steps taken in this update (0 or policy_frequency)
 
 
+def _step(opts, name, opt_state: AgentOptState, params, grads):
+    """One optimiser step of `name` ("actor", "critic", ...) -> (params, opt_state)."""
+    updates, new_state = opts[name].update(grads, getattr(opt_state, name), params)
+    return optax.apply_updates(params, updates), opt_state.replace(**{name: new_state})
+
+
+def _gated_step(opts, name, flag, opt_state: AgentOptState, params, grads):
+    """An optimiser step that happens only where `flag` is 1 (skipped if statically 0)."""
+    if is_off(flag):
+        return params, opt_state
+    new_params, new_opt = _step(opts, name, opt_state, params, grads)
+    if isinstance(flag, float):
+        return new_params, new_opt
+    keep = lambda new, old: jnp.where(flag > 0, new, old)
+    return jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_opt, opt_state)
+
+
+def make_identify(agent: AgentDef) -> Callable:
+    """`identify(state, batch, lists, valid, method) -> (state, prediction loss)`: one gradient step
+    of the two-phase predictive fit (psi and D on the prediction loss), where `method.identify_first`."""
+    loss_fn = make_losses(agent).predictor
+    opts = agent.optimisers()
+
+    def identify(state: AgentState, batch: Transition, lists: Transition, valid, method: Method):
+        params, opt_state = state.params, state.opt_state
+        loss, (g_pred, g_enc) = jax.value_and_grad(loss_fn, (0, 1))(
+            params.predictor, params.encoder, batch, lists, valid, method.identify_first)
+        predictor, opt_state = _gated_step(opts, "predictor", method.identify_first, opt_state,
+                                           params.predictor, g_pred)
+        encoder, opt_state = _gated_step(opts, "encoder", method.identify_first, opt_state, params.encoder, g_enc)
+        return AgentState(params.replace(predictor=predictor, encoder=encoder), opt_state), loss
+
+    return identify
+
+
 def make_update(agent: AgentDef) -> Callable:
     """`update(state, batch, lists, valid, method, key, actor_step) -> (state, UpdateMetrics)`.
 
@@ -253,20 +292,8 @@ def make_update(agent: AgentDef) -> Callable:
     losses = make_losses(agent)
     opts = agent.optimisers()
     freq = agent.sac.policy_frequency
-
-    def step(name, opt_state: AgentOptState, params, grads):
-        updates, new_state = opts[name].update(grads, getattr(opt_state, name), params)
-        return optax.apply_updates(params, updates), opt_state.replace(**{name: new_state})
-
-    def gated_step(name, flag, opt_state: AgentOptState, params, grads):
-        """An optimiser step that happens only where `flag` is 1 (skipped if statically 0)."""
-        if is_off(flag):
-            return params, opt_state
-        new_params, new_opt = step(name, opt_state, params, grads)
-        if isinstance(flag, float):
-            return new_params, new_opt
-        keep = lambda new, old: jnp.where(flag > 0, new, old)
-        return jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_opt, opt_state)
+    step = functools.partial(_step, opts)
+    gated_step = functools.partial(_gated_step, opts)
 
     def actor_steps(state: AgentState, batch, lists, valid, method, key):
         # When the actor loss cannot train the encoder, the latent is the same for every actor
@@ -311,7 +338,8 @@ def make_update(agent: AgentDef) -> Callable:
         p_loss = jnp.zeros(())
         if not is_off(method.train_predictor):
             p_loss, (g_pred, g_enc) = jax.value_and_grad(losses.predictor, (0, 1))(
-                params.predictor, params.encoder, batch, lists, valid, method)
+                params.predictor, params.encoder, batch, lists, valid, method.predictor_trains_encoder)
+            p_loss = method.train_predictor * p_loss  # 0 for the methods that train no predictor
             predictor, opt_state = gated_step("predictor", method.train_predictor, opt_state,
                                               params.predictor, g_pred)
             encoder, opt_state = gated_step("encoder", method.predictor_trains_encoder, opt_state,

@@ -51,10 +51,13 @@ class EncoderConfig:
     context_list_size: int = _field(20, "h: transitions per context list (mean of their embeddings)")
     encoder_lr: float = _field(1e-3, "encoder and predictor Adam learning rate")
     predictor_hidden_sizes: tuple[int, ...] = _field((8, 4), "hidden widths of the dynamics predictor")
+    identification_steps: int = _field(
+        5000, "predictive two-phase: gradient steps that fit psi and D on the warm-up transitions before they "
+              "are frozen (one per warm-up transition at the paper's budget)")
 
 
 ENCODER_GRADS = ("both", "critic", "actor", "policy")
-PREDICTIVE_VARIANTS = ("paper", "code")
+PREDICTIVE_VARIANTS = ("two-phase", "concurrent", "code")
 EXPLICIT_CONTEXTS = ("raw", "normalised")
 
 
@@ -75,7 +78,9 @@ class RunConfig:
                 "prose), policy (critic, plus the actor loss through the policy's input only)",
         ENCODER_GRADS)
     predictive_variant: str = _field(
-        "paper", "predictive encoder: paper (trained by the prediction loss) or code (authors' frozen random encoder)",
+        "two-phase", "predictive encoder: two-phase (the paper, section 3.1: psi and D fitted on the warm-up "
+                     "transitions, then frozen), concurrent (trained by the prediction loss alongside the policy) "
+                     "or code (the authors' frozen random encoder)",
         PREDICTIVE_VARIANTS)
     explicit_context: str = _field(
         "raw", "context value fed to the explicit method: raw (paper) or normalised by the default",

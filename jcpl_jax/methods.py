@@ -4,7 +4,8 @@
 | ------------ | ------------------------------------ | ------------------------------------------------------ |
 | `hidden`     | obs                                  | - (domain randomisation; lower bound)                  |
 | `explicit`   | obs + true context value             | - (upper bound)                                        |
-| `predictive` | obs + stop_gradient(latent)          | next-state prediction loss of D(s, a, latent) -> s'    |
+| `predictive` | obs + stop_gradient(latent)          | next-state prediction loss of D(s, a, latent) -> s',   |
+|              |                                      | fitted before learning, then frozen (two-phase)        |
 | `jcpl`       | obs + latent                         | the RL losses: critic and actor (`--encoder-grad`)     |
 | `default`    | obs                                  | - (trained on the default context only; a reference)   |
 
@@ -19,8 +20,11 @@ Options where the paper and the authors' code disagree (PAPER.md):
   only. In `both` and `actor` the actor loss -Q(s + l, pi(s + l)) also reaches psi through the
   critic's input l, so minimising it can move l to where Q overestimates (RESULTS.md, finding 2);
   `policy` detaches the critic's copy;
-- `predictive_variant`: `paper` (the prediction loss trains the encoder) or `code` (the latent is
-  computed under no_grad, so the encoder stays at its random initialisation);
+- `predictive_variant`: `two-phase` (the paper's section 3.1 and Figure 2: psi and D are fitted
+  on the warm-up transitions for `identification_steps` gradient steps inside the compiled
+  warm-up, then frozen while the policy learns), `concurrent` (the prediction loss trains psi
+  and D alongside the policy, every update) or `code` (the authors' code: D is trained but the
+  latent is computed under no_grad, so the encoder stays at its random initialisation);
 - `explicit_context`: `raw` (paper) or `normalised` (context / default).
 """
 
@@ -31,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jcpl_jax.config import ENCODER_GRADS, EXPLICIT_CONTEXTS, PREDICTIVE_VARIANTS
 from jcpl_jax.contexts import ContextSet
 
 METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
@@ -43,7 +48,8 @@ VARIANTS = {
     "jcpl-critic": ("jcpl", "encoder_grad", "critic"),
     "jcpl-actor": ("jcpl", "encoder_grad", "actor"),
     "jcpl-policy": ("jcpl", "encoder_grad", "policy"),
-    "predictive-paper": ("predictive", "predictive_variant", "paper"),
+    "predictive-two-phase": ("predictive", "predictive_variant", "two-phase"),
+    "predictive-concurrent": ("predictive", "predictive_variant", "concurrent"),
     "predictive-code": ("predictive", "predictive_variant", "code"),
     "explicit-raw": ("explicit", "explicit_context", "raw"),
     "explicit-normalised": ("explicit", "explicit_context", "normalised"),
@@ -71,24 +77,25 @@ class Method:
     critic_trains_encoder: jax.Array  # critic loss reaches the encoder
     actor_trains_encoder: jax.Array  # actor loss reaches the encoder
     actor_through_critic: jax.Array  # ... also through the critic's copy of the latent (not `policy`)
-    train_predictor: jax.Array  # the dynamics predictor is trained (predictive)
-    predictor_trains_encoder: jax.Array  # the prediction loss reaches the encoder
+    train_predictor: jax.Array  # the dynamics predictor is trained while the policy learns
+    predictor_trains_encoder: jax.Array  # ... and that prediction loss reaches the encoder
+    identify_first: jax.Array  # psi and D are fitted in the warm-up, then frozen (two-phase)
 
 
 def make_method(
     name: str,
     contexts: ContextSet,
     encoder_grad: str = "both",
-    predictive_variant: str = "paper",
+    predictive_variant: str = "two-phase",
     explicit_context: str = "raw",
 ) -> Method:
     """The flags of method `name`; unknown names or options raise ValueError listing the valid ones."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
     for option, value, valid in (
-        ("encoder_grad", encoder_grad, ("both", "critic", "actor", "policy")),
-        ("predictive_variant", predictive_variant, ("paper", "code")),
-        ("explicit_context", explicit_context, ("raw", "normalised")),
+        ("encoder_grad", encoder_grad, ENCODER_GRADS),
+        ("predictive_variant", predictive_variant, PREDICTIVE_VARIANTS),
+        ("explicit_context", explicit_context, EXPLICIT_CONTEXTS),
     ):
         if value not in valid:
             raise ValueError(f"unknown {option} {value!r}; valid: {', '.join(valid)}")
@@ -101,8 +108,9 @@ def make_method(
         critic_trains_encoder=jcpl and encoder_grad in ("both", "critic", "policy"),
         actor_trains_encoder=jcpl and encoder_grad in ("both", "actor", "policy"),
         actor_through_critic=jcpl and encoder_grad in ("both", "actor"),
-        train_predictor=predictive,
-        predictor_trains_encoder=predictive and predictive_variant == "paper",
+        train_predictor=predictive and predictive_variant in ("concurrent", "code"),
+        predictor_trains_encoder=predictive and predictive_variant == "concurrent",
+        identify_first=predictive and predictive_variant == "two-phase",
     )
     return Method(**{k: jnp.asarray(v, jnp.float32) for k, v in flags.items()})
 

@@ -180,6 +180,17 @@ def learning_curves(metrics, num_envs: int, warmup_iters: int, log_every: int) -
     return curves
 
 
+def identification_curve(loss: np.ndarray, window: int = 100) -> dict[str, np.ndarray]:
+    """The two-phase predictive fit's prediction loss [R, steps] as means over windows of `window`
+    gradient steps: `identification_step` [W] (steps at each window's end), `identification_loss` [R, W]."""
+    loss = np.asarray(loss, np.float64)
+    starts = np.arange(0, loss.shape[1], window)
+    ends = np.minimum(starts + window, loss.shape[1])
+    means = np.stack([loss[:, a:e].mean(1) for a, e in zip(starts, ends)], 1) if starts.size else \
+        np.zeros((loss.shape[0], 0))
+    return {"identification_step": ends, "identification_loss": means}
+
+
 def final_return(metrics, fraction: float = 0.1) -> np.ndarray:
     """[R] mean return of the episodes that ended in the last `fraction` of each run."""
     done = np.asarray(metrics.episode_done, np.float64)

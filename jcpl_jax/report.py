@@ -46,7 +46,7 @@ def load_env(env_dir: str) -> dict:
         train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
         latents=group_by_label(latents, labels), step=curves["step"],
         curves={name: group_by_label(curves[name], curves["methods"]) for name in curves
-                if name not in ("step", "methods", "seeds")},
+                if name not in ("step", "methods", "seeds", "identification_step")},
     )
 
 

@@ -110,6 +110,7 @@ def write_training(out: str, config, sweep, result) -> dict:
     """Writes `curves.npz` and `summary.json` of a finished sweep; returns the summary."""
     b = result.budget
     curves = metrics.learning_curves(result.metrics, b.num_envs, b.warmup_iters, config.log_every)
+    curves.update(metrics.identification_curve(result.identification_loss))
     write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.labels),
               seeds=np.array(sweep.seeds), **curves)
     final = metrics.final_return(result.metrics)

@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -144,13 +144,22 @@ def _recent_return(metrics: IterationMetrics, upto: int) -> float:
     return float(np.sum(metrics.episode_return[:, t] * done) / np.sum(done))
 
 
-def abstract_records(trainer: Trainer, runs: int) -> IterationMetrics:
-    """Shapes of a sweep's full per-iteration metrics, [runs, iterations, ...] (padding included)."""
+class Records(NamedTuple):
+    """What a sweep has recorded so far, on the host (and in every checkpoint)."""
+
+    iterations: IterationMetrics  # [runs, iterations, ...] per-iteration metrics
+    identification_loss: np.ndarray  # [runs, identification_steps] two-phase predictive fit (0: other methods)
+
+
+def abstract_records(trainer: Trainer, runs: int) -> Records:
+    """Shapes of a sweep's full records (padding included)."""
     it, n = trainer.budget.iterations, trainer.budget.num_envs
     f32 = lambda *shape: jax.ShapeDtypeStruct((runs, it) + shape, jnp.float32)
     update = agent_lib.UpdateMetrics(*([f32()] * len(agent_lib.UpdateMetrics._fields)))
-    return IterationMetrics(f32(n), jax.ShapeDtypeStruct((runs, it, n), jnp.int32),
-                            jax.ShapeDtypeStruct((runs, it, n), jnp.bool_), update)
+    iterations = IterationMetrics(f32(n), jax.ShapeDtypeStruct((runs, it, n), jnp.int32),
+                                  jax.ShapeDtypeStruct((runs, it, n), jnp.bool_), update)
+    steps = trainer.config.encoder.identification_steps
+    return Records(iterations, jax.ShapeDtypeStruct((runs, steps), jnp.float32))
 
 
 def _store(records: IterationMetrics, chunk: IterationMetrics, at: int, n: int) -> None:
@@ -216,6 +225,7 @@ class _Signals:
 class SweepResult:
     state: RunState  # final state of every run, padding included (on device)
     metrics: IterationMetrics  # host arrays, [runs, iterations, ...], real runs only
+    identification_loss: np.ndarray  # [runs, identification_steps], real runs only
     budget: Budget
     timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
 
@@ -225,14 +235,19 @@ class Resumed:
     """Where a sweep stands in a checkpoint: state, records and learning iterations done."""
 
     state: RunState
-    records: IterationMetrics
+    records: Records
     learn_iters_done: int
 
 
-def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer) -> Resumed:
+def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer,
+                       step: int | None = None) -> Resumed:
     """The newest readable checkpoint of `sweep` (falling back to the one before if the newest is
-    damaged); raises ValueError if none can be read."""
+    damaged), or checkpoint `step` (learning iterations done); raises ValueError if none can be read."""
     steps = sorted(checkpointer.all_steps(), reverse=True)
+    if step is not None:
+        if step not in steps:
+            raise ValueError(f"{checkpointer.directory} holds no checkpoint {step} (it holds {sorted(steps)})")
+        steps = [step]
     if not steps:
         raise ValueError(f"{checkpointer.directory} holds no checkpoint")
     abstract = trainer.runs.abstract(jax.eval_shape(trainer.init, *init_inputs(trainer, sweep)))
@@ -290,12 +305,13 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
         warm = trainer.warmup.lower(state).compile()
         timings["compile_warmup"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        state, m = warm(state)
-        _store(records, trainer.runs.host(m), 0, b.warmup_iters)
+        state, (m, identification_loss) = warm(state)
+        _store(records.iterations, trainer.runs.host(m), 0, b.warmup_iters)
+        records.identification_loss[:] = trainer.runs.host(identification_loss)
         timings["warmup"] = time.perf_counter() - t0
         done = 0
         save(0, state, records)
-    bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records, b.warmup_iters + done), 0.0)
+    bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records.iterations, b.warmup_iters + done), 0.0)
 
     t0 = time.perf_counter()
     learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(0)).compile()
@@ -307,20 +323,20 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
             state, m = learn(state, jnp.int32(start), jnp.int32(n))
             m = trainer.runs.host(m)
             at = b.warmup_iters + start
-            _store(records, m, at, n)
+            _store(records.iterations, m, at, n)
             steps = (at + n) * b.num_envs
             if check:  # before saving: the last checkpoint stays a good one
                 check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n, steps)
             finished = start + n == b.learn_iters
             if finished or signals.received or (every and (start + n) // every > start // every):
                 save(start + n, state, records)
-            bar.show(steps, _recent_return(records, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
+            bar.show(steps, _recent_return(records.iterations, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
                      final=finished)
             if signals.received and not finished:
                 raise Interrupted(signals.received, steps)
     timings["learn"] = time.perf_counter() - t0
     real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
-    return SweepResult(state, real, b, timings)
+    return SweepResult(state, real.iterations, real.identification_loss, b, timings)
 
 
 def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:

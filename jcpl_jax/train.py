@@ -9,7 +9,9 @@ update per env step) is 30 000 / N iterations. Warm-up iterations act at random 
 
 Programs (pure, vmapped over the runs of a sweep and sharded over the devices, jitted once each):
 - `init(method, train_contexts, key) -> RunState`
-- `warmup(state) -> (state, metrics)`: every warm-up iteration in one `lax.scan`;
+- `warmup(state) -> (state, (metrics, identification_loss))`: every warm-up iteration in one
+  `lax.scan`, then the two-phase predictive fit of psi and D on the warm-up transitions
+  (`identification_steps` gradient steps; traced away for methods that have none);
 - `learn_chunk(state, start, n) -> (state, metrics)`: `chunk_iters` learning iterations in one
   `lax.scan`, of which the first `n` run (the last chunk may be shorter; the rest are skipped by a
   `lax.cond` on the unbatched iteration index, so no second program is compiled).
@@ -40,7 +42,7 @@ from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.contexts import ContextSet
 from jcpl_jax.envs.base import EnvState
-from jcpl_jax.methods import Method
+from jcpl_jax.methods import Method, is_off
 from jcpl_jax.parallel import RunsAxis
 
 
@@ -101,6 +103,8 @@ def make_budget(config: RunConfig, contexts: ContextSet) -> Budget:
     if config.eval_episodes < 0:
         raise ValueError(f"--eval-episodes must be >= 0, got {config.eval_episodes}")
     sac, enc = config.sac, config.encoder
+    if enc.identification_steps < 0:
+        raise ValueError(f"--identification-steps must be >= 0, got {enc.identification_steps}")
     for name, value in (("batch_size", sac.batch_size), ("replay_size", sac.replay_size),
                         ("policy_frequency", sac.policy_frequency), ("latent_size", enc.latent_size),
                         ("context_list_size", enc.context_list_size)):
@@ -140,6 +144,7 @@ class Trainer:
         self.budget = make_budget(config, self.contexts)
         self.agent = agent_lib.AgentDef.for_env(self.env, config.sac, config.encoder)
         self._update = agent_lib.make_update(self.agent)
+        self._identify = agent_lib.make_identify(self.agent)
         b = self.budget
         self.partition = jnp.arange(b.num_envs, dtype=jnp.int32) % b.num_partitions  # (N,)
         self.traces = collections.Counter()  # how often each program was traced (tests assert 1)
@@ -186,9 +191,35 @@ class Trainer:
         state, episodes = self._env_step(state.replace(key=key), action, k_env)
         return state, IterationMetrics(*episodes, self._zero_update_metrics())
 
-    def _warmup(self, state: RunState) -> tuple[RunState, IterationMetrics]:
+    def _warmup(self, state: RunState) -> tuple[RunState, tuple[IterationMetrics, jax.Array]]:
         self.traces["warmup"] += 1
-        return jax.lax.scan(self._warmup_iteration, state, None, length=self.budget.warmup_iters)
+        state, metrics = jax.lax.scan(self._warmup_iteration, state, None, length=self.budget.warmup_iters)
+        state, identification_loss = self._identification(state)
+        return state, (metrics, identification_loss)
+
+    def _identification(self, state: RunState) -> tuple[RunState, jax.Array]:
+        """Two-phase predictive identification (the paper's section 3.1): psi and D fitted on the
+        warm-up transitions, batches as in learning; -> (state, (identification_steps,) losses).
+
+        The key is split whatever the method, so a traced sweep and a specialised program give a
+        run the same random streams.
+        """
+        steps = self.config.encoder.identification_steps
+        key, k_fit = jax.random.split(state.key)
+        state = state.replace(key=key)
+        method = self._method(state)
+        if steps == 0 or is_off(method.identify_first):
+            return state, jnp.zeros((steps,), jnp.float32)
+        h, b = self.config.encoder.context_list_size, self.config.sac.batch_size
+
+        def one(agent_state, key):
+            k_batch, k_lists = jax.random.split(key)
+            batch, partition = replay.sample(state.buffer, k_batch, b)
+            lists, valid = replay.sample_context(state.buffer, k_lists, partition, h)
+            return self._identify(agent_state, batch, lists, valid, method)
+
+        agent_state, loss = jax.lax.scan(one, state.agent, jax.random.split(k_fit, steps))
+        return state.replace(agent=agent_state), loss * method.identify_first
 
     def _learn_iteration(self, state: RunState, iteration: jax.Array) -> tuple[RunState, IterationMetrics]:
         """Algorithm 1, one env step of every instance and its gradient updates.

@@ -36,7 +36,8 @@ CASES = {  # method, options -> (critic reaches encoder, actor reaches encoder, 
     ("hidden", ()): (False, False, False),
     ("default", ()): (False, False, False),
     ("explicit", ()): (False, False, False),
-    ("predictive", ()): (False, False, True),
+    ("predictive", ()): (False, False, False),  # two-phase: psi is frozen while the policy learns
+    ("predictive", (("predictive_variant", "concurrent"),)): (False, False, True),
     ("predictive", (("predictive_variant", "code"),)): (False, False, False),
     ("jcpl", ()): (True, True, False),
     ("jcpl", (("encoder_grad", "critic"),)): (True, False, False),
@@ -65,12 +66,12 @@ def test_gradient_routing(case, specialised):
         p.critic, p.encoder, p, batch, lists, valid, method, key)
     (_, _), (g_actor, g_enc_actor) = jax.value_and_grad(losses.actor, (0, 1), has_aux=True)(
         p.actor, p.encoder, p, batch, lists, valid, method, key)
-    g_pred, g_enc_pred = jax.grad(losses.predictor, (0, 1))(p.predictor, p.encoder, batch, lists, valid, method)
+    g_pred, g_enc_pred = jax.grad(losses.predictor, (0, 1))(p.predictor, p.encoder, batch, lists, valid,
+                                                            method.predictor_trains_encoder)
     expected = CASES[case]
     reached = tuple(_norm(g) > 0 for g in (g_enc_critic, g_enc_actor, g_enc_pred))
     assert reached == expected
-    assert _norm(g_critic) > 0 and _norm(g_actor) > 0
-    assert (_norm(g_pred) > 0) == (name == "predictive")  # only predictive trains D
+    assert _norm(g_critic) > 0 and _norm(g_actor) > 0 and _norm(g_pred) > 0
 
 
 @pytest.mark.parametrize("encoder_grad, through_critic", [("both", True), ("actor", True), ("policy", False)])
@@ -134,13 +135,18 @@ def test_unused_inputs_start_at_zero_and_used_ones_at_the_true_fan_in():
         assert bound * 0.9 < np.abs(np.asarray(kernel)).max() <= bound, name
 
 
-@pytest.mark.parametrize("name, moving", [
-    ("hidden", {"actor", "critic", "critic_target", "log_alpha"}),
-    ("jcpl", {"actor", "critic", "critic_target", "log_alpha", "encoder"}),
-    ("predictive", {"actor", "critic", "critic_target", "log_alpha", "encoder", "predictor"}),
-])
-def test_update_moves_only_what_the_method_trains(name, moving):
-    method = _method(name)  # traced flags: the shared program of a mixed sweep
+SAC = {"actor", "critic", "critic_target", "log_alpha"}
+
+
+@pytest.mark.parametrize("name, options, moving", [
+    ("hidden", {}, SAC),
+    ("jcpl", {}, SAC | {"encoder"}),
+    ("predictive", {}, SAC),  # two-phase: psi and D were fitted in the warm-up and stay frozen
+    ("predictive", {"predictive_variant": "concurrent"}, SAC | {"encoder", "predictor"}),
+    ("predictive", {"predictive_variant": "code"}, SAC | {"predictor"}),  # psi stays random
+], ids=["hidden", "jcpl", "predictive-two-phase", "predictive-concurrent", "predictive-code"])
+def test_update_moves_only_what_the_method_trains(name, options, moving):
+    method = _method(name, **options)  # traced flags: the shared program of a mixed sweep
     state = agent_lib.init(AGENT, jax.random.PRNGKey(0), method)
     update = jax.jit(agent_lib.make_update(AGENT))
     new = state

@@ -149,4 +149,4 @@ def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored.state)):
         assert a.shape == b.shape
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(restored.records.episode_return, records.episode_return)
+    np.testing.assert_array_equal(restored.records.iterations.episode_return, records.iterations.episode_return)

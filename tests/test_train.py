@@ -135,3 +135,44 @@ def test_cli_writes_a_run_folder(tmp_path):
     assert curves["episode_return"].shape == (2, 5) and curves["step"].tolist() == [100, 200, 300, 400, 500]
     summary = json.load(open(out / "summary.json"))
     assert summary["env_steps_per_run"] == 500 and len(summary["final_return_per_run"]) == 2
+
+
+def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp_path):
+    """The paper's predictive identification (section 3.1): psi and D learn the prediction task on
+    the warm-up transitions, then stay fixed while the policy learns."""
+    from jcpl_jax import agent as agent_lib
+    from jcpl_jax import buffer as replay
+    from jcpl_jax.checkpoint import Checkpointer
+
+    config = RunConfig(**{**TINY.__dict__, "method": "predictive",
+                          "encoder": EncoderConfig(context_list_size=4, identification_steps=400)})
+    assert config.predictive_variant == "two-phase"  # the default
+    trainer, sweep, _ = _run(config, ["predictive"], [0])  # compiles the programs
+    fresh = trainer.init(*sweep_lib.init_inputs(trainer, sweep)).agent.params
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    result = sweep_lib.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer)
+    after_warmup = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer, step=0)
+    assert checkpointer.all_steps() == [0, trainer.budget.learn_iters]
+    warm, final = after_warmup.state.agent.params, result.state.agent.params
+    for name in ("encoder", "predictor"):
+        moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(getattr(fresh, name)),
+                                                         jax.tree.leaves(getattr(warm, name)))]
+        assert all(moved), f"{name} was not fitted in the warm-up"
+        for a, b in zip(jax.tree.leaves(getattr(warm, name)), jax.tree.leaves(getattr(final, name))):
+            np.testing.assert_array_equal(a, b, err_msg=f"{name} moved after the warm-up")
+    assert not np.array_equal(warm.actor["params"]["MLP_0"]["Dense_0"]["kernel"],
+                              final.actor["params"]["MLP_0"]["Dense_0"]["kernel"])  # the policy learned
+    # the prediction loss on the warm-up transitions fell: the fit's own curve and a fresh batch
+    loss = result.identification_loss[0]
+    assert loss.shape == (400,) and loss[-100:].mean() < 0.95 * loss[:100].mean()  # ~0.85 here
+    buf = jax.tree.map(lambda x: x[0], after_warmup.state.buffer)
+    batch, partition = replay.sample(buf, jax.random.PRNGKey(7), 256)
+    lists, valid = replay.sample_context(buf, jax.random.PRNGKey(8), partition, 4)
+    predictor_loss = agent_lib.make_losses(trainer.agent).predictor
+    first = jax.tree.map(lambda x: x[0], fresh)
+    fitted = jax.tree.map(lambda x: x[0], warm)
+    before = predictor_loss(first.predictor, first.encoder, batch, lists, valid, 0.0)
+    after = predictor_loss(fitted.predictor, fitted.encoder, batch, lists, valid, 0.0)
+    assert after < before, (before, after)
+    curves = metrics.identification_curve(result.identification_loss)
+    assert curves["identification_loss"].shape == (1, 4) and curves["identification_step"].tolist() == [100, 200, 300, 400]
