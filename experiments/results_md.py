@@ -19,7 +19,7 @@ def main() -> int:
     p.add_argument("--title", default="Reproduction", help="section title (say where and how it ran)")
     p.add_argument("--command", default="", help="the exact command that made the results")
     p.add_argument("--jcpl", default="jcpl", help="the label that stands for the paper's method in the claims "
-                   "(e.g. jcpl-critic, the authors' code's variant, in an --ablations encoder-grad run)")
+                   "(e.g. jcpl-both, Algorithm 1 as printed, in an --ablations encoder-grad run)")
     args = p.parse_args()
     summaries = {e: results.read_json(os.path.join(args.results, e, "summary.json"))
                  for e in envs.REGISTRY if os.path.exists(os.path.join(args.results, e, "summary.json"))}

@@ -56,7 +56,7 @@ class EncoderConfig:
               "are frozen (one per warm-up transition at the paper's budget)")
 
 
-ENCODER_GRADS = ("both", "critic", "actor", "policy")
+ENCODER_GRADS = ("critic", "both", "actor", "policy")
 PREDICTIVE_VARIANTS = ("two-phase", "concurrent", "code")
 EXPLICIT_CONTEXTS = ("raw", "normalised")
 
@@ -74,8 +74,11 @@ class RunConfig:
     num_envs: int = _field(0, "env instances per run, a multiple of |C_train|; 0 means one per training context")
     updates_per_step: int = _field(1, "gradient updates per env step (update-to-data ratio)")
     encoder_grad: str = _field(
-        "both", "losses that train the jcpl encoder: both (Algorithm 1), critic (authors' code), actor (paper's "
-                "prose), policy (critic, plus the actor loss through the policy's input only)",
+        "critic", "losses that train the jcpl encoder: critic (the authors' code, which made the paper's numbers; "
+                  "the default because Algorithm 1's literal `both` lets the actor loss push the latent to where "
+                  "the critic overestimates, and diverged on Ant in every seed of our GPU grid), both (Algorithm "
+                  "1), actor (the paper's prose), policy (critic, plus the actor loss through the policy's input "
+                  "only)",
         ENCODER_GRADS)
     predictive_variant: str = _field(
         "two-phase", "predictive encoder: two-phase (the paper, section 3.1: psi and D fitted on the warm-up "

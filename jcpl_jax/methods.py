@@ -6,7 +6,7 @@
 | `explicit`   | obs + true context value             | - (upper bound)                                        |
 | `predictive` | obs + stop_gradient(latent)          | next-state prediction loss of D(s, a, latent) -> s',   |
 |              |                                      | fitted before learning, then frozen (two-phase)        |
-| `jcpl`       | obs + latent                         | the RL losses: critic and actor (`--encoder-grad`)     |
+| `jcpl`       | obs + latent                         | the RL losses: the critic's (`--encoder-grad`)         |
 | `default`    | obs                                  | - (trained on the default context only; a reference)   |
 
 A `Method` is a pytree of 0/1 floats, not a class: one update function serves every method, and a
@@ -15,9 +15,9 @@ sweep can vmap over methods as it does over seeds. All networks have the same in
 weights get zero gradient and never move (and are initialised to zero, see `agent.init`).
 
 Options where the paper and the authors' code disagree (PAPER.md):
-- `encoder_grad`: `both` (Algorithm 1, the default), `critic` (authors' code), `actor` (prose),
-  or `policy`: the critic loss, plus the actor loss through the *policy's* copy of the latent
-  only. In `both` and `actor` the actor loss -Q(s + l, pi(s + l)) also reaches psi through the
+- `encoder_grad`: `critic` (the authors' code, which made the paper's numbers: the default),
+  `both` (Algorithm 1), `actor` (prose), or `policy`: the critic loss, plus the actor loss
+  through the *policy's* copy of the latent only. In `both` and `actor` the actor loss -Q(s + l, pi(s + l)) also reaches psi through the
   critic's input l, so minimising it can move l to where Q overestimates (RESULTS.md, finding 2);
   `policy` detaches the critic's copy;
 - `predictive_variant`: `two-phase` (the paper's section 3.1 and Figure 2: psi and D are fitted
@@ -85,7 +85,7 @@ class Method:
 def make_method(
     name: str,
     contexts: ContextSet,
-    encoder_grad: str = "both",
+    encoder_grad: str = "critic",
     predictive_variant: str = "two-phase",
     explicit_context: str = "raw",
 ) -> Method:

@@ -57,7 +57,7 @@ def claims(summaries: dict[str, dict], jcpl: str = "jcpl") -> list[tuple[str, st
 
     The verdict uses the paper's CIs (seeds x episodes as runs) and, where the summaries have them,
     adds the seed-level one (per-seed means as runs; `metrics.seed_matrix`). `jcpl` names the label
-    that stands for the paper's method (e.g. `jcpl-critic`, the authors' code's variant).
+    that stands for the paper's method (e.g. `jcpl-both`, Algorithm 1 as printed).
     """
     out = []
 

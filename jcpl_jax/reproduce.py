@@ -28,7 +28,7 @@ from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_argume
 
 DEFAULT_METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
 ABLATIONS = {  # flag value -> extra method labels trained in the same sweep
-    "encoder-grad": ("jcpl-critic", "jcpl-actor"),
+    "encoder-grad": ("jcpl-both", "jcpl-actor", "jcpl-policy"),
     "predictive-variant": ("predictive-concurrent", "predictive-code"),
     "explicit-context": ("explicit-normalised",),
 }

@@ -39,8 +39,8 @@ CASES = {  # method, options -> (critic reaches encoder, actor reaches encoder, 
     ("predictive", ()): (False, False, False),  # two-phase: psi is frozen while the policy learns
     ("predictive", (("predictive_variant", "concurrent"),)): (False, False, True),
     ("predictive", (("predictive_variant", "code"),)): (False, False, False),
-    ("jcpl", ()): (True, True, False),
-    ("jcpl", (("encoder_grad", "critic"),)): (True, False, False),
+    ("jcpl", ()): (True, False, False),  # the default: critic, as the authors' code
+    ("jcpl", (("encoder_grad", "both"),)): (True, True, False),
     ("jcpl", (("encoder_grad", "actor"),)): (False, True, False),
     ("jcpl", (("encoder_grad", "policy"),)): (True, True, False),
 }

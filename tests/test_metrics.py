@@ -158,11 +158,11 @@ def test_ablation_tables_put_each_variant_beside_its_base_method():
     def entry(v):
         return {"all": (v, v - 0.1, v + 0.1)}
 
-    labels = {"jcpl": 0.5, "jcpl-critic": 1.0, "jcpl-actor": -1.0, "predictive": 0.9}
+    labels = {"jcpl": 0.5, "jcpl-both": 1.0, "jcpl-actor": -1.0, "jcpl-policy": 0.7, "predictive": 0.9}
     s = {"iqm": {l: entry(v) for l, v in labels.items()}, "iqm_seed": {l: entry(v) for l, v in labels.items()},
          "auc": {l: {"mean": 10.0 * v} for l, v in labels.items()},
-         "latent_mse": {l: {"mean": 0.25} for l in ("jcpl", "jcpl-critic", "jcpl-actor", "predictive")}}
+         "latent_mse": {l: {"mean": 0.25} for l in ("jcpl", "jcpl-both", "jcpl-actor", "jcpl-policy", "predictive")}}
     text = paper.ablation_tables({"ant": s})
     assert "`--ablations encoder-grad`" in text
-    assert "| ant | jcpl-critic | 1.000 [0.900, 1.100] | 1.000 [0.900, 1.100] | 10.0 | 0.25 |" in text
+    assert "| ant | jcpl-both | 1.000 [0.900, 1.100] | 1.000 [0.900, 1.100] | 10.0 | 0.25 |" in text
     assert "predictive-variant" not in text  # predictive-code was not run: no table
