@@ -80,7 +80,7 @@ def env_ceiling(env_name: str, instances: list[int], steps: int) -> list[dict]:
 
 def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
     """Bare SAC updates: hidden method (no encoder, no predictor), random batches, vmapped seeds."""
-    env = envs.make(config.env)
+    env = envs.from_config(config)
     agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
     method = methods.make_method("hidden", env.contexts)
     static = methods.specialise(method)

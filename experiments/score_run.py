@@ -24,8 +24,9 @@ def main() -> int:
     try:
         scores, curves = (np.load(os.path.join(args.run_dir, f)) for f in ("scores.npz", "curves.npz"))
         env, contexts, interp = str(scores["env"]), scores["contexts"], scores["interpolation"].astype(bool)
-        rand = references.load(args.references, env, "random", contexts)
-        default = references.load(args.references, env, "default", contexts, int(scores["train_steps"]))
+        mass = references.ant_mass(scores)
+        rand = references.load(args.references, env, "random", contexts, mass_mode=mass)
+        default = references.load(args.references, env, "default", contexts, int(scores["train_steps"]), mass)
     except (OSError, KeyError, ValueError) as err:
         sys.exit(f"score_run.py: {err}")
     subsets = metrics.subset_masks(interp)

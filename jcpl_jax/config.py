@@ -88,6 +88,10 @@ class RunConfig:
     explicit_context: str = _field(
         "raw", "context value fed to the explicit method: raw (paper) or normalised by the default",
         EXPLICIT_CONTEXTS)
+    ant_mass: str = _field(
+        "relative", "Ant's torso-mass context: relative (torso = c/10 x the model's own, inertia and derived "
+                    "constants scaled alike: CARL's scale on today's model) or absolute (torso = c kg, CARL's "
+                    "literal call, which pins today's 0.9 kg ant to the floor)", ("relative", "absolute"))
     eval_episodes: int = _field(20, "evaluation episodes per eval context at the end of training; 0 skips")
     log_every: int = _field(1000, "env steps per point of the learning curves")
     out: str = _field("", "run folder; empty means runs/<env>-<method>-seed<seed>")

@@ -14,9 +14,9 @@ MountainCar's `power` values are raw, thousands of times CARL's default 0.0015 (
 configs give `train_values: [-5, -3, -1, 1, 3, 5]`): the velocity clip (0.07 per step) then
 dominates, negative power reverses the action and 0 leaves the car unpowered.
 
-Ant's `mass_torso` is the torso body's absolute mass in kg, as CARL sets it. The MJX model's own
-torso weighs about 0.48 kg, so every paper context is far heavier than the model's default
-(see `jcpl_jax.envs.ant`).
+Ant's `mass_torso` is on CARL's scale (default 10 kg, the legacy Brax Ant's torso). By default
+(`--ant-mass relative`) the MJX model's torso (0.48 kg) is scaled by c / 10, inertia and derived
+constants alike; `--ant-mass absolute` sets c kilograms literally (see `jcpl_jax.envs.ant`).
 """
 
 from __future__ import annotations

@@ -38,6 +38,8 @@ class Evaluation(NamedTuple):
     lengths: jax.Array  # (runs, contexts, episodes) steps until the episode ended
     latents: jax.Array  # (runs, contexts, episodes, latent) the latent held at the episode's end
     trace: jax.Array | None  # (runs, contexts, episodes, T, latent) latent acted on at each step
+    info: dict  # name -> (runs, contexts, episodes) episode mean of the env's per-step measure
+    #             (Ant: forward_velocity, m/s)
 
 
 def eval_keys(seeds: Sequence[int]) -> jax.Array:
@@ -64,7 +66,7 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
         state = env.reset(k_reset, context)
 
         def step(carry, xs):
-            state, emb, emb_sum, latent, ret, alive = carry
+            state, emb, emb_sum, latent, ret, info, alive = carry
             t, key = xs
             k_act, k_list = jax.random.split(key)
             if random_policy:
@@ -82,17 +84,20 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
                 drawn = jax.random.randint(k_list, (list_size,), 0, n)
                 latent = jnp.where(n <= list_size, emb_sum / n, jnp.mean(emb[drawn], 0))
             ret = ret + jnp.where(alive, nxt.reward, 0.0)
+            info = {k: v + jnp.where(alive, nxt.info[k], 0.0) for k, v in info.items()}
             alive_after = alive & ~nxt.done
             length_inc = alive.astype(jnp.int32)
-            return (nxt, emb, emb_sum, latent, ret, alive_after), (length_inc, acted_on, latent, alive)
+            return (nxt, emb, emb_sum, latent, ret, info, alive_after), (length_inc, acted_on, latent, alive)
 
         zero = jnp.zeros((L,))
-        carry = (state, jnp.zeros((T, L)), zero, zero, jnp.zeros(()), jnp.ones((), bool))
+        info = {k: jnp.zeros((), jnp.float32) for k in state.info}
+        carry = (state, jnp.zeros((T, L)), zero, zero, jnp.zeros(()), info, jnp.ones((), bool))
         carry, (length_inc, acted_on, held, alive) = jax.lax.scan(
             step, carry, (jnp.arange(T), jax.random.split(k_steps, T)))
         # the latent held when the episode ended (its last alive step)
-        last = jnp.sum(length_inc) - 1
-        out = (carry[4], jnp.sum(length_inc), held[last])
+        length = jnp.sum(length_inc)
+        info_mean = {k: v / length for k, v in carry[5].items()}
+        out = (carry[4], length, held[length - 1], info_mean)
         return out + ((acted_on,) if trace else ())
 
     def per_run(params, method, contexts, key):
@@ -108,7 +113,7 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
     @jax.jit
     def evaluate(params, method, contexts, keys) -> Evaluation:
         out = over_runs(params, method, contexts, keys)
-        return Evaluation(out[0], out[1], out[2], out[3] if trace else None)
+        return Evaluation(out[0], out[1], out[2], out[4] if trace else None, out[3])
 
     return evaluate
 
@@ -122,15 +127,15 @@ def evaluate_sweep(trainer, state, sweep, episodes: int, contexts=None) -> Evalu
                                static_method=trainer.static_method, runs_axis=trainer.runs)
     keys = trainer.runs.put(np.asarray(eval_keys(sweep.seeds + sweep.seeds[-1:] * sweep.padding)))
     out = trainer.runs.host(evaluator(state.agent.params, state.method, jnp.asarray(contexts), keys))
-    return Evaluation(*(None if x is None else x[:sweep.runs] for x in out))
+    return jax.tree.map(lambda x: x[:sweep.runs], out)
 
 
-def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int) -> Evaluation:
+def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int, ant_mass: str = "relative") -> Evaluation:
     """The `random` reference: uniform random actions, through the same evaluation code."""
     from jcpl_jax.config import RunConfig
 
-    env = envs.make(env_name)
-    config = RunConfig(env=env_name)
+    config = RunConfig(env=env_name, ant_mass=ant_mass)
+    env = envs.from_config(config)
     agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
     method = methods.make_method("hidden", env.contexts)
     runs = len(seeds)
@@ -143,15 +148,17 @@ def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int) -> Evalu
 
 
 def write_scores(out: str, env_name: str, evaluation: Evaluation, labels: Sequence[str],
-                 seeds: Sequence[int], episodes: int, steps: int | None) -> None:
-    """`scores.npz` (returns per run, context, episode) and `latents.npz` of one evaluation."""
+                 seeds: Sequence[int], episodes: int, steps: int | None, ant_mass: str = "relative") -> None:
+    """`scores.npz` (returns per run, context, episode, and the env's per-episode measures such as
+    Ant's `forward_velocity`) and `latents.npz` of one evaluation."""
     cs = envs.make(env_name).contexts
     meta = dict(env=np.array(env_name), contexts=np.asarray(cs.eval, np.float32),
                 interpolation=contexts_lib.interpolation_mask(cs.eval, cs.train),
                 methods=np.array(list(labels)), seeds=np.asarray(seeds), episodes=np.int64(episodes),
-                train_steps=np.int64(-1 if steps is None else steps))
+                train_steps=np.int64(-1 if steps is None else steps), ant_mass=np.array(ant_mass))
+    info = {k: np.asarray(v) for k, v in evaluation.info.items()}
     results.write_npz(os.path.join(out, "scores.npz"), returns=np.asarray(evaluation.returns),
-                      lengths=np.asarray(evaluation.lengths), **meta)
+                      lengths=np.asarray(evaluation.lengths), **info, **meta)
     results.write_npz(os.path.join(out, "latents.npz"), latents=np.asarray(evaluation.latents), **meta)
 
 
@@ -168,6 +175,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--env", default=None, help="environment, with --random")
     p.add_argument("--seeds", type=int, default=10, help="seeds of the random reference (default: %(default)s)")
     p.add_argument("--out", default=None, help="output folder of the random reference")
+    p.add_argument("--ant-mass", default="relative", choices=envs.ANT_MASS_MODES,
+                   help="Ant's torso-mass mode, with --random (default: %(default)s)")
     return p
 
 
@@ -188,8 +197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             results.check_writable(out)
         except OSError as err:
             parser.error(f"cannot write {out}: {err.strerror or err}")
-        write_scores(out, args.env, evaluate_random(args.env, seeds, args.episodes), ["random"] * len(seeds),
-                     seeds, args.episodes, None)
+        write_scores(out, args.env, evaluate_random(args.env, seeds, args.episodes, args.ant_mass),
+                     ["random"] * len(seeds), seeds, args.episodes, None, args.ant_mass)
         print(f"random reference of {args.env} written to {out}", file=sys.stderr)
         return 0
     if args.run_dir is None:
@@ -208,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     evaluation = evaluate_sweep(trainer, state, sweep, args.episodes)
     try:
         write_scores(args.run_dir, trainer.config.env, evaluation, sweep.labels, sweep.seeds, args.episodes,
-                     trainer.config.steps)
+                     trainer.config.steps, trainer.config.ant_mass)
     except OSError as err:
         parser.exit(1, f"{parser.prog}: error: cannot write scores into {args.run_dir}: {err.strerror or err}\n")
     print(f"scores written to {os.path.join(args.run_dir, 'scores.npz')}", file=sys.stderr)

@@ -44,19 +44,29 @@ def save(env_dir: str, kind: str, scores_file: str, rows: np.ndarray | None = No
     results.write_npz(path(env_dir, kind), **data)
 
 
-def load(env_dir: str, env: str, kind: str, contexts: np.ndarray, train_steps: int | None = None) -> np.ndarray:
-    """[C] mean return per eval context of reference `kind`; raises ValueError if missing or stale."""
+def ant_mass(npz) -> str:
+    """The Ant torso-mass mode a scores file was made with (files older than the option: absolute)."""
+    return str(npz["ant_mass"]) if "ant_mass" in npz.files else "absolute"
+
+
+def load(env_dir: str, env: str, kind: str, contexts: np.ndarray, train_steps: int | None = None,
+         mass_mode: str | None = None) -> np.ndarray:
+    """[C] mean return per eval context of reference `kind`; raises ValueError if missing or stale
+    (another env, other contexts, for `default` another budget, or another `--ant-mass`)."""
     p = path(env_dir, kind)
     if not os.path.exists(p):
         raise ValueError(f"{env}: the `{kind}` reference is missing ({p}); make it with: {command(env, kind)}")
     with np.load(p) as f:
         ref_env, ref_contexts, steps = str(f["env"]), f["contexts"], int(f["train_steps"])
-        returns = f["returns"]
+        returns, ref_mass = f["returns"], ant_mass(f)
     if ref_env != env:
         raise ValueError(f"{p} is the `{kind}` reference of {ref_env}, not {env}")
     if ref_contexts.shape != np.shape(contexts) or not np.allclose(ref_contexts, contexts):
         raise ValueError(f"{p} was evaluated on other contexts ({ref_contexts.tolist()}) than the scores "
                          f"({np.asarray(contexts).tolist()}): remake it with: {command(env, kind)}")
+    if mass_mode is not None and env.startswith("ant") and ref_mass != mass_mode:
+        raise ValueError(f"{p} was made with --ant-mass {ref_mass}, the scores with {mass_mode}: "
+                         f"remake it with: {command(env, kind)}")
     if kind == "default" and train_steps is not None and steps != train_steps:
         raise ValueError(f"{p} was trained for {steps} env steps, the scores for {train_steps}: "
                          f"remake it with: {command(env, kind)}")

@@ -36,6 +36,7 @@ def load_env(env_dir: str) -> dict:
     train_dir = os.path.join(env_dir, "train")
     with np.load(os.path.join(train_dir, "scores.npz")) as f:
         scores = {k: f[k] for k in f.files}
+        ant_mass = references.ant_mass(f)
     with np.load(os.path.join(train_dir, "latents.npz")) as f:
         latents = f["latents"]
     with np.load(os.path.join(train_dir, "curves.npz")) as f:
@@ -43,6 +44,7 @@ def load_env(env_dir: str) -> dict:
     labels = scores["methods"]
     return dict(
         env=str(scores["env"]), contexts=scores["contexts"], interpolation=scores["interpolation"],
+        ant_mass=ant_mass,
         train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
         latents=group_by_label(latents, labels), step=curves["step"],
         curves={name: group_by_label(curves[name], curves["methods"]) for name in curves
@@ -52,8 +54,8 @@ def load_env(env_dir: str) -> dict:
 
 def _normalised(d: dict, env_dir: str) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Normalised score matrices [N, C] per label, and the random and default means [C]."""
-    rand = references.load(env_dir, d["env"], "random", d["contexts"])
-    default = references.load(env_dir, d["env"], "default", d["contexts"], d["train_steps"])
+    rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
+    default = references.load(env_dir, d["env"], "default", d["contexts"], d["train_steps"], d["ant_mass"])
     normalised = {l: metrics.normalise(metrics.score_matrix(r), rand, default) for l, r in d["returns"].items()}
     return normalised, rand, default
 

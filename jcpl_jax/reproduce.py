@@ -100,8 +100,9 @@ def run_env(env: str, config: RunConfig, labels: list[str], args, timings: dict)
     rand_dir = os.path.join(env_dir, "random")
     if args.force or not os.path.exists(references.path(env_dir, "random")):
         os.makedirs(rand_dir, exist_ok=True)
-        evaluation = evaluate_lib.evaluate_random(env, seeds, args.episodes)
-        evaluate_lib.write_scores(rand_dir, env, evaluation, ["random"] * len(seeds), seeds, args.episodes, None)
+        evaluation = evaluate_lib.evaluate_random(env, seeds, args.episodes, config.ant_mass)
+        evaluate_lib.write_scores(rand_dir, env, evaluation, ["random"] * len(seeds), seeds, args.episodes, None,
+                                  config.ant_mass)
         references.save(env_dir, "random", os.path.join(rand_dir, "scores.npz"))
     timings[f"{env}: random reference"] = time.perf_counter() - t0
 
@@ -139,7 +140,8 @@ def run_env(env: str, config: RunConfig, labels: list[str], args, timings: dict)
         timings[f"{env}: checkpoints"] = result.timings["checkpoint"]
         t0 = time.perf_counter()
         evaluation = evaluate_lib.evaluate_sweep(trainer, result.state, sweep, args.episodes)
-        evaluate_lib.write_scores(train_dir, env, evaluation, sweep.labels, sweep.seeds, args.episodes, config.steps)
+        evaluate_lib.write_scores(train_dir, env, evaluation, sweep.labels, sweep.seeds, args.episodes, config.steps,
+                                  config.ant_mass)
         results.add_evaluation(train_dir, evaluation)
         results.set_status(train_dir, "finished")
         timings[f"{env}: evaluate (compile included)"] = time.perf_counter() - t0

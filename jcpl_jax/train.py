@@ -139,7 +139,7 @@ class Trainer:
         self.config = config
         self.static_method = None if static_method is None else methods.specialise(static_method)
         self.runs = RunsAxis() if runs_axis is None else runs_axis  # devices the runs are spread over
-        self.env = envs.make(config.env)
+        self.env = envs.from_config(config)
         self.contexts = self.env.contexts
         self.budget = make_budget(config, self.contexts)
         self.agent = agent_lib.AgentDef.for_env(self.env, config.sac, config.encoder)
@@ -279,7 +279,7 @@ def validate(config: RunConfig) -> None:
     """Checks everything the run will need before anything is written (raises ValueError)."""
     if config.env not in envs.REGISTRY:
         raise ValueError(f"unknown environment {config.env!r}; valid names: {', '.join(envs.REGISTRY)}")
-    env = envs.make(config.env)
+    env = envs.from_config(config)
     name, options = methods.parse_label(config.method, encoder_grad=config.encoder_grad,
                                         predictive_variant=config.predictive_variant,
                                         explicit_context=config.explicit_context)
@@ -425,7 +425,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if config.eval_episodes:
             evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
             evaluate.write_scores(out, config.env, evaluation, sweep.labels, sweep.seeds, config.eval_episodes,
-                                  config.steps)
+                                  config.steps, config.ant_mass)
             summary = results.add_evaluation(out, evaluation)
     except sweep_lib.Interrupted as err:
         results.set_status(out, "failed", f"{err}; resume with: {prog} --resume {out}")

@@ -1,4 +1,5 @@
-"""Brax/MJX Ant: the torso-mass context reaches each vmapped instance's physics."""
+"""Brax/MJX Ant: the torso-mass context reaches each vmapped instance's physics, and the relative
+mass mode keeps the model's derived constants exactly as MuJoCo's C library recomputes them."""
 
 import jax
 import jax.numpy as jnp
@@ -38,12 +39,93 @@ def test_dimensions(ant):
     assert 0.4 < ant.model_torso_mass < 0.6  # the MJX model's own torso, far below every context
 
 
-def test_each_vmapped_instance_carries_its_own_torso_mass(ant):
+@pytest.mark.parametrize("mode", ["relative", "absolute"])
+def test_each_vmapped_instance_carries_its_own_torso_mass(mode):
+    ant = envs.make("ant", ant_mass=mode)
     masses = jnp.asarray(ant.contexts.eval, jnp.float32)
     body_mass = jax.jit(jax.vmap(ant.model))(masses).body_mass  # (11, nbody)
-    np.testing.assert_array_equal(body_mass[:, ant.torso_index], masses)
+    expected = masses / 10 * ant.model_torso_mass if mode == "relative" else masses  # CARL's default is 10
+    np.testing.assert_allclose(body_mass[:, ant.torso_index], expected, rtol=1e-6)
     others = np.delete(np.asarray(body_mass), ant.torso_index, axis=1)
     assert np.all(others == others[0])  # only the torso changes
+
+
+MASS_FIELDS = ("body_mass", "body_inertia", "body_subtreemass", "body_invweight0", "dof_invweight0", "dof_M0",
+               "actuator_acc0")
+
+
+@pytest.mark.parametrize("mass", [1.0, 10.0, 100.0])
+def test_relative_mass_model_equals_mujoco_set_const(ant, mass):
+    """Every field mj_setConst derives from the masses, for the torso and its inertia scaled by c/10
+    (the C library, float64, is the oracle; ours is float32)."""
+    from jcpl_jax.envs.ant import scaled_mj_model
+
+    ours = jax.jit(ant.model)(jnp.float32(mass))
+    oracle = scaled_mj_model(ant._brax.sys.mj_model, ant.torso_index, mass / 10)
+    for field in MASS_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(ours, field)), getattr(oracle, field), rtol=2e-6, atol=1e-9,
+                                   err_msg=field)
+    if mass != 10.0:  # the fields do change with the mass (body_invweight0 by 10-80%)
+        base = ant._brax.sys
+        assert not np.allclose(np.asarray(ours.body_invweight0), np.asarray(base.body_invweight0), rtol=0.05)
+
+
+def test_absolute_mass_sets_the_torso_alone():
+    ant = envs.make("ant", ant_mass="absolute")
+    ours, base = jax.jit(ant.model)(jnp.float32(55.0)), ant._brax.sys
+    assert float(ours.body_mass[ant.torso_index]) == 55.0
+    for field in MASS_FIELDS[1:]:
+        np.testing.assert_array_equal(np.asarray(getattr(ours, field)), np.asarray(getattr(base, field)))
+
+
+@pytest.mark.parametrize("mass", [1.0, 10.0, 100.0])
+def test_mjx_rollouts_follow_mujoco_c(ant, mass):
+    """10 env steps (50 physics steps) with identical actions from the same state, MJX on our model vs
+    mj_step on the C model with the same torso (mj_setConst). Both solvers are run to convergence
+    (30 Newton and line-search iterations), so what is compared is the model, not two solver
+    implementations' single iteration (the env's own setting, 1 iteration, differs between MJX and C
+    by up to ~2e-3 where a contact switches on). Float32 against float64 over 50 steps: measured
+    <= 7e-6 in qpos; tolerance 1e-4. A 20% heavier torso moves qpos by more than 1e-3."""
+    import mujoco
+    from mujoco import mjx
+
+    from jcpl_jax.envs.ant import scaled_mj_model
+
+    steps, iterations = 10, 30
+    actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (steps, ant.action_size), minval=-1, maxval=1))
+    sys = ant._brax.sys
+
+    @jax.jit
+    def rollout(c, key):
+        model = ant.model(c)
+        model = model.replace(opt=model.opt.replace(iterations=iterations, ls_iterations=iterations))
+        data = ant.reset(key, c).physics
+
+        def env_step(data, a):
+            data = jax.lax.fori_loop(0, 5, lambda i, d: mjx.step(model, d), data.replace(ctrl=a))
+            return data, data.qpos
+        return data, jax.lax.scan(env_step, data, jnp.asarray(actions))[1]
+
+    def c_rollout(k, qpos, qvel):
+        m = scaled_mj_model(sys.mj_model, ant.torso_index, k)
+        m.opt.iterations = m.opt.ls_iterations = iterations
+        m.opt.disableflags = int(sys.opt.disableflags)
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        out = []
+        for a in actions:
+            d.ctrl[:] = a
+            for _ in range(5):  # brax's n_frames
+                mujoco.mj_step(m, d)
+            out.append(d.qpos.copy())
+        return np.array(out)
+
+    for key in range(3):
+        start = ant.reset(jax.random.PRNGKey(key), jnp.float32(mass)).physics
+        ours = np.asarray(rollout(jnp.float32(mass), jax.random.PRNGKey(key))[1])
+        qpos, qvel = np.asarray(start.qpos, np.float64), np.asarray(start.qvel, np.float64)
+        np.testing.assert_allclose(ours, c_rollout(mass / 10, qpos, qvel), rtol=0, atol=1e-4)
+        assert np.abs(ours - c_rollout(1.2 * mass / 10, qpos, qvel)).max() > 1e-3
 
 
 def test_heavier_torso_changes_the_dynamics(ant):
@@ -51,6 +133,35 @@ def test_heavier_torso_changes_the_dynamics(ant):
     assert np.abs(obs[:, 0] - obs[:, 1]).max() > 0.1  # 1 kg vs 100 kg: different trajectories
     np.testing.assert_array_equal(obs[:, 1], obs[:, 2])  # same mass: identical trajectories
     assert obs[-1, 1, 0] < obs[-1, 0, 0]  # the 100 kg torso sits lower (obs[0] is torso height)
+
+
+def test_random_policy_scores_differently_at_masses_1_and_100(ant):
+    """The context acts on what is scored: with today's model read relative to CARL's default, a
+    light torso (c = 1) and a heavy one (c = 100) give the random policy different returns."""
+    n, steps = 64, 300
+    keys = jax.random.split(jax.random.PRNGKey(5), n)
+
+    @jax.jit
+    def returns(mass):
+        masses = jnp.full((n,), mass)
+        state = jax.vmap(ant.reset)(keys, masses)
+
+        def body(carry, key):
+            state, ret, alive = carry
+            a = jax.random.uniform(key, (n, ant.action_size), minval=-1, maxval=1)
+            state = jax.vmap(ant.step)(state, a, masses)
+            ret = ret + jnp.where(alive, state.reward, 0.0)
+            return (state, ret, alive & ~state.done), state.info["forward_velocity"]
+        (_, ret, _), velocity = jax.lax.scan(body, (state, jnp.zeros(n), jnp.ones(n, bool)),
+                                             jax.random.split(jax.random.PRNGKey(6), steps))
+        return ret, velocity
+
+    light, v_light = returns(jnp.float32(1.0))
+    heavy, v_heavy = returns(jnp.float32(100.0))
+    diff = float(jnp.mean(light) - jnp.mean(heavy))
+    spread = float(jnp.sqrt(jnp.var(light) / n + jnp.var(heavy) / n))
+    assert abs(diff) > 4 * spread, (float(jnp.mean(light)), float(jnp.mean(heavy)), spread)
+    assert np.isfinite(np.asarray(v_light)).all() and float(jnp.std(v_light)) > 0  # a velocity is reported
 
 
 def test_control_env_ignores_the_context():

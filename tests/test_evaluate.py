@@ -77,3 +77,26 @@ def test_random_reference_is_reproducible_and_per_context():
     np.testing.assert_array_equal(np.asarray(a.returns), np.asarray(b.returns))
     assert a.returns.shape == (2, 10, 3)
     assert not np.allclose(a.returns[0], a.returns[1])  # seeds differ
+
+
+def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
+    """scores.npz carries each Ant episode's mean forward velocity (m/s), to tell walking from standing."""
+    from jcpl_jax import agent as agent_lib
+    from jcpl_jax import envs
+
+    env = envs.make("ant")
+    agent = agent_lib.AgentDef.for_env(env, CONFIG.sac, CONFIG.encoder)
+    method = methods.make_method("hidden", env.contexts)
+    params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(jax.random.split(jax.random.PRNGKey(0), 1))
+    ev = evaluate.make_evaluator(env, agent, 2, 4, static_method=method, random_policy=True)
+    out = ev(params, methods.stack([method]), jnp.asarray([1.0, 100.0]), evaluate.eval_keys([0]))
+    velocity = np.asarray(out.info["forward_velocity"])
+    assert velocity.shape == (1, 2, 2) and np.isfinite(velocity).all() and np.abs(velocity).max() > 0
+    assert np.abs(velocity).max() < 5.0  # a random policy does not run (m/s)
+    full = dict(out._asdict(), returns=np.zeros((1, 11, 2)), lengths=np.ones((1, 11, 2)),
+                latents=np.zeros((1, 11, 2, 2)), info={"forward_velocity": np.zeros((1, 11, 2))})
+    evaluate.write_scores(str(tmp_path), "ant", evaluate.Evaluation(**full), ["hidden"], [0], 2, 100)
+    with np.load(tmp_path / "scores.npz") as f:
+        assert f["forward_velocity"].shape == (1, 11, 2) and str(f["ant_mass"]) == "relative"
+    pendulum = _evaluate(STATE)
+    assert pendulum.info == {}  # the classic envs report no extra measure

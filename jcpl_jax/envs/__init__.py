@@ -7,20 +7,20 @@ from typing import Callable
 from jcpl_jax.envs.base import ContextualEnv, EnvState, step_auto_reset
 
 
-def _ant() -> ContextualEnv:
+def _ant(ant_mass: str) -> ContextualEnv:
     from jcpl_jax.envs.ant import Ant  # imports brax/MJX: only when asked for
 
-    return Ant()
+    return Ant(ant_mass)
 
 
-def _ant_ignoring_context() -> ContextualEnv:
+def _ant_ignoring_context(ant_mass: str) -> ContextualEnv:
     from jcpl_jax.envs.ant import AntIgnoringContext
 
-    return AntIgnoringContext()
+    return AntIgnoringContext(ant_mass)
 
 
-def _classic(name: str) -> Callable[[], ContextualEnv]:
-    def make_classic() -> ContextualEnv:
+def _classic(name: str) -> Callable[[str], ContextualEnv]:
+    def make_classic(ant_mass: str) -> ContextualEnv:  # the option concerns the Ant alone
         from jcpl_jax.envs import classic
 
         return {"cartpole": classic.CartPole, "pendulum": classic.Pendulum,
@@ -29,7 +29,7 @@ def _classic(name: str) -> Callable[[], ContextualEnv]:
     return make_classic
 
 
-REGISTRY: dict[str, Callable[[], ContextualEnv]] = {
+REGISTRY: dict[str, Callable[[str], ContextualEnv]] = {
     "cartpole": _classic("cartpole"),
     "pendulum": _classic("pendulum"),
     "mountaincar": _classic("mountaincar"),
@@ -41,13 +41,27 @@ REGISTRY: dict[str, Callable[[], ContextualEnv]] = {
 PAPER_ENVS = ("cartpole", "pendulum", "mountaincar", "ant")
 
 
-def make(name: str) -> ContextualEnv:
-    """The env called `name`; an unknown name raises ValueError listing the valid ones."""
+ANT_MASS_MODES = ("relative", "absolute")  # how Ant's context sets the torso (see envs.ant)
+
+
+def make(name: str, ant_mass: str = "relative") -> ContextualEnv:
+    """The env called `name`; an unknown name or option raises ValueError listing the valid ones.
+
+    `ant_mass` (Ant only): `relative`, the torso at (c / 10) x the model's own, or `absolute`, c kg.
+    """
     try:
         factory = REGISTRY[name]
     except KeyError:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(REGISTRY)}") from None
-    return factory()
+    if ant_mass not in ANT_MASS_MODES:
+        raise ValueError(f"unknown --ant-mass {ant_mass!r}; valid: {', '.join(ANT_MASS_MODES)}")
+    return factory(ant_mass)
 
 
-__all__ = ["ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "make", "step_auto_reset"]
+def from_config(config) -> ContextualEnv:
+    """The env of a `RunConfig`, with its env options."""
+    return make(config.env, ant_mass=config.ant_mass)
+
+
+__all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "from_config", "make",
+           "step_auto_reset"]

@@ -1,19 +1,36 @@
-"""Brax's `ant` on the MJX backend, its context the torso body's mass in kg.
+"""Brax's `ant` on the MJX backend, its context the torso's mass on CARL's scale (default 10).
 
-How the context maps onto the model lives in one place, `Ant.model`: the torso body's
-`body_mass` is *set* to the context value (absolute kilograms, as CARL sets it), nothing else
-changes. The MJX model's own torso weighs about 0.48 kg, so every paper context (1 to 100 kg)
-is far heavier than the model's default; the `default` agent trains at CARL's default, 10 kg.
-Only `body_mass` changes (CARL changes only the mass as well): the inertia tensor and MuJoCo's
-derived constants (`body_invweight0`, used to scale constraint softness) keep the model's values.
+How the context maps onto the model lives in one place, `Ant.model`, in one of two modes
+(`--ant-mass`, recorded in config.json):
+
+- `relative` (the default): the torso weighs (c / 10) x the model's own torso (0.48 kg), and its
+  inertia tensor is scaled by the same factor k = c / 10 (same shape, denser material). CARL's
+  values (default 10, train 25...75, eval 1...100) were written for the legacy Brax Ant, whose
+  torso weighed 10 kg; read relative to that default they keep their meaning on today's model
+  (k from 0.1 to 10). Changed with k, exactly as MuJoCo's `mj_setConst` would recompute them
+  (`tests/test_ant.py` checks each against the C library):
+  `body_mass` and `body_inertia` of the torso; `body_subtreemass` of the torso and the world;
+  `body_invweight0` and `dof_invweight0` (which scale the contacts' and joints' constraint
+  softness), `dof_M0` and `actuator_acc0`. Everything else (geometry, joints, actuators,
+  `stat.meaninertia`, which `mj_setConst` leaves alone as well) keeps the model's values.
+- `absolute`: the torso's `body_mass` is *set* to c kilograms, nothing else changes (CARL's
+  literal call on today's model). The whole ant weighs 0.91 kg, so the train masses (25-75 kg)
+  pin it to the floor: a control, not the paper's intent.
+
+The derived constants need M(qpos0)^-1, which depends on k. M(k) = M0 + (k - 1) Mt, where Mt is
+the torso's own contribution (linear in its mass and inertia); the generalised eigenvectors V of
+(Mt, M0) diagonalise both (V^T M0 V = I, V^T Mt V = diag(lam)), so M(k)^-1 = V diag(w) V^T with
+w = 1 / (1 + (k - 1) lam). Every constant is then a small fixed matrix (computed once on the
+host, in float64, with the C library) times w: no inverse inside the traced step.
 
 The model is rebuilt from the context inside every traced `reset`/`step`, so under `vmap` each
-instance carries its own mass; `tests/test_ant.py` reads it back per instance and checks that the
-physics feels it. (The paper's Ant, run with the packages of its time, ignored its context: CARL
-wrote the new system onto a wrapper while the compiled step kept the inner env's.)
-
+instance carries its own mass. (The paper's Ant, run with the packages of its time, ignored its
+context: CARL wrote the new system onto a wrapper while the compiled step kept the inner env's.)
 `AntIgnoringContext` is the control for that finding: the same env whose physics ignores the
-context (the model keeps its own torso mass), while agents still receive the context value.
+context (the model keeps its own torso), while agents still receive the context value.
+
+Each step also reports `info["forward_velocity"]`: the torso's x velocity (m/s), brax's
+`forward_reward`, so the evaluation can tell walking from standing.
 """
 
 from __future__ import annotations
@@ -26,6 +43,7 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jcpl_jax.contexts import CONTEXT_SETS, ContextSet
 from jcpl_jax.envs.base import EnvState, initial_state, next_state
@@ -43,6 +61,69 @@ def _brax_ant():
         return brax_envs.get_environment("ant", backend="mjx")
 
 
+def scaled_mj_model(mj_model, body: int, k: float):
+    """A copy of a MuJoCo C model with body `body`'s mass and inertia times k, constants recomputed."""
+    import mujoco
+
+    m = copy.deepcopy(mj_model)
+    m.body_mass[body] *= k
+    m.body_inertia[body] *= k
+    mujoco.mj_setConst(m, mujoco.MjData(m))
+    return m
+
+
+@functools.lru_cache(maxsize=None)
+def _torso_scaling(body: int) -> dict[str, np.ndarray]:
+    """Host-side (float64, MuJoCo C) matrices that give every mass-derived constant of the ant as a
+    function of w = 1 / (1 + (k - 1) lam), for the torso's mass and inertia scaled by k."""
+    import mujoco
+    import scipy.linalg
+
+    mj = _brax_ant().sys.mj_model
+    nv = mj.nv
+
+    def mass_matrix(m):
+        d = mujoco.MjData(m)
+        d.qpos[:] = m.qpos0
+        mujoco.mj_forward(m, d)
+        full = np.zeros((nv, nv))
+        mujoco.mj_fullM(m, d, full)
+        return full, d
+
+    m0, d0 = mass_matrix(mj)
+    mt = mass_matrix(scaled_mj_model(mj, body, 2.0))[0] - m0  # the torso's share of M, at k = 1
+    lam, v = scipy.linalg.eigh(mt, m0)  # v.T m0 v = I, v.T mt v = diag(lam)
+
+    # body_invweight0[b] = (mean diag of Jp M^-1 Jp^T, mean diag of Jr M^-1 Jr^T), Jp/Jr the
+    # translational/rotational Jacobians of the body's centre of mass; 0 for the world
+    body_rows = np.zeros((mj.nbody, 2, nv))
+    for b in range(1, mj.nbody):
+        jp, jr = np.zeros((3, nv)), np.zeros((3, nv))
+        mujoco.mj_jacBodyCom(mj, d0, jp, jr, b)
+        body_rows[b, 0] = np.sum((jp @ v) ** 2, 0) / 3
+        body_rows[b, 1] = np.sum((jr @ v) ** 2, 0) / 3
+    # dof_invweight0: diag of M^-1, averaged over the translational and rotational dofs of a free joint
+    dof_rows = v ** 2  # (nv, nv): diag(M^-1) = dof_rows @ w
+    for j in range(mj.njnt):
+        if mj.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            a = mj.jnt_dofadr[j]
+            dof_rows[a:a + 3] = dof_rows[a:a + 3].mean(0)
+            dof_rows[a + 3:a + 6] = dof_rows[a + 3:a + 6].mean(0)
+    # actuator_acc0[i] = |M^-1 moment_i|, moment_i = gear at the actuated joint's dof
+    moments = np.zeros((mj.nu, nv))
+    for i in range(mj.nu):
+        moments[i, mj.jnt_dofadr[mj.actuator_trnid[i, 0]]] = mj.actuator_gear[i, 0]
+    ancestors = np.zeros(mj.nbody)  # the torso and every body above it carry its mass in their subtree
+    b = body
+    while True:
+        ancestors[b] = 1.0
+        if b == 0:
+            break
+        b = mj.body_parentid[b]
+    return dict(lam=lam, v=v, moments_v=moments @ v, body_rows=body_rows, dof_rows=dof_rows,
+                dof_m0=np.diag(m0), dof_mt=np.diag(mt), ancestors=ancestors)
+
+
 class Ant:
     """Brax `ant` (27-dim observation, 8 actions in [-1, 1]), 1000-step episodes."""
 
@@ -52,7 +133,8 @@ class Ant:
     contexts: ContextSet = CONTEXT_SETS["ant"]
     physics_uses_context = True
 
-    def __init__(self):
+    def __init__(self, mass: str = "relative"):
+        self.mass = mass  # "relative" or "absolute" (envs.ANT_MASS_MODES)
         self._brax = _brax_ant()
         # brax's `observation_size` runs a reset op by op (~30 s on a CPU); tracing one is instant
         obs = jax.eval_shape(self._brax.reset, jax.random.PRNGKey(0)).obs
@@ -60,15 +142,32 @@ class Ant:
         self.action_size = int(self._brax.action_size)
         names = [self._brax.sys.mj_model.body(i).name for i in range(self._brax.sys.mj_model.nbody)]
         self.torso_index = names.index("torso")
-        self.model_torso_mass = float(self._brax.sys.body_mass[self.torso_index])  # ~0.48 kg
+        self.model_torso_mass = float(self._brax.sys.body_mass[self.torso_index])  # 0.48 kg
+
+    def mass_factor(self, context: jax.Array) -> jax.Array:
+        """k: the torso's mass over the model's own (relative: c / CARL's default 10)."""
+        return jnp.asarray(context, jnp.float32) / self.contexts.default
 
     def model(self, context: jax.Array):
-        """The brax/MJX system for torso mass `context` (kg): the one place the context acts."""
+        """The brax/MJX system for torso mass `context`: the one place the context acts."""
         sys = self._brax.sys
         if not self.physics_uses_context:
             return sys
-        mass = sys.body_mass.at[self.torso_index].set(jnp.asarray(context, sys.body_mass.dtype))
-        return sys.replace(body_mass=mass)
+        t = self.torso_index
+        if self.mass == "absolute":
+            return sys.replace(body_mass=sys.body_mass.at[t].set(jnp.asarray(context, sys.body_mass.dtype)))
+        c = {name: jnp.asarray(x, jnp.float32) for name, x in _torso_scaling(t).items()}
+        k = self.mass_factor(context)
+        w = 1.0 / (1.0 + (k - 1.0) * c["lam"])  # (nv,) eigenvalues of M(k)^-1 in V's basis
+        return sys.replace(
+            body_mass=sys.body_mass.at[t].multiply(k),
+            body_inertia=sys.body_inertia.at[t].multiply(k),
+            body_subtreemass=sys.body_subtreemass + (k - 1.0) * self.model_torso_mass * c["ancestors"],
+            body_invweight0=c["body_rows"] @ w,
+            dof_invweight0=c["dof_rows"] @ w,
+            dof_M0=c["dof_m0"] + (k - 1.0) * c["dof_mt"],
+            actuator_acc0=jnp.linalg.norm((c["moments_v"] * w) @ c["v"].T, axis=-1),
+        )
 
     def _brax_env(self, context: jax.Array):
         # Brax envs read `self.sys`; a shallow copy holding this context's system lets brax's
@@ -79,23 +178,25 @@ class Ant:
 
     def reset(self, key: jax.Array, context: jax.Array) -> EnvState:
         s = self._brax_env(context).reset(key)
-        return initial_state(s.pipeline_state, s.obs)
+        return initial_state(s.pipeline_state, s.obs, {"forward_velocity": jnp.zeros((), jnp.float32)})
 
     def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState:
         from brax.envs.base import State as BraxState
 
+        zero = jnp.zeros((), jnp.float32)
         s = BraxState(
             pipeline_state=state.physics, obs=state.obs, reward=state.reward,
-            done=state.terminated.astype(jnp.float32), metrics={},
+            done=state.terminated.astype(jnp.float32), metrics={"forward_reward": zero},
         )
         s = self._brax_env(context).step(s, jnp.clip(action, -1.0, 1.0))
-        return next_state(state, s.pipeline_state, s.obs, s.reward, s.done > 0, self.episode_length)
+        return next_state(state, s.pipeline_state, s.obs, s.reward, s.done > 0, self.episode_length,
+                          {"forward_velocity": s.metrics["forward_reward"]})
 
-    def __hash__(self):  # static under jit: all instances of a class behave the same
-        return hash(type(self))
+    def __hash__(self):  # static under jit: instances of a class and mass mode behave the same
+        return hash((type(self), self.mass))
 
     def __eq__(self, other):
-        return type(self) is type(other)
+        return type(self) is type(other) and self.mass == other.mass
 
 
 class AntIgnoringContext(Ant):

@@ -33,14 +33,15 @@ class EnvState:
     truncated: jax.Array  # () bool, the episode reached the time limit
     time: jax.Array  # () int32, steps taken in this episode
     episode_return: jax.Array  # () float32, undiscounted return of this episode so far
+    info: dict  # env-specific () float32 per-step measures (Ant: forward_velocity, m/s); {} for most
 
     @property
     def done(self) -> jax.Array:
         return self.terminated | self.truncated
 
 
-def initial_state(physics: Any, obs: jax.Array) -> EnvState:
-    """The state right after a reset."""
+def initial_state(physics: Any, obs: jax.Array, info: dict | None = None) -> EnvState:
+    """The state right after a reset (`info`: the env's per-step measures, zeros)."""
     return EnvState(
         physics=physics,
         obs=obs,
@@ -49,14 +50,15 @@ def initial_state(physics: Any, obs: jax.Array) -> EnvState:
         truncated=jnp.zeros((), bool),
         time=jnp.zeros((), jnp.int32),
         episode_return=jnp.zeros((), jnp.float32),
+        info={} if info is None else info,
     )
 
 
 def next_state(
     state: EnvState, physics: Any, obs: jax.Array, reward: jax.Array, terminated: jax.Array,
-    episode_length: int,
+    episode_length: int, info: dict | None = None,
 ) -> EnvState:
-    """The bookkeeping every env's `step` shares: time limit and return."""
+    """The bookkeeping every env's `step` shares: time limit and return (`info`: this step's measures)."""
     time = state.time + 1
     reward = jnp.asarray(reward, jnp.float32)
     return EnvState(
@@ -67,6 +69,7 @@ def next_state(
         truncated=time >= episode_length,
         time=time,
         episode_return=state.episode_return + reward,
+        info={} if info is None else info,
     )
 
 
