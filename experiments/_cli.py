@@ -11,10 +11,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from jcpl_jax import envs, results  # noqa: E402
 
 
-def parse(description: str) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=description)
+def parse(description: str, extra=None) -> argparse.Namespace:
+    """The shared flags, plus those `extra(parser)` adds."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--results", default="results", help="results root written by reproduce.py (default: %(default)s)")
     p.add_argument("--envs", nargs="+", default=None, help="environments (default: every env folder found)")
+    if extra is not None:
+        extra(p)
     args = p.parse_args()
     if args.envs is None:
         found = [e for e in envs.PAPER_ENVS + ("ant-ignore-context",)

@@ -8,4 +8,4 @@ from jcpl_jax import report
 if __name__ == "__main__":
     args = _cli.parse(__doc__)
     summaries = _cli.summaries(args)
-    print(report.table2(summaries) + "\n\n" + report.table2(summaries, seed_level=True))
+    print("\n\n".join(report.table2(summaries, key=k) for k in report.TABLE2_KINDS))

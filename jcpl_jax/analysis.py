@@ -1,20 +1,33 @@
 """What the learned encoders encode (Table 4): how well a random forest recovers the context
-value from the latent, by 5-fold cross-validated mean squared error, per seed.
+value from the latent, by mean squared error, per seed. Two protocols (`--latent-protocol`):
 
-Latents are those the agent held at the end of each evaluation episode (`evaluate.Evaluation`),
-shaped [seeds, contexts, episodes, latent]; the target is the eval context value, raw (in the
-feature's unit), so MSEs of different envs are on different scales.
+- `episode-end` (ours, the default): the latent each agent held at the end of each evaluation
+  episode, [seeds, contexts, episodes, latent]; 5-fold cross-validation (the paper's text).
+- `authors` (the authors' script): 20 per-step latents from one episode per context, the initial
+  zero latent included, [seeds, contexts, 20, latent]; the mean MSE over 5 random 80/20 splits.
+
+The target is the eval context value, raw (in the feature's unit), so MSEs of different envs are on
+different scales. The authors' script lists CartPole's tau values as Pendulum's eval contexts;
+`targets` lets a caller reproduce that (`experiments/table4_latent_mse.py --pendulum-targets cartpole`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+LATENT_PROTOCOLS = ("episode-end", "authors")
+
+
+def _forest(seed: int, n_estimators: int):
+    from sklearn.ensemble import RandomForestRegressor
+
+    return RandomForestRegressor(n_estimators=n_estimators, random_state=seed, n_jobs=-1)
+
 
 def latent_mse(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: int = 0,
                n_estimators: int = 100) -> np.ndarray:
-    """[seeds] cross-validated MSE of RandomForestRegressor(latent) -> context, one per seed."""
-    from sklearn.ensemble import RandomForestRegressor
+    """[seeds] cross-validated MSE of RandomForestRegressor(latent) -> context, one per seed
+    (`episode-end`: latents [seeds, contexts, episodes, latent])."""
     from sklearn.model_selection import KFold, cross_val_score
 
     latents = np.asarray(latents, np.float64)
@@ -23,7 +36,27 @@ def latent_mse(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: 
     out = np.empty(seeds)
     for s in range(seeds):
         x = latents[s].reshape(num_contexts * episodes, size)
-        forest = RandomForestRegressor(n_estimators=n_estimators, random_state=seed + s, n_jobs=-1)
         cv = KFold(n_splits=folds, shuffle=True, random_state=seed + s)
-        out[s] = -np.mean(cross_val_score(forest, x, y, cv=cv, scoring="neg_mean_squared_error"))
+        out[s] = -np.mean(cross_val_score(_forest(seed + s, n_estimators), x, y, cv=cv,
+                                          scoring="neg_mean_squared_error"))
+    return out
+
+
+def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: int = 5, test_size: float = 0.2,
+                       seed: int = 0, n_estimators: int = 100) -> np.ndarray:
+    """[seeds] the authors' protocol: per seed, the per-step latents [contexts, steps, latent] of one
+    episode per context (NaN rows, after an episode ended, dropped) against the context value, mean
+    test MSE over `splits` random splits of `test_size`."""
+    from sklearn.model_selection import ShuffleSplit, cross_val_score
+
+    latent_steps = np.asarray(latent_steps, np.float64)
+    seeds, num_contexts, steps, size = latent_steps.shape
+    y_all = np.repeat(np.asarray(contexts, np.float64), steps)
+    out = np.empty(seeds)
+    for s in range(seeds):
+        x = latent_steps[s].reshape(num_contexts * steps, size)
+        keep = np.all(np.isfinite(x), 1)
+        cv = ShuffleSplit(n_splits=splits, test_size=test_size, random_state=seed + s)
+        out[s] = -np.mean(cross_val_score(_forest(seed + s, n_estimators), x[keep], y_all[keep], cv=cv,
+                                          scoring="neg_mean_squared_error"))
     return out

@@ -40,6 +40,12 @@ class Evaluation(NamedTuple):
     trace: jax.Array | None  # (runs, contexts, episodes, T, latent) latent acted on at each step
     info: dict  # name -> (runs, contexts, episodes) episode mean of the env's per-step measure
     #             (Ant: forward_velocity, m/s)
+    latent_steps: jax.Array  # (runs, contexts, STEP_LATENTS, latent) latent acted on at each of the first
+    #                          steps of each context's first episode, the initial 0 included, NaN after
+    #                          the episode ended (Table 4, the authors' protocol)
+
+
+STEP_LATENTS = 20  # per-step latents kept from one episode per context (the authors' Table 4 script)
 
 
 def eval_keys(seeds: Sequence[int]) -> jax.Array:
@@ -97,7 +103,8 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
         # the latent held when the episode ended (its last alive step)
         length = jnp.sum(length_inc)
         info_mean = {k: v / length for k, v in carry[5].items()}
-        out = (carry[4], length, held[length - 1], info_mean)
+        steps = jnp.where(alive[:STEP_LATENTS, None], acted_on[:STEP_LATENTS], jnp.nan)  # NaN once it ended
+        out = (carry[4], length, held[length - 1], info_mean, steps)
         return out + ((acted_on,) if trace else ())
 
     def per_run(params, method, contexts, key):
@@ -113,7 +120,7 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
     @jax.jit
     def evaluate(params, method, contexts, keys) -> Evaluation:
         out = over_runs(params, method, contexts, keys)
-        return Evaluation(out[0], out[1], out[2], out[4] if trace else None, out[3])
+        return Evaluation(out[0], out[1], out[2], out[5] if trace else None, out[3], out[4][:, :, 0])
 
     return evaluate
 
@@ -159,7 +166,8 @@ def write_scores(out: str, env_name: str, evaluation: Evaluation, labels: Sequen
     info = {k: np.asarray(v) for k, v in evaluation.info.items()}
     results.write_npz(os.path.join(out, "scores.npz"), returns=np.asarray(evaluation.returns),
                       lengths=np.asarray(evaluation.lengths), **info, **meta)
-    results.write_npz(os.path.join(out, "latents.npz"), latents=np.asarray(evaluation.latents), **meta)
+    results.write_npz(os.path.join(out, "latents.npz"), latents=np.asarray(evaluation.latents),
+                      latent_steps=np.asarray(evaluation.latent_steps), **meta)
 
 
 # ---- the command line ---------------------------------------------------------------------------

@@ -48,24 +48,35 @@ def reference_mean(returns: np.ndarray) -> np.ndarray:
     return np.asarray(returns, np.float64).mean((0, 2))
 
 
-def normalise(scores: np.ndarray, random_mean: np.ndarray, default_mean: np.ndarray) -> np.ndarray:
+MIN_SPAN_FRACTION = 0.05  # a context's |default - random| below 5% of the env's return scale: degenerate
+
+
+def normalise(scores: np.ndarray, random_mean: np.ndarray, default_mean: np.ndarray,
+              min_span_fraction: float = MIN_SPAN_FRACTION) -> np.ndarray:
     """(s - s_random) / (s_default - s_random), per context (the last axis of `scores`).
 
-    Contexts where the default agent does no better or worse than random (|difference| below
-    1e-6 of the scale) have no meaningful normalisation: they come out NaN, and `degenerate`
-    lists them.
+    Contexts that `degenerate` marks (the default agent no better than random, or better by less
+    than `min_span_fraction` of the env's return scale) come out NaN: there the ratio would invert
+    (a negative span ranks the methods backwards) or explode (a near-zero one), for every method alike.
     """
     r, d = np.asarray(random_mean, np.float64), np.asarray(default_mean, np.float64)
-    span = d - r
-    ok = ~degenerate(r, d)
+    ok = ~degenerate(r, d, min_span_fraction)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(ok, (np.asarray(scores, np.float64) - r) / np.where(ok, span, 1.0), np.nan)
+        return np.where(ok, (np.asarray(scores, np.float64) - r) / np.where(ok, d - r, 1.0), np.nan)
 
 
-def degenerate(random_mean: np.ndarray, default_mean: np.ndarray) -> np.ndarray:
-    """[C] bool: contexts whose normalisation would divide by (almost) zero."""
+def return_scale(random_mean: np.ndarray, default_mean: np.ndarray) -> float:
+    """The env's return scale: the largest |mean return| either reference reaches over the eval contexts."""
+    return float(max(np.max(np.abs(random_mean)), np.max(np.abs(default_mean)), 1e-12))
+
+
+def degenerate(random_mean: np.ndarray, default_mean: np.ndarray,
+               min_span_fraction: float = MIN_SPAN_FRACTION) -> np.ndarray:
+    """[C] bool: contexts whose span s_default - s_random is below `min_span_fraction` of the env's
+    return scale (negative spans included). Chosen from the references alone, so every method
+    loses the same contexts."""
     r, d = np.asarray(random_mean, np.float64), np.asarray(default_mean, np.float64)
-    return np.abs(d - r) <= 1e-6 * np.maximum(np.maximum(np.abs(r), np.abs(d)), 1.0)
+    return (d - r) < min_span_fraction * return_scale(r, d)
 
 
 def iqm(scores: np.ndarray) -> float:

@@ -56,24 +56,33 @@ def claims(summaries: dict[str, dict], jcpl: str = "jcpl") -> list[tuple[str, st
     """(claim, verdict, evidence) for each of the paper's claims our results can speak to.
 
     The verdict uses the paper's CIs (seeds x episodes as runs) and, where the summaries have them,
-    adds the seed-level one (per-seed means as runs; `metrics.seed_matrix`). `jcpl` names the label
-    that stands for the paper's method (e.g. `jcpl-both`, Algorithm 1 as printed).
+    adds the seed-level one (per-seed means as runs; `metrics.seed_matrix`) and the seed-level one
+    of raw returns (no normalisation: every context, no references). `jcpl` names the label that
+    stands for the paper's method (e.g. `jcpl-both`, Algorithm 1 as printed).
     """
     out = []
+    kinds = (("iqm", ""), ("iqm_seed", "seed level"), ("iqm_raw_seed", "raw returns, seed level"))
+
+    def intervals(env, key, a, b):
+        s = summaries[env].get(key, {})
+        return s.get(a, {}).get("all"), s.get(b, {}).get("all")
 
     def verdict(env, better, worse):
-        v = _verdict(summaries[env]["iqm"][better]["all"][1:], summaries[env]["iqm"][worse]["all"][1:])
-        if "iqm_seed" in summaries[env]:
-            v += "; seed level: " + _verdict(summaries[env]["iqm_seed"][better]["all"][1:],
-                                            summaries[env]["iqm_seed"][worse]["all"][1:])
-        return v
+        parts = []
+        for key, name in kinds:
+            if key in summaries[env]:
+                pa, pb = intervals(env, key, better, worse)
+                v = "n/a (every context degenerate)" if pa is None or pb is None else _verdict(pa[1:], pb[1:])
+                parts.append(f"{name}: {v}" if name else v)
+        return "; ".join(parts)
 
     def line(env, a, b):
         text = []
-        for key, name in (("iqm", ""), ("iqm_seed", "seed level: ")):
+        for key, name in kinds:
             if key in summaries[env]:
-                pa, pb = summaries[env][key][a]["all"], summaries[env][key][b]["all"]
-                text.append(f"{name}{a} {format_interval(pa)} vs {b} {format_interval(pb)}")
+                pa, pb = intervals(env, key, a, b)
+                text.append(f"{name + ': ' if name else ''}{a} {format_interval(pa, 'n/a')} vs {b} "
+                            f"{format_interval(pb, 'n/a')}")
         return f"{env}: " + "; ".join(text)
 
     for env in ("cartpole", "pendulum", "ant"):

@@ -39,6 +39,7 @@ def load_env(env_dir: str) -> dict:
         ant_mass = references.ant_mass(f)
     with np.load(os.path.join(train_dir, "latents.npz")) as f:
         latents = f["latents"]
+        latent_steps = f["latent_steps"] if "latent_steps" in f.files else None  # older files have none
     with np.load(os.path.join(train_dir, "curves.npz")) as f:
         curves = {k: f[k] for k in f.files}
     labels = scores["methods"]
@@ -46,47 +47,78 @@ def load_env(env_dir: str) -> dict:
         env=str(scores["env"]), contexts=scores["contexts"], interpolation=scores["interpolation"],
         ant_mass=ant_mass,
         train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
+        **({"forward_velocity": group_by_label(scores["forward_velocity"], labels)}
+           if "forward_velocity" in scores else {}),
         latents=group_by_label(latents, labels), step=curves["step"],
+        latent_steps=None if latent_steps is None else group_by_label(latent_steps, labels),
         curves={name: group_by_label(curves[name], curves["methods"]) for name in curves
                 if name not in ("step", "methods", "seeds", "identification_step")},
     )
 
 
-def _normalised(d: dict, env_dir: str) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def _normalised(d: dict, env_dir: str, min_span_fraction: float = metrics.MIN_SPAN_FRACTION
+                ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Normalised score matrices [N, C] per label, and the random and default means [C]."""
     rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
     default = references.load(env_dir, d["env"], "default", d["contexts"], d["train_steps"], d["ant_mass"])
-    normalised = {l: metrics.normalise(metrics.score_matrix(r), rand, default) for l, r in d["returns"].items()}
+    normalised = {l: metrics.normalise(metrics.score_matrix(r), rand, default, min_span_fraction)
+                  for l, r in d["returns"].items()}
     return normalised, rand, default
 
 
-def env_report(env_dir: str, reps: int = 2000, figures: bool = True) -> dict:
+def latent_mses(d: dict, protocol: str = "episode-end", targets=None) -> dict[str, np.ndarray]:
+    """[seeds] random-forest MSE per label with a latent, under `protocol` (`analysis`); `targets`
+    replaces the eval context values as the forest's targets (the authors' Pendulum mislabel)."""
+    y = d["contexts"] if targets is None else np.asarray(targets, np.float64)
+    if protocol == "episode-end":
+        return {l: analysis.latent_mse(z, y) for l, z in _with_latents(d["latents"]).items()}
+    if protocol != "authors":
+        raise ValueError(f"unknown latent protocol {protocol!r}; valid: {', '.join(analysis.LATENT_PROTOCOLS)}")
+    if d["latent_steps"] is None:
+        raise ValueError("these results hold no per-step latents (made before the authors' protocol existed): "
+                         "re-evaluate with python -m jcpl_jax.evaluate")
+    return {l: analysis.latent_mse_authors(z, y) for l, z in _with_latents(d["latent_steps"]).items()}
+
+
+def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
+               min_span_fraction: float = metrics.MIN_SPAN_FRACTION, latent_protocol: str = "episode-end") -> dict:
     """Computes every measure of one env, writes summary.json, tables.md and the figures."""
     d = load_env(env_dir)
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
-    normalised, rand, default = _normalised(d, env_dir)
-    per_seed = {l: metrics.normalise(metrics.seed_matrix(r), rand, default) for l, r in d["returns"].items()}
+    normalised, rand, default = _normalised(d, env_dir, min_span_fraction)
+    per_seed = {l: metrics.normalise(metrics.seed_matrix(r), rand, default, min_span_fraction)
+                for l, r in d["returns"].items()}
     subsets = metrics.subset_masks(interp)
-    intervals = metrics.iqm_intervals(normalised, subsets, reps=reps)
-    seed_intervals = metrics.iqm_intervals(per_seed, subsets, reps=reps)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
-    mse = {l: analysis.latent_mse(z, contexts) for l, z in _with_latents(d["latents"]).items()}
+    mse = latent_mses(d, latent_protocol)
+    train_summary = results.read_json(os.path.join(env_dir, "train", "summary.json"))
+    diverged = train_summary.get("diverged", [])
     summary = {
         "env": env,
         "contexts": contexts.tolist(),
         "interpolation": interp.tolist(),
-        "degenerate_contexts": contexts[metrics.degenerate(rand, default)].tolist(),
+        "degenerate_contexts": contexts[metrics.degenerate(rand, default, min_span_fraction)].tolist(),
+        "normalisation": {"return_scale": metrics.return_scale(rand, default), "min_span_fraction": min_span_fraction},
         "random_mean": rand.tolist(),
         "default_mean": default.tolist(),
-        "iqm": intervals,  # the paper's protocol: seeds x episodes as runs
-        "iqm_seed": seed_intervals,  # seed-level: per-seed means as runs (metrics.seed_matrix)
+        "iqm": metrics.iqm_intervals(normalised, subsets, reps=reps),  # the paper's protocol: seeds x episodes
+        "iqm_seed": metrics.iqm_intervals(per_seed, subsets, reps=reps),  # seed level: per-seed means as runs
+        # raw returns, no normalisation (every context kept): the verdicts without the references
+        "iqm_raw": metrics.iqm_intervals({l: metrics.score_matrix(r) for l, r in d["returns"].items()},
+                                         subsets, reps=reps),
+        "iqm_raw_seed": metrics.iqm_intervals({l: metrics.seed_matrix(r) for l, r in d["returns"].items()},
+                                              subsets, reps=reps),
         "auc": {l: {"mean": _nanmean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
+        "latent_protocol": latent_protocol,
         "raw_return_mean": {l: r.mean((0, 2)).tolist() for l, r in d["returns"].items()},
         "seeds": {l: int(r.shape[0]) for l, r in d["returns"].items()},
         "episodes": int(next(iter(d["returns"].values())).shape[2]),
+        "diverged": {l: sorted(x["seed"] for x in diverged if x["method"] == l) for l in d["returns"]},
         "bootstrap_reps": reps,
     }
+    if "forward_velocity" in d:
+        summary["forward_velocity_mean"] = {l: v.mean((0, 2)).tolist() for l, v in d["forward_velocity"].items()}
     results.write_json(os.path.join(env_dir, "summary.json"), summary)
     results.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
     if figures:
@@ -112,7 +144,8 @@ def _fig_iqm(d, summary, env_dir):
 
 def _fig_profiles(d, summary, env_dir):
     taus = np.linspace(-0.5, 1.5, 41)
-    curves, bands = metrics.performance_profiles(_normalised(d, env_dir)[0], taus,
+    fraction = summary.get("normalisation", {}).get("min_span_fraction", metrics.MIN_SPAN_FRACTION)
+    curves, bands = metrics.performance_profiles(_normalised(d, env_dir, fraction)[0], taus,
                                                  reps=summary.get("bootstrap_reps", 2000))
     return plots.profiles(taus, curves, bands, d["env"])
 
@@ -165,40 +198,57 @@ def table1(summaries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def table2(summaries: list[dict], seed_level: bool = False) -> str:
-    """Table 2: IQM of normalised scores with 95% CIs on interpolation / extrapolation / all.
+TABLE2_KINDS = {  # summary key -> title
+    "iqm": "**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI over seeds x episodes] "
+           "(1 = default agent, 0 = random; degenerate contexts left out).",
+    "iqm_seed": "**Table 2 (seed level).** IQM of per-seed mean normalised scores [95% stratified-bootstrap CI "
+                "over seeds] (1 = default agent, 0 = random; degenerate contexts left out).",
+    "iqm_raw": "**Table 2 (raw returns).** IQM of raw zero-shot returns, no normalisation, every eval context "
+               "[95% CI over seeds x episodes].",
+    "iqm_raw_seed": "**Table 2 (raw returns, seed level).** IQM of per-seed mean raw returns [95% CI over seeds].",
+}
 
-    `seed_level`: the IQM of per-seed mean scores, its CI resampling seeds (`metrics.seed_matrix`)
-    instead of the paper's seeds x episodes.
+
+def _method_cell(summary: dict, label: str) -> str:
+    """The method's label, marked where some of its runs' Q diverged (`divergence`)."""
+    bad = summary.get("diverged", {}).get(label, [])
+    return f"{label} (Q diverged: {len(bad)}/{summary['seeds'][label]} seeds)" if bad else label
+
+
+def table2(summaries: list[dict], seed_level: bool = False, key: str | None = None) -> str:
+    """Table 2: IQM with 95% CIs on interpolation / extrapolation / all.
+
+    `key` picks the kind (TABLE2_KINDS): the paper's normalised scores and CI (`iqm`), its seed-level
+    CI (`iqm_seed`, also `seed_level=True`), or raw returns (`iqm_raw`, `iqm_raw_seed`).
     """
-    key = "iqm_seed" if seed_level else "iqm"
-    title = ("**Table 2 (seed level).** IQM of per-seed mean normalised scores [95% stratified-bootstrap CI "
-             "over seeds]" if seed_level else
-             "**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI over seeds x episodes]")
-    lines = [title + " (1 = default agent, 0 = random).", "",
-             "| env | method | interpolation | extrapolation | all |", "| --- | --- | --- | --- | --- |"]
+    key = key or ("iqm_seed" if seed_level else "iqm")
+    lines = [TABLE2_KINDS[key], "", "| env | method | interpolation | extrapolation | all |",
+             "| --- | --- | --- | --- | --- |"]
     for s in summaries:
-        if key not in s:  # a summary written before seed-level intervals existed
+        if key not in s:  # a summary written before this kind existed
             continue
         for m in _columns([s], key, PAPER_METHODS + ("default",)):
-            cells = []
-            for sub in metrics.SUBSETS:
-                v = s[key][m].get(sub)
-                cells.append(metrics.format_interval(v))
-            lines.append(f"| {s['env']} | {m} | " + " | ".join(cells) + " |")
+            cells = [metrics.format_interval(s[key][m].get(sub)) for sub in metrics.SUBSETS]
+            lines.append(f"| {s['env']} | {_method_cell(s, m)} | " + " | ".join(cells) + " |")
+        if key == "iqm" and s.get("degenerate_contexts"):
+            lines.append(f"| {s['env']} | degenerate contexts (left out) | "
+                         f"{', '.join(f'{c:g}' for c in s['degenerate_contexts'])} | | |")
     return "\n".join(lines)
 
 
 def tables(summaries: list[dict]) -> str:
-    """Tables 1, 2 (the paper's CIs, then seed-level ones) and 4, as Markdown."""
-    return "\n\n".join([table1(summaries), table2(summaries), table2(summaries, seed_level=True), table4(summaries)])
+    """Tables 1, 2 (the paper's CIs, seed-level ones, raw returns) and 4, as Markdown."""
+    return "\n\n".join([table1(summaries)] + [table2(summaries, key=k) for k in TABLE2_KINDS] + [table4(summaries)])
 
 
 def table4(summaries: list[dict]) -> str:
     """Table 4: random-forest MSE of predicting the context from the latent, mean over seeds."""
     cols = _columns(summaries, "latent_mse", ("predictive", "jcpl"))
+    protocols = {s.get("latent_protocol", "episode-end") for s in summaries}
+    how = {"episode-end": "the latent at the end of each eval episode, 5-fold CV",
+           "authors": "20 per-step latents of one episode per context, 5 random 80/20 splits (the authors' script)"}
     lines = ["**Table 4.** Mean squared error of a random forest predicting the context from the latent "
-             "(5-fold CV, mean over seeds; context in its raw unit).", "",
+             f"({'; '.join(how[p] for p in sorted(protocols))}; mean over seeds; context in its raw unit).", "",
              "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for s in summaries:
         cells = [f"{s['latent_mse'][c]['mean']:.4g}" if c in s["latent_mse"] else "" for c in cols]

@@ -20,7 +20,7 @@ import os
 import sys
 import time
 
-from jcpl_jax import envs, methods, references, report, results, train
+from jcpl_jax import analysis, envs, methods, references, report, results, train
 from jcpl_jax import evaluate as evaluate_lib
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.checkpoint import Checkpointer
@@ -48,6 +48,11 @@ def parse(argv):
     p.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications (default: %(default)s)")
     p.add_argument("--distributed", action="store_true",
                    help="join a multi-host job (jax.distributed) and spread every sweep over all hosts' devices")
+    p.add_argument("--latent-protocol", default="episode-end", choices=analysis.LATENT_PROTOCOLS,
+                   help="Table 4: episode-end (the latent at each eval episode's end, 5-fold CV) or authors "
+                        "(20 per-step latents of one episode per context, 5 random 80/20 splits) (default: %(default)s)")
+    p.add_argument("--stop-on-divergence", action="store_true",
+                   help="stop when a run's Q leaves the bound its rewards allow (default: flag it and go on)")
     p.add_argument("--checkpoint-every", type=int, default=10000,
                    help="env steps between checkpoints of each sweep (default: %(default)s)")
     add_arguments(p, RunConfig, exclude=("env", "method", "seeds", "seed", "out", "eval_episodes"))
@@ -128,10 +133,11 @@ def run_env(env: str, config: RunConfig, labels: list[str], args, timings: dict)
             start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
         try:
             result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer,
-                                         checkpoint_every=args.checkpoint_every, start=start)
+                                         checkpoint_every=args.checkpoint_every, start=start,
+                                         stop_on_divergence=args.stop_on_divergence)
         except BaseException as err:
             results.set_status(train_dir, "failed", f"{type(err).__name__}: {err}")
-            if isinstance(err, (sweep_lib.Interrupted, sweep_lib.NonFiniteError)):
+            if isinstance(err, (sweep_lib.Interrupted, sweep_lib.NonFiniteError, sweep_lib.DivergedError)):
                 raise SystemExit(f"python -m jcpl_jax.reproduce: {env}: {err}; run the same command again to resume")
             raise
         results.write_training(train_dir, config, sweep, result)
@@ -153,7 +159,7 @@ def run_env(env: str, config: RunConfig, labels: list[str], args, timings: dict)
     references.save(env_dir, "default", os.path.join(train_dir, "scores.npz"), rows=is_default)
 
     t0 = time.perf_counter()
-    summary = report.env_report(env_dir, reps=args.bootstrap_reps)
+    summary = report.env_report(env_dir, reps=args.bootstrap_reps, latent_protocol=args.latent_protocol)
     timings[f"{env}: measures + figures"] = time.perf_counter() - t0
     return summary
 

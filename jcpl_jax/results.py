@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from jcpl_jax import metrics
+from jcpl_jax import divergence, metrics
 
 
 _WRITES = {"enabled": True}
@@ -126,6 +126,8 @@ def write_training(out: str, config, sweep, result) -> dict:
         "final_return_per_run": final.tolist(),
         "final_return_mean": float(np.nanmean(final)) if np.isfinite(final).any() else None,
         "auc_per_run": metrics.auc(curves["step"], curves["episode_return"]).tolist(),
+        # runs whose Q left the bound its rewards allow (jcpl_jax.divergence), with the first env step
+        "diverged": divergence.describe(result.diverged_at, sweep.labels, sweep.seeds),
         "timings_s": t,
         "env_steps_per_s_sweep": b.learn_iters * b.num_envs * runs / max(t["learn"], 1e-9),
         "gradient_updates_per_s_sweep": b.updates * runs / max(t["learn"], 1e-9),

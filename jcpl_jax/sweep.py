@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import agent as agent_lib
-from jcpl_jax import envs, methods, results
+from jcpl_jax import divergence, envs, methods, results
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
 from jcpl_jax.methods import Method
@@ -41,6 +41,11 @@ class Interrupted(Exception):
 
 class NonFiniteError(Exception):
     """A loss or parameter went NaN/Inf; the last good checkpoint was kept."""
+
+
+class DivergedError(Exception):
+    """A run's Q left its bound and the sweep was asked to stop (`stop_on_divergence`); the last
+    checkpoint before it was kept."""
 
 
 @dataclasses.dataclass
@@ -118,7 +123,7 @@ class Progress:
         self.last_steps: int | None = None  # the first line has no rate
         self.tty = sys.stderr.isatty()
 
-    def show(self, steps: int, ret: float, critic_loss: float, final: bool = False) -> None:
+    def show(self, steps: int, ret: float, critic_loss: float, final: bool = False, diverged: int = 0) -> None:
         """`steps` per run so far; the rate is that of the steps since the previous line."""
         if not self.enabled:
             return
@@ -129,7 +134,7 @@ class Progress:
         shown = "        -" if np.isnan(ret) else f"{ret:9.2f}"  # nan: no episode has ended yet
         line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
                 f"| {rate} steps/s (sweep) | return {shown} | critic loss {critic_loss:8.3f} "
-                f"| {now - self.start:6.1f} s")
+                f"| {now - self.start:6.1f} s" + (f" | Q diverged in {diverged}/{self.runs} runs" if diverged else ""))
         end = "\n" if (final or not self.tty) else ""
         print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
 
@@ -226,8 +231,19 @@ class SweepResult:
     state: RunState  # final state of every run, padding included (on device)
     metrics: IterationMetrics  # host arrays, [runs, iterations, ...], real runs only
     identification_loss: np.ndarray  # [runs, identification_steps], real runs only
+    diverged_at: np.ndarray  # [runs] env step at which Q first left its bound, -1 if never (divergence)
     budget: Budget
     timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
+
+
+def diverged_at(trainer: Trainer, records: IterationMetrics, upto: int) -> np.ndarray:
+    """[runs] env step at which each run's Q first left its bound in iterations [0, upto), -1 if never."""
+    b = trainer.budget
+    u = records.update
+    learning = np.arange(upto) >= b.warmup_iters
+    first = divergence.first_divergence(u.q[:, :upto], u.alpha[:, :upto], learning, trainer.env,
+                                        trainer.config.sac.gamma)
+    return np.where(first >= 0, (first + 1) * b.num_envs, -1)
 
 
 @dataclasses.dataclass
@@ -276,12 +292,15 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
 
 
 def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointer: Checkpointer | None = None,
-              checkpoint_every: int = 0, start: Resumed | None = None, check: bool = True) -> SweepResult:
+              checkpoint_every: int = 0, start: Resumed | None = None, check: bool = True,
+              stop_on_divergence: bool = False) -> SweepResult:
     """Trains every run of `sweep` to the end of its budget.
 
     checkpoint_every: env steps between checkpoints (0: only after the warm-up and at the end);
     start: continue from a checkpoint (`restore_checkpoint`) instead of starting afresh;
-    check: stop with NonFiniteError when a loss or parameter goes NaN/Inf.
+    check: stop with NonFiniteError when a loss or parameter goes NaN/Inf;
+    stop_on_divergence: stop with DivergedError when a run's Q leaves its bound (`divergence`);
+    otherwise diverged runs are flagged (progress line, `SweepResult.diverged_at`) and go on.
     """
     b = trainer.budget
     bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs, progress)
@@ -327,16 +346,23 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
             steps = (at + n) * b.num_envs
             if check:  # before saving: the last checkpoint stays a good one
                 check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n, steps)
+            flagged = diverged_at(trainer, records.iterations, at + n)[:sweep.runs]
+            if stop_on_divergence and (flagged >= 0).any():
+                which = "; ".join(f"{sweep.run_name(int(r))} at env step {flagged[r]}"
+                                  for r in np.flatnonzero(flagged >= 0))
+                raise DivergedError(f"Q left the bound its rewards allow in {(flagged >= 0).sum()} of "
+                                    f"{sweep.runs} runs: {which}")
             finished = start + n == b.learn_iters
             if finished or signals.received or (every and (start + n) // every > start // every):
                 save(start + n, state, records)
             bar.show(steps, _recent_return(records.iterations, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
-                     final=finished)
+                     final=finished, diverged=int((flagged >= 0).sum()))
             if signals.received and not finished:
                 raise Interrupted(signals.received, steps)
     timings["learn"] = time.perf_counter() - t0
     real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
-    return SweepResult(state, real.iterations, real.identification_loss, b, timings)
+    return SweepResult(state, real.iterations, real.identification_loss,
+                       diverged_at(trainer, real.iterations, b.iterations), b, timings)
 
 
 def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:

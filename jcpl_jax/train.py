@@ -271,7 +271,7 @@ class Trainer:
 
 # ---- the command line ---------------------------------------------------------------------------
 
-EXIT_USAGE, EXIT_FAILED, EXIT_NONFINITE = 2, 1, 3
+EXIT_USAGE, EXIT_FAILED, EXIT_NONFINITE, EXIT_DIVERGED = 2, 1, 3, 4
 MAX_ITERATIONS = 2**31 - 1  # iteration indices are int32 inside the programs
 
 
@@ -333,6 +333,10 @@ def _parser() -> OneLineParser:
                             "(default: %(default)s)")
     group.add_argument("--resume", default=None, metavar="DIR",
                        help="continue the run in DIR from its latest checkpoint; flags given must match its config")
+    group.add_argument("--stop-on-divergence", action="store_true", dest="stop_on_divergence",
+                       help="stop (exit status 4, last checkpoint kept) when a run's Q leaves the bound its rewards "
+                            "allow; by default diverged runs are flagged in the progress line and summary.json "
+                            "and go on")
     group.add_argument("--distributed", action="store_true",
                        help="join a multi-host job (jax.distributed, from the standard environment variables) "
                             "and spread the seeds over every host's devices; run the same command on each host")
@@ -420,7 +424,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer,
-                                     checkpoint_every=ns.checkpoint_every, start=start)
+                                     checkpoint_every=ns.checkpoint_every, start=start,
+                                     stop_on_divergence=ns.stop_on_divergence)
         summary = results.write_training(out, config, sweep, result)
         if config.eval_episodes:
             evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
@@ -431,10 +436,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         results.set_status(out, "failed", f"{err}; resume with: {prog} --resume {out}")
         print(f"{prog}: {err}; checkpoint saved, resume with: {prog} --resume {out}", file=sys.stderr)
         return 128 + err.signum
-    except sweep_lib.NonFiniteError as err:
+    except (sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
         results.set_status(out, "failed", str(err))
         print(f"{prog}: error: {err}; the last good checkpoint is kept in {out}/checkpoint", file=sys.stderr)
-        return EXIT_NONFINITE
+        return EXIT_NONFINITE if isinstance(err, sweep_lib.NonFiniteError) else EXIT_DIVERGED
     except OSError as err:
         results.set_status(out, "failed", f"{type(err).__name__}: {err}")
         print(f"{prog}: error: writing results to {out} failed: {err}", file=sys.stderr)
@@ -446,6 +451,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     final = summary["final_return_mean"]
     final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"
     print(f"final return {final} (mean over {config.seeds} seed(s)); results in {out}", file=sys.stderr)
+    if summary["diverged"]:
+        print(f"warning: Q diverged in {len(summary['diverged'])} of {config.seeds} run(s): "
+              + ", ".join(f"seed {d['seed']} from env step {d['env_step']}" for d in summary["diverged"]),
+              file=sys.stderr)
     return 0
 
 

@@ -35,6 +35,9 @@ def test_shapes_and_first_latent_is_zero():
     assert np.all(np.asarray(out.trace[..., 0, :]) == 0)  # first step acts on latent 0
     assert np.all(np.abs(np.asarray(out.trace[..., 1, :])) > 0)  # then on the episode's own list
     assert np.all(np.asarray(out.lengths) == 200)
+    # the authors' Table 4 protocol: per-step latents of the first episode, the initial 0 included
+    assert out.latent_steps.shape == (2, 3, evaluate.STEP_LATENTS, 2)
+    np.testing.assert_array_equal(out.latent_steps, out.trace[:, :, 0, :evaluate.STEP_LATENTS])
 
 
 def test_evaluation_never_reads_the_training_replay():

@@ -74,6 +74,22 @@ def test_degenerate_contexts_become_nan_not_infinite():
     assert metrics.degenerate(r, d).tolist() == [False, True]
 
 
+def test_degenerate_contexts_are_chosen_from_the_references_alone():
+    """Pendulum-like references: where the default agent is worse than random (the span is negative)
+    the ratio would rank methods backwards; where it is barely better (CartPole at tau = 0.2: 2.7
+    vs 2.6) it would explode. Both are left out, for every method alike; the others normalise."""
+    rand = np.array([-1956.0, -1843.0, -1566.0, -1060.0, -981.0, 2.6])
+    default = np.array([-2174.0, -1923.0, -131.0, -905.0, -931.0, 2.7])
+    assert metrics.return_scale(rand, default) == 2174.0
+    # spans: -218, -80 (negative), 1435, 155 (> 5% of 2174 = 108.7), 50 (< 108.7), 0.1 (tiny)
+    assert metrics.degenerate(rand, default).tolist() == [True, True, False, False, True, True]
+    assert metrics.degenerate(rand, default, min_span_fraction=0.01).tolist() == [True, True, False, False, False, True]
+    scores = np.array([[-1000.0, -1000.0, -500.0, -900.0, -950.0, 200.0]])
+    out = metrics.normalise(scores, rand, default)
+    assert np.isnan(out[0, [0, 1, 4, 5]]).all()
+    np.testing.assert_allclose(out[0, [2, 3]], [(-500 + 1566) / 1435, (-900 + 1060) / 155])
+
+
 def test_score_matrix_keeps_contexts_as_tasks():
     r = np.arange(2 * 3 * 4).reshape(2, 3, 4)  # seeds, contexts, episodes
     m = metrics.score_matrix(r)
@@ -166,3 +182,48 @@ def test_ablation_tables_put_each_variant_beside_its_base_method():
     assert "`--ablations encoder-grad`" in text
     assert "| ant | jcpl-both | 1.000 [0.900, 1.100] | 1.000 [0.900, 1.100] | 10.0 | 0.25 |" in text
     assert "predictive-variant" not in text  # predictive-code was not run: no table
+
+
+def test_divergence_bound_and_first_crossing():
+    from jcpl_jax import divergence, envs
+
+    pendulum = envs.make("pendulum")
+    # |r| <= pi^2 + 0.1 * 8^2 + 0.001 * 2^2; with alpha = 0 the bound is that over 1 - gamma
+    assert abs(divergence.q_bound(pendulum, 0.99, 0.0) - 1627.36) < 0.01
+    # the entropy bonus: at most alpha * log 4 per step (uniform torque on [-2, 2])
+    assert abs(divergence.q_bound(pendulum, 0.99, 1.0) - divergence.q_bound(pendulum, 0.99, 0.0)
+               - 100 * np.log(4)) < 1e-6
+    q = np.array([[0.0, -2000.0, -1700.0, -10.0], [-100.0, -100.0, -100.0, -100.0],
+                  [5000.0, 0.0, 0.0, 3000.0]])
+    alpha = np.zeros_like(q)
+    learning = np.array([False, True, True, True])
+    np.testing.assert_array_equal(divergence.first_divergence(q, alpha, learning, pendulum, 0.99), [1, -1, 3])
+    rows = divergence.describe(np.array([400, -1, 800]), ["jcpl", "jcpl", "hidden"], [0, 1, 2])
+    assert rows == [{"method": "jcpl", "seed": 0, "env_step": 400}, {"method": "hidden", "seed": 2, "env_step": 800}]
+
+
+def test_latent_mse_under_both_protocols():
+    """A latent that encodes the context recovers it under either protocol; one that ignores it
+    scores about the targets' variance; the authors' per-step latents drop rows after an episode
+    ended (NaN)."""
+    from jcpl_jax import analysis
+
+    rng = np.random.default_rng(0)
+    contexts = np.array([0.1, 0.5, 1.0, 2.0, 5.0])
+    # episode-end: [seeds, contexts, episodes, latent]
+    good = np.concatenate([np.broadcast_to(contexts[None, :, None, None], (2, 5, 8, 1)),
+                           rng.normal(0, 0.01, (2, 5, 8, 1))], -1)
+    bad = rng.normal(size=(2, 5, 8, 2))
+    var = contexts.var()
+    assert analysis.latent_mse(good, contexts).max() < 0.05 * var
+    assert analysis.latent_mse(bad, contexts).min() > 0.5 * var
+    # authors: [seeds, contexts, steps, latent], the first step's latent 0 for every context
+    steps = np.concatenate([np.broadcast_to(contexts[None, :, None, None], (2, 5, 20, 1)),
+                            rng.normal(0, 0.01, (2, 5, 20, 1))], -1)
+    steps[:, :, 0] = 0.0
+    steps[:, :2, 10:] = np.nan  # two contexts' episodes ended after 10 steps
+    mse = analysis.latent_mse_authors(steps, contexts)
+    assert mse.shape == (2,) and np.isfinite(mse).all() and mse.max() < 0.5 * var
+    # the authors' Pendulum mislabel: CartPole's tau values as targets give an MSE of their scale
+    taus = np.array([0.002, 0.003, 0.006, 0.009, 0.015])
+    assert analysis.latent_mse_authors(steps, taus).max() < taus.var() + 1e-9

@@ -37,15 +37,23 @@ def test_every_file_is_written(grid):
     assert (grid / "summary.md").is_file() and (grid / "timings.json").is_file()
     assert (env / "train" / "status").read_text().strip() == "finished"
     summary = json.load(open(env / "summary.json"))
+    kept = len(summary["contexts"]) - len(summary["degenerate_contexts"])
     for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
         for subset in ("interpolation", "extrapolation", "all"):
-            for key in ("iqm", "iqm_seed"):  # the paper's CI and the seed-level one
+            # raw returns (every context) always; normalised ones (the paper's CI and the seed-level
+            # one) wherever the references leave a context of the subset
+            keys = ("iqm_raw", "iqm_raw_seed") + (("iqm", "iqm_seed") if subset in summary["iqm"][method] else ())
+            for key in keys:
                 point, lo, hi = summary[key][method][subset]
                 assert lo <= point <= hi
+        assert ("all" in summary["iqm"][method]) == (kept > 0)
         assert np.isfinite(summary["auc"][method]["mean"])
+        assert summary["diverged"][method] == []
+    assert summary["normalisation"]["min_span_fraction"] == 0.05
     assert set(summary["latent_mse"]) == {"predictive", "jcpl"}
     tables = (env / "tables.md").read_text()
-    for title in ("**Table 1.**", "**Table 2.**", "**Table 2 (seed level).**", "**Table 4.**"):
+    for title in ("**Table 1.**", "**Table 2.**", "**Table 2 (seed level).**", "**Table 2 (raw returns).**",
+                  "**Table 2 (raw returns, seed level).**", "**Table 4.**"):
         assert title in tables
     scores = np.load(env / "train" / "scores.npz")
     assert scores["returns"].shape == (10, 10, 3)  # 5 methods x 2 seeds, 10 eval contexts, 3 episodes

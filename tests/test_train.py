@@ -176,3 +176,33 @@ def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp
     assert after < before, (before, after)
     curves = metrics.identification_curve(result.identification_loss)
     assert curves["identification_loss"].shape == (1, 4) and curves["identification_step"].tolist() == [100, 200, 300, 400]
+
+
+UNSTABLE = ["--env", "pendulum", "--method", "hidden", "--steps", "2000", "--learning-starts", "200",
+            "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--eval-episodes", "0",
+            "--seeds", "2", "--critic-lr", "0.1", "--tau", "1.0"]  # no target smoothing, a huge step
+
+
+def test_a_diverging_run_is_flagged_and_goes_on(tmp_path, capsys):
+    out = tmp_path / "unstable"
+    assert train.main(UNSTABLE + ["--out", str(out)]) == 0
+    summary = json.load(open(out / "summary.json"))
+    assert [d["seed"] for d in summary["diverged"]] == [0, 1]
+    assert all(200 < d["env_step"] <= 2000 and d["method"] == "hidden" for d in summary["diverged"])
+    err = capsys.readouterr().err
+    assert "Q diverged in" in err and "warning: Q diverged in 2 of 2 run(s)" in err
+    q = np.load(out / "curves.npz")["q"]
+    assert np.nanmax(np.abs(q)) > 1627  # the bound of Pendulum's rewards, 16.27 / (1 - 0.99)
+
+
+def test_stop_on_divergence_stops_and_keeps_the_checkpoint(tmp_path):
+    out = tmp_path / "stopped"
+    assert train.main(UNSTABLE + ["--out", str(out), "--stop-on-divergence"]) == 4
+    status = (out / "status").read_text()
+    assert status.startswith("failed: Q left the bound") and "seed 0" in status
+    assert (out / "checkpoint").is_dir() and not (out / "summary.json").exists()
+
+
+def test_a_stable_run_is_not_flagged(tmp_path):
+    _, _, result = _run(TINY, ["jcpl"], [0])
+    assert np.all(result.diverged_at == -1)

@@ -34,6 +34,7 @@ class CartPole:
     observation_size: int = 4
     action_size: int = 1
     action_scale: float = 1.0  # CARL's continuous cart-pole: action in [-1, 1], force_mag * a
+    max_abs_reward: float = 1.0  # 1 per step
     episode_length: int = 200
     contexts: ContextSet = CONTEXT_SETS["cartpole"]
     gravity: float = 9.8
@@ -90,6 +91,7 @@ class Pendulum:
     observation_size: int = 3
     action_size: int = 1
     action_scale: float = 2.0  # gymnasium's Box(-max_torque, max_torque): the torque is 2a
+    max_abs_reward: float = math.pi**2 + 0.1 * 8.0**2 + 0.001 * 2.0**2  # theta^2 + 0.1 thdot^2 + 0.001 u^2 at their maxima
     episode_length: int = 200
     contexts: ContextSet = CONTEXT_SETS["pendulum"]
     g: float = 10.0
@@ -135,6 +137,7 @@ class MountainCar:
     observation_size: int = 2
     action_size: int = 1
     action_scale: float = 1.0  # gymnasium's Box(-1, 1)
+    max_abs_reward: float = 100.1  # the goal's +100 and that step's action cost 0.1 a^2
     episode_length: int = 999
     contexts: ContextSet = CONTEXT_SETS["mountaincar"]
     min_position: float = -1.2
