@@ -10,7 +10,9 @@ Measures, each after a warm-up call (compile time reported apart):
 3. the real training program (a learning chunk, warm-up excluded) for each method and S:
    env-steps/s and gradient-updates/s per run and summed over the sweep, and the ratio of the
    summed updates/s to the bare update's at the same S;
-4. peak device memory (where the backend reports it).
+4. peak device memory (where the backend reports it);
+5. with --profile: device kernels launched per gradient update, counted in a profiler trace of one
+   more call (JAX's perfetto export; on a GPU, the kernels of the device's streams).
 Prints one table and writes JSON.
 """
 
@@ -50,6 +52,43 @@ def _timed(fn, *args, repeats=3):
     return compile_s, float(np.median(times))
 
 
+def kernels_per_call(call) -> dict:
+    """Device events in a profiler trace of one `call()` (after one untraced call), by (process, thread)."""
+    import collections
+    import glob
+    import gzip
+    import tempfile
+
+    jax.block_until_ready(call())
+    folder = tempfile.mkdtemp(prefix="jcpl-profile-")
+    with jax.profiler.trace(folder, create_perfetto_trace=True):
+        jax.block_until_ready(call())
+    path = glob.glob(os.path.join(folder, "**", "perfetto_trace.json.gz"), recursive=True)[0]
+    with gzip.open(path) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name"):
+            names[(e["name"], e["pid"], e.get("tid"))] = e["args"]["name"]
+    counts = collections.Counter()
+    for e in events:
+        if e.get("ph") != "X":
+            continue
+        process = names.get(("process_name", e["pid"], None), names.get(("process_name", e["pid"], 0), str(e["pid"])))
+        if "device" not in process.lower() and "gpu" not in process.lower():
+            continue
+        thread = names.get(("thread_name", e["pid"], e.get("tid")), str(e.get("tid")))
+        counts[f"{process} | {thread}"] += 1
+    return dict(counts)
+
+
+def _device_kernels(counts: dict) -> int:
+    """The kernels of a trace: events on the GPU's stream lines (not the XLA-op summary lines)."""
+    streams = {k: v for k, v in counts.items() if "stream" in k.lower() and "xla" not in k.lower()}
+    return sum(streams.values()) if streams else sum(counts.values())
+
+
 def _peak_memory() -> int | None:
     stats = jax.devices()[0].memory_stats() or {}
     return stats.get("peak_bytes_in_use")
@@ -78,7 +117,7 @@ def env_ceiling(env_name: str, instances: list[int], steps: int) -> list[dict]:
     return rows
 
 
-def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
+def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = False) -> dict:
     """Bare SAC updates: hidden method (no encoder, no predictor), random batches, vmapped seeds."""
     env = envs.from_config(config)
     agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
@@ -106,11 +145,17 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int) -> dict:
         return jnp.sum(jax.lax.scan(body, state, jnp.arange(updates))[1])
 
     run = jax.jit(jax.vmap(one_seed))
-    compile_s, run_s = _timed(run, jax.random.split(jax.random.PRNGKey(0), seeds))
-    return {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s}
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    compile_s, run_s = _timed(run, keys)
+    out = {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s}
+    if profile:
+        compiled = run.lower(keys).compile()
+        counts = kernels_per_call(lambda: compiled(keys))
+        out.update(trace_counts=counts, kernels_per_update=_device_kernels(counts) / updates)
+    return out
 
 
-def training(config: RunConfig, label: str, seeds: int, chunks: int) -> dict:
+def training(config: RunConfig, label: str, seeds: int, chunks: int, profile: bool = False) -> dict:
     """A learning chunk of the real program (after the warm-up), specialised to `label`."""
     method = sweep_lib.specialised(sweep_lib.make_sweep(config, [label], [0]))
     trainer = train.Trainer(config, static_method=method)
@@ -129,7 +174,16 @@ def training(config: RunConfig, label: str, seeds: int, chunks: int) -> dict:
     jax.block_until_ready(m)
     run_s = time.perf_counter() - t0
     iters = chunks * b.chunk_iters
-    return {
+    extra = {}
+    if profile:
+        holder = [state]
+
+        def call():
+            holder[0], metrics = learn(holder[0], jnp.int32((chunks + 1) * b.chunk_iters), jnp.int32(b.chunk_iters))
+            return metrics
+        counts = kernels_per_call(call)
+        extra = dict(trace_counts=counts, kernels_per_update=_device_kernels(counts) / (b.chunk_iters * b.updates_per_iter))
+    return {**extra,
         "method": label, "seeds": seeds, "compile_s": compile_s,
         "env_steps_per_s_run": iters * b.num_envs / run_s,
         "updates_per_s_run": iters * b.updates_per_iter / run_s,
@@ -149,6 +203,8 @@ def main(argv=None) -> int:
     p.add_argument("--updates", type=int, default=1000, help="updates per timing of the update ceiling")
     p.add_argument("--chunks", type=int, default=2, help="timed learning chunks per measurement")
     p.add_argument("--chunk-steps", type=int, default=1000, help="env steps per learning chunk")
+    p.add_argument("--profile", action="store_true", help="also count device kernels per update (profiler trace)")
+    p.add_argument("--no-env-ceiling", action="store_true", help="skip the env-alone measurement")
     p.add_argument("--out", default=None, help="JSON file of every number")
     args = p.parse_args(argv)
     config = RunConfig(env=args.env, log_every=args.chunk_steps)
@@ -158,22 +214,28 @@ def main(argv=None) -> int:
             "date": time.strftime("%Y-%m-%d")}
     print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}", flush=True)
 
-    ceiling_env = env_ceiling(args.env, args.instances, args.env_steps)
+    ceiling_env = [] if args.no_env_ceiling else env_ceiling(args.env, args.instances, args.env_steps)
     for r in ceiling_env:
         print(f"env ceiling  {r['instances']:>5d} instances  {r['env_steps_per_s']:>12.0f} env-steps/s", flush=True)
     ceilings = {}
     for s in args.seeds:
-        ceilings[s] = update_ceiling(config, s, args.updates)
+        ceilings[s] = update_ceiling(config, s, args.updates, args.profile)
         print(f"update ceiling  S={s:<4d} {ceilings[s]['updates_per_s_sweep']:>10.0f} updates/s (sweep)", flush=True)
     rows = []
     for label in args.methods:
         for s in args.seeds:
-            r = training(config, label, s, args.chunks)
+            r = training(config, label, s, args.chunks, args.profile)
             r["ratio_to_update_ceiling"] = r["updates_per_s_sweep"] / ceilings[s]["updates_per_s_sweep"]
             rows.append(r)
             print(f"train {label:<10s} S={s:<4d} {r['updates_per_s_sweep']:>10.0f} updates/s (sweep) "
                   f"ratio {r['ratio_to_update_ceiling']:.2f}", flush=True)
 
+    if args.profile:
+        print("\n| method | S | device kernels per gradient update |\n| --- | ---: | ---: |")
+        for s_, c in ceilings.items():
+            print(f"| bare update | {s_} | {c['kernels_per_update']:.1f} |")
+        for r in rows:
+            print(f"| {r['method']} | {r['seeds']} | {r['kernels_per_update']:.1f} |")
     print()
     print(f"| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
           f"| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
