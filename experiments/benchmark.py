@@ -12,7 +12,11 @@ Measures, each after a warm-up call (compile time reported apart):
    summed updates/s to the bare update's at the same S;
 4. peak device memory (where the backend reports it);
 5. with --profile: device kernels launched per gradient update, counted in a profiler trace of one
-   more call (JAX's perfetto export; on a GPU, the kernels of the device's streams).
+   more call (JAX's perfetto export; on a GPU, the kernels of the device's streams);
+6. with --peer rejax: rejax's SAC (an optional dependency: rejax 0.1.3, gymnax 0.0.9, distrax and a
+   tensorflow-probability that imports under this JAX) on MJX Ant at the paper's budget (one env,
+   UTD 1, no evaluation), vmapped over S seeds, beside our `hidden` sweep of the same budget:
+   compile seconds, run seconds, agent env-steps per second, wall time including compilation.
 Prints one table and writes JSON.
 """
 
@@ -32,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jcpl_jax import agent as agent_lib  # noqa: E402
-from jcpl_jax import envs, methods, train  # noqa: E402
+from jcpl_jax import envs, methods, programs  # noqa: E402
 from jcpl_jax import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.buffer import Transition  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
@@ -158,7 +162,7 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
 def training(config: RunConfig, label: str, seeds: int, chunks: int, profile: bool = False) -> dict:
     """A learning chunk of the real program (after the warm-up), specialised to `label`."""
     method = sweep_lib.specialised(sweep_lib.make_sweep(config, [label], [0]))
-    trainer = train.Trainer(config, static_method=method)
+    trainer = programs.Trainer(config, static_method=method)
     sweep = sweep_lib.for_trainer(config, [label], list(range(seeds)), trainer)
     b = trainer.budget
     state = trainer.init(*sweep_lib.init_inputs(trainer, sweep))
@@ -193,6 +197,47 @@ def training(config: RunConfig, label: str, seeds: int, chunks: int, profile: bo
     }
 
 
+def peer_rejax(seeds: int, steps: int, learning_starts: int) -> dict:
+    """rejax's SAC on brax's MJX Ant, S seeds vmapped: compile and run seconds (the paper's SAC
+    settings where rejax has them: batch 256, 256-256 networks, gamma 0.99, one env, UTD 1)."""
+    from rejax import SAC
+
+    algo = SAC.create(env="brax/ant", env_params={"backend": "mjx"}, total_timesteps=steps, eval_freq=steps,
+                      skip_initial_evaluation=True, num_envs=1, buffer_size=steps, fill_buffer=learning_starts,
+                      batch_size=256, learning_rate=3e-4, gamma=0.99, num_epochs=1,
+                      agent_kwargs={"hidden_layer_sizes": (256, 256)})
+    algo = algo.replace(eval_callback=lambda algo, ts, rng: jnp.zeros(()))  # no evaluation
+    train = jax.jit(jax.vmap(algo.train))
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    t0 = time.perf_counter()
+    compiled = train.lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(keys))
+    run_s = time.perf_counter() - t0
+    return {"who": "rejax SAC", "seeds": seeds, "compile_s": compile_s, "run_s": run_s,
+            "env_steps_per_s": seeds * steps / run_s, "wall_s": compile_s + run_s}
+
+
+def ours_hidden(seeds: int, steps: int, learning_starts: int) -> dict:
+    """Our `hidden` sweep of the same budget on MJX Ant (the paper's 6 instances, one per training
+    context), no checkpoints, no evaluation: compile (waited for) and run seconds."""
+    from jcpl_jax import api
+    from jcpl_jax.config import SACConfig
+
+    config = RunConfig(env="ant", method="hidden", steps=steps, eval_episodes=0,
+                       sac=SACConfig(learning_starts=learning_starts))
+    t0 = time.perf_counter()
+    trainer, sweep = api.make_trainer(config, ["hidden"], list(range(seeds)))
+    result = sweep_lib.run_sweep(trainer, sweep, progress=False)
+    wall = time.perf_counter() - t0
+    t = result.timings
+    compile_s = t["compile_warmup"] + t["compile_learn"]
+    run_s = t["warmup"] + t["learn"]
+    return {"who": "jcpl_jax hidden", "seeds": seeds, "compile_s": compile_s, "run_s": run_s,
+            "env_steps_per_s": seeds * steps / run_s, "wall_s": wall}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="pendulum")
@@ -205,6 +250,11 @@ def main(argv=None) -> int:
     p.add_argument("--chunk-steps", type=int, default=1000, help="env steps per learning chunk")
     p.add_argument("--profile", action="store_true", help="also count device kernels per update (profiler trace)")
     p.add_argument("--no-env-ceiling", action="store_true", help="skip the env-alone measurement")
+    p.add_argument("--peer", choices=["rejax"], default=None, help="also time a peer library's SAC on MJX Ant")
+    p.add_argument("--peer-seeds", nargs="+", type=int, default=[1, 10, 50])
+    p.add_argument("--peer-steps", type=int, default=30_000, help="env steps per run of the peer comparison")
+    p.add_argument("--peer-learning-starts", type=int, default=5000)
+    p.add_argument("--skip-sac", action="store_true", help="only the peer comparison")
     p.add_argument("--out", default=None, help="JSON file of every number")
     args = p.parse_args(argv)
     config = RunConfig(env=args.env, log_every=args.chunk_steps)
@@ -214,6 +264,22 @@ def main(argv=None) -> int:
             "date": time.strftime("%Y-%m-%d")}
     print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}", flush=True)
 
+    peers = []
+    if args.peer == "rejax":
+        try:
+            import rejax  # noqa: F401
+        except ImportError as err:
+            print(f"--peer rejax skipped: rejax is not importable here ({err}); "
+                  "pip install rejax==0.1.3 gymnax==0.0.9", flush=True)
+        else:
+            for s in args.peer_seeds:
+                for fn in (ours_hidden, peer_rejax):
+                    r = fn(s, args.peer_steps, args.peer_learning_starts)
+                    peers.append(r)
+                    print(f"peer {r['who']:<16s} S={s:<3d} compile {r['compile_s']:7.1f} s  run {r['run_s']:7.1f} s  "
+                          f"{r['env_steps_per_s']:10.0f} env-steps/s  wall {r['wall_s']:7.1f} s", flush=True)
+    if args.skip_sac:
+        args.methods, args.seeds, args.no_env_ceiling = [], [], True
     ceiling_env = [] if args.no_env_ceiling else env_ceiling(args.env, args.instances, args.env_steps)
     for r in ceiling_env:
         print(f"env ceiling  {r['instances']:>5d} instances  {r['env_steps_per_s']:>12.0f} env-steps/s", flush=True)
@@ -230,6 +296,12 @@ def main(argv=None) -> int:
             print(f"train {label:<10s} S={s:<4d} {r['updates_per_s_sweep']:>10.0f} updates/s (sweep) "
                   f"ratio {r['ratio_to_update_ceiling']:.2f}", flush=True)
 
+    if peers:
+        print("\n| MJX Ant, 30 000 env steps per run | S | compile (s) | run (s) | env-steps/s (sweep) | wall incl. compile (s) |")
+        print("| --- | ---: | ---: | ---: | ---: | ---: |")
+        for r in peers:
+            print(f"| {r['who']} | {r['seeds']} | {r['compile_s']:.1f} | {r['run_s']:.1f} | {r['env_steps_per_s']:.0f} | "
+                  f"{r['wall_s']:.1f} |")
     if args.profile:
         print("\n| method | S | device kernels per gradient update |\n| --- | ---: | ---: |")
         for s_, c in ceilings.items():
@@ -254,7 +326,7 @@ def main(argv=None) -> int:
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"info": info, "env_ceiling": ceiling_env, "update_ceiling": list(ceilings.values()),
-                       "training": rows}, f, indent=2)
+                       "training": rows, "peers": peers}, f, indent=2)
     return 0
 
 

@@ -21,7 +21,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jcpl_jax import evaluate, train  # noqa: E402
+from jcpl_jax import evaluation, programs  # noqa: E402
 from jcpl_jax import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
 
@@ -34,14 +34,14 @@ def _compile(fn, *args) -> float:
 
 def program_times(config: RunConfig, labels: list[str], seeds: int, static: bool) -> dict:
     method = sweep_lib.specialised(sweep_lib.make_sweep(config, labels[:1], [0])) if static else None
-    trainer = train.Trainer(config, static_method=method)
+    trainer = programs.Trainer(config, static_method=method)
     sweep = sweep_lib.for_trainer(config, labels[:1] if static else labels, list(range(seeds)), trainer)
     inputs = sweep_lib.init_inputs(trainer, sweep)
     times = {"init": _compile(trainer.init, *inputs)}
     state = jax.eval_shape(trainer.init, *inputs)
     times["warmup"] = _compile(trainer.warmup, state)
     times["learn_chunk"] = _compile(trainer.learn_chunk, state, jnp.int32(0), jnp.int32(0))
-    evaluator = evaluate.make_evaluator(trainer.env, trainer.agent, config.eval_episodes,
+    evaluator = evaluation.make_evaluator(trainer.env, trainer.agent, config.eval_episodes,
                                         config.encoder.context_list_size, static_method=trainer.static_method,
                                         runs_axis=trainer.runs)
     contexts = jnp.asarray(trainer.contexts.eval, jnp.float32)

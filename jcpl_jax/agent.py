@@ -12,6 +12,8 @@ One gradient update (CleanRL's order, Algorithm 1 of the paper):
 3. on every `policy_frequency`-th update, `policy_frequency` actor steps, each
    loss mean(alpha log pi(a|s + l) - min_i Q_i(s + l, a)), a ~ pi(s + l), followed by a
    temperature step on -(log alpha (log pi + target_entropy)), log pi from the updated actor;
+   where the actor loss does not train psi, l is the critic loss's latent of this batch (the
+   authors' code forms the augmented observation once per batch), else psi's current output;
 4. Polyak averaging of the target critics.
 
 The encoder psi has its own Adam (the paper's encoder optimiser, lr 1e-3). It takes a step after
@@ -210,12 +212,20 @@ def make_losses(agent: AgentDef) -> Losses:
         target_q = jax.lax.stop_gradient(batch.reward + gamma * (1.0 - batch.terminated) * q_next)
         q = agent.critic.apply(critic_params, s, batch.action)  # (2, B)
         loss = jnp.sum(jnp.mean((q - target_q) ** 2, -1))
-        return loss, jnp.mean(q)
+        return loss, (jnp.mean(q), jax.lax.stop_gradient(latent))
 
     def actor_loss(actor_params, encoder_params, params: AgentParams, batch: Transition,
-                   lists: Transition, valid, method: Method, key, latent=None):
+                   lists: Transition, valid, method: Method, key, latent=None, shared=None):
+        """`latent` given: used as a constant. Else computed here from the current encoder where the
+        actor loss trains it; where it does not, runs of a traced program take `shared` (the critic
+        loss's latent), as a specialised program does (see `make_update`)."""
         if latent is None:
-            latent = gate(agent.latent_for(encoder_params, lists, valid, method), method.actor_trains_encoder)
+            fresh = agent.latent_for(encoder_params, lists, valid, method)
+            flag = method.actor_trains_encoder
+            if shared is not None and not isinstance(flag, float):
+                latent = flag * fresh + (1.0 - flag) * jax.lax.stop_gradient(shared)
+            else:
+                latent = gate(fresh, flag)
         s = agent.augment(batch.obs, batch.context, latent, method)
         action, logp = agent.policy(actor_params, s, key)
         # the critic's copy of the latent passes the actor loss's gradient only where the method says
@@ -295,18 +305,17 @@ def make_update(agent: AgentDef) -> Callable:
     step = functools.partial(_step, opts)
     gated_step = functools.partial(_gated_step, opts)
 
-    def actor_steps(state: AgentState, batch, lists, valid, method, key):
-        # When the actor loss cannot train the encoder, the latent is the same for every actor
-        # step: compute it once (after the critic step) instead of once per step.
-        fixed = None
-        if is_off(method.actor_trains_encoder):
-            fixed = agent.latent_for(state.params.encoder, lists, valid, method)
+    def actor_steps(state: AgentState, batch, lists, valid, method, key, shared):
+        # When the actor loss cannot train the encoder, every actor step acts on the latent the
+        # critic loss computed (before this update's encoder steps): the authors' code forms the
+        # augmented observation once per batch, and the encoder runs once instead of three times.
+        fixed = shared if is_off(method.actor_trains_encoder) else None
 
         def one(state: AgentState, key):
             params, opt_state = state.params, state.opt_state
             k_pi, k_alpha = jax.random.split(key)
             (loss, latent), (g_actor, g_enc) = jax.value_and_grad(losses.actor, (0, 1), has_aux=True)(
-                params.actor, params.encoder, params, batch, lists, valid, method, k_pi, fixed)
+                params.actor, params.encoder, params, batch, lists, valid, method, k_pi, fixed, shared)
             actor, opt_state = step("actor", opt_state, params.actor, g_actor)
             encoder, opt_state = gated_step("encoder", method.actor_trains_encoder, opt_state, params.encoder, g_enc)
             params = params.replace(actor=actor, encoder=encoder)
@@ -321,7 +330,7 @@ def make_update(agent: AgentDef) -> Callable:
         state, (actor_l, alpha_l, entropy) = jax.lax.scan(one, state, jax.random.split(key, freq))
         return state, (jnp.mean(actor_l), jnp.mean(alpha_l), entropy[-1], jnp.float32(freq))
 
-    def no_actor_steps(state: AgentState, batch, lists, valid, method, key):
+    def no_actor_steps(state: AgentState, batch, lists, valid, method, key, shared):
         zero = jnp.zeros(())
         return state, (zero, zero, zero, zero)
 
@@ -329,7 +338,7 @@ def make_update(agent: AgentDef) -> Callable:
                actor_step):
         k_critic, k_actor = jax.random.split(key)
         params, opt_state = state.params, state.opt_state
-        (c_loss, q), (g_critic, g_enc) = jax.value_and_grad(losses.critic, (0, 1), has_aux=True)(
+        (c_loss, (q, shared)), (g_critic, g_enc) = jax.value_and_grad(losses.critic, (0, 1), has_aux=True)(
             params.critic, params.encoder, params, batch, lists, valid, method, k_critic)
         critic, opt_state = step("critic", opt_state, params.critic, g_critic)
         encoder, opt_state = gated_step("encoder", method.critic_trains_encoder, opt_state, params.encoder, g_enc)
@@ -348,7 +357,7 @@ def make_update(agent: AgentDef) -> Callable:
 
         state, (a_loss, alpha_loss, entropy, n_actor) = jax.lax.cond(
             actor_step, actor_steps, no_actor_steps,
-            AgentState(params, opt_state), batch, lists, valid, method, k_actor)
+            AgentState(params, opt_state), batch, lists, valid, method, k_actor, shared)
 
         params = state.params
         target = optax.incremental_update(params.critic, params.critic_target, agent.sac.tau)

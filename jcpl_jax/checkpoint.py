@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jcpl_jax import faults, results
+
 
 def _is_empty(x) -> bool:
     return int(np.prod(x.shape)) == 0
@@ -34,7 +36,7 @@ def _encode(tree):
 
 
 def _encode_abstract(tree):
-    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct((1,), s.dtype, sharding=one) if _is_empty(s) else s, tree)
 
 
@@ -54,6 +56,18 @@ def _quiet_orbax():
         logger.setLevel(level)
 
 
+def remove_incomplete(directory: str) -> list[str]:
+    """Deletes the temporary folders of checkpoints whose write never finished; returns their names."""
+    import shutil
+
+    if not os.path.isdir(directory):
+        return []
+    gone = sorted(n for n in os.listdir(directory) if ".orbax-checkpoint-tmp" in n)
+    for name in gone:
+        shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
+    return gone
+
+
 class Checkpointer:
     def __init__(self, directory: str, max_to_keep: int = 2):
         self.directory = os.path.abspath(directory)
@@ -67,13 +81,24 @@ class Checkpointer:
             )
 
     def save(self, step: int, state, metrics, meta: dict[str, Any]) -> None:
-        """Saves (and waits: a checkpoint that returns is on disk)."""
-        self._manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(_encode(state)),
-            records=ocp.args.StandardSave(_encode(jax.tree.map(np.asarray, metrics))),
-            meta=ocp.args.JsonSave(meta),
-        ), force=True)
-        self._manager.wait_until_finished()
+        """Saves (and waits: a checkpoint that returns is on disk). A critical section: a signal
+        waits for it (`results.critical`); a process killed mid-write leaves an orbax temporary
+        folder that `remove_incomplete` deletes."""
+        with results.critical():
+            try:
+                self._manager.save(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(_encode(state)),
+                    records=ocp.args.StandardSave(_encode(jax.tree.map(np.asarray, metrics))),
+                    meta=ocp.args.JsonSave(meta),
+                ), force=True)
+                faults.point("checkpoint-write")
+                self._manager.wait_until_finished()
+            except BaseException:
+                # leave no background write behind (it would fail again at interpreter exit); the
+                # half-written step stays a temporary folder, and the previous checkpoint is intact
+                with _quiet_orbax(), contextlib.suppress(Exception):
+                    self._manager.wait_until_finished()
+                raise
 
     def latest_step(self) -> int | None:
         with _quiet_orbax():

@@ -55,6 +55,12 @@ VARIANTS = {
     "explicit-normalised": ("explicit", "explicit_context", "normalised"),
 }
 LABELS = METHODS + tuple(VARIANTS)
+# `reproduce --ablations`: an option -> the variant labels trained beside the paper's methods
+ABLATIONS = {
+    "encoder-grad": ("jcpl-both", "jcpl-actor", "jcpl-policy"),
+    "predictive-variant": ("predictive-concurrent", "predictive-code"),
+    "explicit-context": ("explicit-normalised",),
+}
 
 
 def parse_label(label: str, **options: str) -> tuple[str, dict[str, str]]:

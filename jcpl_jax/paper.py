@@ -137,8 +137,7 @@ def comparison_tables(summaries: dict[str, dict]) -> str:
 def ablation_tables(summaries: dict[str, dict]) -> str:
     """One Markdown table per ablation of `reproduce --ablations` that the summaries hold: each
     variant beside its base method, per env (IQM with both CIs, AUC, latent MSE)."""
-    from jcpl_jax.methods import VARIANTS
-    from jcpl_jax.reproduce import ABLATIONS
+    from jcpl_jax.methods import ABLATIONS, VARIANTS
 
     out = []
     for flag, extra in ABLATIONS.items():

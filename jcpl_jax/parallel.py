@@ -7,15 +7,20 @@ with no collective inside the programs. The runs axis must divide by the device 
 are padded with copies of their last run (`sweep.make_sweep(..., multiple_of=...)`) whose results
 are dropped before anything is written.
 
-Multi-host (`--distributed`): `initialize()` calls `jax.distributed.initialize()`, which reads
-the standard variables (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID) or detects
-SLURM / Open MPI / TPU pods by itself. Every process then runs the same command; inputs are
-built identically on each and placed with `make_array_from_callback`, host reads gather across
-processes, and only process 0 writes files.
+Several processes (`--distributed`): `initialize` joins the job from `--coordinator HOST:PORT
+--num-processes N --process-id I`, each falling back to JAX_COORDINATOR_ADDRESS,
+JAX_NUM_PROCESSES, JAX_PROCESS_ID, and with none of them set to JAX's cluster auto-detection
+(SLURM, Open MPI). On the CPU the processes' collectives go through gloo. Every process then runs
+the same command; inputs are built identically on each and placed with
+`make_array_from_callback`, host reads gather across processes (`process_allgather`), per-device
+queries ask this process's own devices, and only process 0 writes files. A process that dies is
+noticed by the others' coordination-service heartbeat (`HEARTBEAT_S`): their collectives fail and
+the command ends with a `failed:` status naming the lost process.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Callable, Sequence
 
 import jax
@@ -26,9 +31,112 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 AXIS = "runs"
 
 
-def initialize() -> None:
-    """Joins the multi-host job described by the environment (see the module docstring)."""
-    jax.distributed.initialize()
+HEARTBEAT_S = 20  # seconds without a heartbeat after which the job counts a process as lost
+
+_ENV = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES", "process_id": "JAX_PROCESS_ID"}
+
+
+def launch_settings(coordinator: str | None = None, num_processes: int | None = None,
+                    process_id: int | None = None) -> dict | None:
+    """The job's settings from the flags, else the environment; None when neither gives any (the
+    cluster auto-detection's turn). Raises ValueError naming a missing or inconsistent setting."""
+    given = {"coordinator": coordinator, "num_processes": num_processes, "process_id": process_id}
+    for name, var in _ENV.items():
+        if given[name] is None and os.environ.get(var):
+            value = os.environ[var]
+            if name != "coordinator":
+                try:
+                    value = int(value)
+                except ValueError:
+                    raise ValueError(f"{var} must be an integer, got {value!r}") from None
+            given[name] = value
+    if all(v is None for v in given.values()):
+        return None
+    missing = [f"--{n.replace('_', '-')} (or {_ENV[n]})" for n, v in given.items() if v is None]
+    if missing:
+        raise ValueError(f"--distributed needs {', '.join(missing)} as well")
+    host, _, port = str(given["coordinator"]).rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"--coordinator must be HOST:PORT, got {given['coordinator']!r}")
+    if given["num_processes"] < 1:
+        raise ValueError(f"--num-processes must be positive, got {given['num_processes']}")
+    if not 0 <= given["process_id"] < given["num_processes"]:
+        raise ValueError(f"--process-id must be in 0..{given['num_processes'] - 1}, got {given['process_id']}")
+    return given
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None,
+               process_id: int | None = None) -> None:
+    """Joins the job of several processes (see the module docstring); ValueError names what is wrong."""
+    settings = launch_settings(coordinator, num_processes, process_id)
+    # gloo carries the CPU backend's collectives between processes (harmless on GPUs, which use NCCL)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # a lost process must not make JAX abort the others from its error poller: their next collective
+    # fails instead, and the command ends with a status naming the lost process (`describe_failure`)
+    jax.config.update("jax_enable_recoverability", True)
+    try:
+        if settings is None:
+            jax.distributed.initialize(heartbeat_timeout_seconds=HEARTBEAT_S)
+        else:
+            jax.distributed.initialize(settings["coordinator"], settings["num_processes"], settings["process_id"],
+                                       heartbeat_timeout_seconds=HEARTBEAT_S)
+    except (ValueError, RuntimeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if settings is None:
+            raise ValueError("--distributed found no cluster to join (no SLURM or Open MPI job): give "
+                             "--coordinator HOST:PORT --num-processes N --process-id I") from None
+        raise ValueError(f"--distributed could not join {settings['coordinator']} as process "
+                         f"{settings['process_id']} of {settings['num_processes']}: {first}") from None
+
+
+def _client():
+    """JAX's client of the coordination service (None outside a job of several processes)."""
+    from jax._src import distributed
+
+    return distributed.global_state.client
+
+
+def lost_processes() -> list[int] | None:
+    """The processes of the job the coordination service no longer sees (None: unknown)."""
+    client = _client()
+    if client is None:
+        return None
+    try:
+        live = client.get_live_nodes(list(range(jax.process_count())))
+    except Exception:
+        return None
+    alive = set(live) if not isinstance(live, dict) else set(live)
+    return sorted(set(range(jax.process_count())) - alive)
+
+
+def describe_failure(err: BaseException) -> str:
+    """One line for a run folder's status: for an error of a job of several processes whose peer
+    went away, which process was lost; otherwise the error itself."""
+    first = (str(err).strip().splitlines() or [""])[0]
+    text = f"{type(err).__name__}: {first}"
+    if jax.process_count() == 1 or not any(w in first for w in ("Gloo", "Connection reset", "peer", "UNAVAILABLE",
+                                                              "DEADLINE", "heartbeat")):
+        return text
+    lost = lost_processes()
+    who = f"process {', '.join(map(str, lost))}" if lost else "a process"
+    return f"lost {who} of the {jax.process_count()}-process job ({text})"
+
+
+def is_distributed() -> bool:
+    return jax.process_count() > 1
+
+
+def finish() -> None:
+    """The end of a command in a job of several processes: every process waits for the others,
+    then leaves the job, so that process 0 (which hosts the coordination service) is not gone
+    while another still talks to it."""
+    if not is_distributed():
+        return
+    multihost_utils.sync_global_devices("jcpl_jax: done")
+    client = _client()
+    if client is not None:
+        client.wait_at_barrier("jcpl_jax: leaving", 60_000)  # milliseconds
+    jax.distributed.shutdown()
 
 
 def is_writer() -> bool:

@@ -1,6 +1,6 @@
 """The `random` and `default` references that normalise zero-shot scores, on disk per env.
 
-    <env dir>/references/random.npz    uniform random actions (evaluate.evaluate_random)
+    <env dir>/references/random.npz    uniform random actions (the `random` rows of evaluation.evaluate_sweep, or evaluation.evaluate_random)
     <env dir>/references/default.npz   the `default` agent: trained on the default context only
 
 Both are `scores.npz` files written by the same evaluation code as every method's scores.

@@ -135,7 +135,7 @@ def _with_latents(per_label: dict) -> dict:
 # ---- the paper's figures: name -> function(d, summary, env_dir) -> Figure or None --------------
 
 def _fig_violins(d, summary, env_dir):
-    return plots.violins(d["returns"], envs.make(d["env"]).contexts, d["contexts"], d["interpolation"])
+    return plots.violins(d["returns"], envs.contexts_of(d["env"]), d["contexts"], d["interpolation"])
 
 
 def _fig_iqm(d, summary, env_dir):
@@ -161,7 +161,7 @@ def _fig_losses(d, summary, env_dir):
 
 def _fig_latents(d, summary, env_dir):
     latents = _with_latents(d["latents"])
-    return plots.latent_scatter(latents, d["contexts"], envs.make(d["env"]).contexts) if latents else None
+    return plots.latent_scatter(latents, d["contexts"], envs.contexts_of(d["env"])) if latents else None
 
 
 FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,

@@ -6,10 +6,14 @@ curves, one row per run), `summary.json` and, after evaluation, `scores.npz` and
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
+import socket
 import tempfile
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -25,22 +29,71 @@ def disable_writes() -> None:
     _WRITES["enabled"] = False
 
 
+def writes_enabled() -> bool:
+    return _WRITES["enabled"]
+
+
+# ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
+
+_CRITICAL = threading.Condition()
+_BUSY = [0]  # critical sections in progress
+_STOPPING = [False]  # the process is exiting: no new critical section starts (but the exiting thread's)
+_FINAL = threading.local()
+
+
+@contextlib.contextmanager
+def critical():
+    """A checkpoint or file write in progress: a stopping command waits for it to end. Once the
+    command is stopping (`stop_writes`), a new critical section waits forever (the process exits),
+    except in the thread that writes the last statuses (`enable_final_writes`)."""
+    depth = getattr(_FINAL, "depth", 0)  # nested in this thread's own critical section: no wait
+    with _CRITICAL:
+        while depth == 0 and _STOPPING[0] and not getattr(_FINAL, "allowed", False):
+            _CRITICAL.wait()
+        _BUSY[0] += 1
+    _FINAL.depth = depth + 1
+    try:
+        yield
+    finally:
+        _FINAL.depth = depth
+        with _CRITICAL:
+            _BUSY[0] -= 1
+            _CRITICAL.notify_all()
+
+
+def stop_writes() -> None:
+    """Lets no new critical section start, then waits for those in progress (the process is exiting)."""
+    with _CRITICAL:
+        _STOPPING[0] = True
+        while _BUSY[0] > 0:
+            _CRITICAL.wait()
+
+
+def enable_final_writes() -> None:
+    """Lets the calling thread (the exiting watchdog) write the last statuses after `stop_writes`."""
+    _FINAL.allowed = True
+
+
 def atomic_write(path: str, data: bytes) -> None:
     """Writes `data` to `path` so that a crash leaves either the old file or the new one."""
     if not _WRITES["enabled"]:
         return
+    from jcpl_jax import faults
+
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with critical():
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            faults.point("file-write:" + os.path.basename(path))
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
 
 
 def write_json(path: str, obj: Any) -> None:
@@ -67,21 +120,91 @@ def _json_default(x):
 
 
 STATUSES = ("running", "finished", "failed")
+_STATUS_LOCK = threading.Lock()
 
 
-def set_status(out: str, status: str, reason: str = "") -> None:
-    """Writes the run folder's `status` file: running, finished, or failed with the reason."""
+def set_status(out: str, status: str, reason: str = "", heartbeat: dict | None = None) -> None:
+    """Writes the run folder's `status` file: its first line is `running`, `finished`, or
+    `failed: reason`; then `key: value` lines (host, pid, phase, heartbeat time) of the process."""
     assert status in STATUSES, status
-    atomic_write(os.path.join(out, "status"), (status + (f": {reason}" if reason else "") + "\n").encode())
+    lines = [status + (f": {reason}" if reason else "")]
+    info = heartbeat if heartbeat is not None else {"host": socket.gethostname(), "pid": os.getpid(),
+                                                    "heartbeat": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    lines += [f"{k}: {v}" for k, v in info.items()]
+    with critical(), _STATUS_LOCK:  # in this order: a stopping command's last status write cannot deadlock
+        atomic_write(os.path.join(out, "status"), ("\n".join(lines) + "\n").encode())
+
+
+def read_status(out: str) -> dict | None:
+    """The status file as a dict: `state` (running / finished / failed), `reason`, and the writer's
+    `host`, `pid`, `phase`, `heartbeat` where recorded; None if there is none."""
+    try:
+        with open(os.path.join(out, "status")) as f:
+            lines = f.read().splitlines()
+    except FileNotFoundError:
+        return None
+    if not lines:
+        return None
+    state, _, reason = lines[0].partition(":")
+    info = {"state": state.strip(), "reason": reason.strip()}
+    for line in lines[1:]:
+        key, _, value = line.partition(": ")
+        info[key.strip()] = value.strip()
+    return info
 
 
 def get_status(out: str) -> str | None:
     """The run folder's status word (running / finished / failed), None if it has none."""
+    info = read_status(out)
+    return None if info is None else info["state"] or None
+
+
+STALE_AFTER_S = 120.0  # a running folder of another host whose heartbeat is older than this is stale
+
+
+def is_stale(out: str) -> bool:
+    """A `running` folder whose process is gone: on this host its pid is dead; on another, its
+    heartbeat is older than STALE_AFTER_S (guard.RunGuard beats every 10 s)."""
+    info = read_status(out)
+    if info is None or info["state"] != "running":
+        return False
+    if info.get("host") == socket.gethostname() and info.get("pid", "").isdigit():
+        pid = int(info["pid"])
+        if pid == os.getpid():
+            return False
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False
+        return False
     try:
-        with open(os.path.join(out, "status")) as f:
-            return f.read().split(":", 1)[0].strip() or None
-    except FileNotFoundError:
-        return None
+        beat = time.mktime(time.strptime(info["heartbeat"][:19], "%Y-%m-%dT%H:%M:%S"))
+    except (KeyError, ValueError):
+        return True  # a `running` file without a heartbeat was written before heartbeats existed
+    return time.time() - beat > STALE_AFTER_S
+
+
+def describe_status(out: str) -> str:
+    """One line for a reader: the status, or `stale (last heartbeat ..., pid ... on ... is gone)`."""
+    info = read_status(out)
+    if info is None:
+        return "no status"
+    if is_stale(out):
+        where = f", pid {info['pid']} on {info['host']} is gone" if "pid" in info else ""
+        return f"stale (last heartbeat {info.get('heartbeat', 'unknown')}{where}; phase {info.get('phase', '?')})"
+    return info["state"] + (f": {info['reason']}" if info["reason"] else "")
+
+
+def remove_temporaries(folder: str) -> list[str]:
+    """Deletes the temporary files an atomic write killed before its rename left in `folder`."""
+    if not os.path.isdir(folder):
+        return []
+    gone = sorted(f for f in os.listdir(folder) if f.startswith(".tmp-"))
+    for f in gone:
+        os.unlink(os.path.join(folder, f))
+    return gone
 
 
 def check_writable(folder: str) -> None:
@@ -100,7 +223,6 @@ def prepare_run_dir(out: str, config, labels, seeds) -> None:
         return
     os.makedirs(out, exist_ok=True)
     check_writable(out)
-    set_status(out, "running")
     write_json(os.path.join(out, "config.json"),
                {"config": config.to_dict(), "labels": list(labels), "seeds": list(seeds),
                 "jax": jax.__version__, "backend": jax.default_backend()})

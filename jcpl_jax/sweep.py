@@ -1,15 +1,16 @@
-"""The impure driver of a sweep: progress, checkpoints, exact resume, non-finite guard, signals.
+"""The impure driver of a sweep: progress, checkpoints, exact resume, non-finite and divergence guards.
 
 `run_sweep` owns everything that is not a pure function: it calls the compiled programs of a
 `train.Trainer` chunk by chunk, records per-iteration metrics on the host, checks losses and
 parameters for NaN/Inf after each chunk, saves orbax checkpoints (after the warm-up, every
-`checkpoint_every` env steps and at the end), and turns SIGINT/SIGTERM into a checkpoint at the
-next chunk boundary. The programs are deterministic, so a run resumed from any checkpoint ends
+`checkpoint_every` env steps and at the end), and, inside the command's `guard.RunGuard`, turns
+SIGINT/SIGTERM in the learning phase into a checkpoint at the next chunk boundary. The programs are deterministic, so a run resumed from any checkpoint ends
 bitwise where the uninterrupted run ends.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -17,26 +18,18 @@ import signal
 import sys
 import threading
 import time
-from typing import NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import agent as agent_lib
-from jcpl_jax import divergence, envs, methods, results
+from jcpl_jax import divergence, envs, faults, guard, methods, parallel, results
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
 from jcpl_jax.methods import Method
-from jcpl_jax.train import Budget, IterationMetrics, RunState, Trainer
-
-
-class Interrupted(Exception):
-    """SIGINT/SIGTERM arrived; the sweep was checkpointed at the last chunk boundary."""
-
-    def __init__(self, signum: int, step: int):
-        self.signum, self.step = signum, step
-        super().__init__(f"interrupted by {signal.Signals(signum).name} at env step {step}")
+from jcpl_jax.programs import Budget, IterationMetrics, RunState, Trainer
 
 
 class NonFiniteError(Exception):
@@ -79,7 +72,7 @@ class Sweep:
 def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], multiple_of: int = 1) -> Sweep:
     """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`),
     padded to a multiple of `multiple_of` runs (the device count)."""
-    contexts = envs.make(config.env).contexts
+    contexts = envs.contexts_of(config.env)
     names, run_seeds, specs, ctx = [], [], [], []
     for label in labels:
         name, options = methods.parse_label(
@@ -121,16 +114,18 @@ class Progress:
         self.label, self.total, self.runs, self.enabled = label, total_steps, runs, enabled
         self.start = self.last_time = time.perf_counter()
         self.last_steps: int | None = None  # the first line has no rate
+        self.rate: float | None = None
         self.tty = sys.stderr.isatty()
 
     def show(self, steps: int, ret: float, critic_loss: float, final: bool = False, diverged: int = 0) -> None:
         """`steps` per run so far; the rate is that of the steps since the previous line."""
+        now = time.perf_counter()
+        self.rate = None if self.last_steps is None else \
+            (steps - self.last_steps) * self.runs / max(now - self.last_time, 1e-9)  # env steps/s, sweep
+        self.last_time, self.last_steps = now, steps
         if not self.enabled:
             return
-        now = time.perf_counter()
-        rate = "       -" if self.last_steps is None else \
-            f"{(steps - self.last_steps) * self.runs / max(now - self.last_time, 1e-9):8.0f}"
-        self.last_time, self.last_steps = now, steps
+        rate = "       -" if self.rate is None else f"{self.rate:8.0f}"
         shown = "        -" if np.isnan(ret) else f"{ret:9.2f}"  # nan: no episode has ended yet
         line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
                 f"| {rate} steps/s (sweep) | return {shown} | critic loss {critic_loss:8.3f} "
@@ -201,31 +196,6 @@ def check_finite(sweep: Sweep, params_ok: dict, chunk: IterationMetrics, n: int,
         raise NonFiniteError(f"non-finite values by env step {step} in {len(bad)} of {sweep.runs} runs: {which}")
 
 
-class _Signals:
-    """Turns SIGINT/SIGTERM into a flag the driver checks between chunks."""
-
-    def __init__(self):
-        self.received: int | None = None
-        self._old = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.received is not None:  # a second signal: stop now
-            raise KeyboardInterrupt
-        self.received = signum
-        print(f"\n{signal.Signals(signum).name} received: checkpointing at the end of this chunk "
-              f"(send it again to stop at once)", file=sys.stderr, flush=True)
-
-    def __exit__(self, *exc):
-        for sig, handler in self._old.items():
-            signal.signal(sig, handler)
-
-
 @dataclasses.dataclass
 class SweepResult:
     state: RunState  # final state of every run, padding included (on device)
@@ -234,6 +204,11 @@ class SweepResult:
     diverged_at: np.ndarray  # [runs] env step at which Q first left its bound, -1 if never (divergence)
     budget: Budget
     timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
+    labels: list[str] = dataclasses.field(default_factory=list)  # method label of each run
+    seeds: list[int] = dataclasses.field(default_factory=list)  # seed of each run
+    evaluation: Any = None  # evaluation.Evaluation of the trained runs, where `api.train_sweep` evaluated
+    trainer: Any = dataclasses.field(default=None, repr=False)  # the programs that trained it
+    sweep: Any = dataclasses.field(default=None, repr=False)  # its runs (padding included)
 
 
 def diverged_at(trainer: Trainer, records: IterationMetrics, upto: int) -> np.ndarray:
@@ -293,17 +268,24 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
 
 def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointer: Checkpointer | None = None,
               checkpoint_every: int = 0, start: Resumed | None = None, check: bool = True,
-              stop_on_divergence: bool = False) -> SweepResult:
+              stop_on_divergence: bool = False, eval_episodes: int = 0, eval_rows: int = 0,
+              logger=None) -> SweepResult:
     """Trains every run of `sweep` to the end of its budget.
 
     checkpoint_every: env steps between checkpoints (0: only after the warm-up and at the end);
     start: continue from a checkpoint (`restore_checkpoint`) instead of starting afresh;
     check: stop with NonFiniteError when a loss or parameter goes NaN/Inf;
     stop_on_divergence: stop with DivergedError when a run's Q leaves its bound (`divergence`);
-    otherwise diverged runs are flagged (progress line, `SweepResult.diverged_at`) and go on.
+    otherwise diverged runs are flagged (progress line, `SweepResult.diverged_at`) and go on;
+    eval_episodes, eval_rows: also start compiling the evaluator that will follow (for `eval_rows`
+    runs, default the sweep's), so that its compilation overlaps training;
+    logger: receives each chunk's metrics (`logger.chunk(steps, metrics, n, steps_per_s)`, e.g.
+    `tensorboard.SweepLogger`; its creator closes it).
+    Every program compiles in a background thread; `timings` counts only the time spent waiting.
     """
     b = trainer.budget
-    bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs, progress)
+    bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs,
+                   progress and parallel.is_writer())  # one progress line per job, process 0's
     timings = {"checkpoint": 0.0}
     every = math.ceil(checkpoint_every / b.num_envs) if checkpoint_every > 0 else 0
 
@@ -314,68 +296,88 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
                                                      "seeds": sweep.seeds, "padding": sweep.padding})
             timings["checkpoint"] += time.perf_counter() - t0
 
-    if start is not None:
-        state, records, done = start.state, start.records, start.learn_iters_done
-    else:
-        records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype),
-                               abstract_records(trainer, sweep.runs + sweep.padding))
+    def train(g: guard.RunGuard) -> SweepResult:
+        inputs = init_inputs(trainer, sweep)
+        programs = trainer.start_compiling(inputs, eval_episodes, eval_rows)
+        if start is not None:
+            state, records, done = start.state, start.records, start.learn_iters_done
+        else:
+            records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype),
+                                   abstract_records(trainer, sweep.runs + sweep.padding))
+            t0 = time.perf_counter()
+            g.set_phase("compilation")
+            faults.point("compile")
+            init, warm = programs["init"].result(), programs["warmup"].result()
+            timings["compile_warmup"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            g.set_phase("warm-up")
+            state = init(*inputs)
+            faults.point("warmup")
+            state, (m, identification_loss) = warm(state)
+            _store(records.iterations, trainer.runs.host(m), 0, b.warmup_iters)
+            records.identification_loss[:] = trainer.runs.host(identification_loss)
+            timings["warmup"] = time.perf_counter() - t0
+            done = 0
+            save(0, state, records)
+        bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records.iterations, b.warmup_iters + done), 0.0)
+
         t0 = time.perf_counter()
-        state = trainer.init(*init_inputs(trainer, sweep))
-        warm = trainer.warmup.lower(state).compile()
-        timings["compile_warmup"] = time.perf_counter() - t0
+        g.set_phase("compilation")
+        learn = programs["learn_chunk"].result()
+        timings["compile_learn"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        state, (m, identification_loss) = warm(state)
-        _store(records.iterations, trainer.runs.host(m), 0, b.warmup_iters)
-        records.identification_loss[:] = trainer.runs.host(identification_loss)
-        timings["warmup"] = time.perf_counter() - t0
-        done = 0
-        save(0, state, records)
-    bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records.iterations, b.warmup_iters + done), 0.0)
+        with g.polling("learning"):
+            for first in range(done, b.learn_iters, b.chunk_iters):
+                faults.point("chunk")
+                n = min(b.chunk_iters, b.learn_iters - first)
+                state, m = learn(state, jnp.int32(first), jnp.int32(n))
+                m = trainer.runs.host(m)
+                at = b.warmup_iters + first
+                _store(records.iterations, m, at, n)
+                steps = (at + n) * b.num_envs
+                if check:  # before saving: the last checkpoint stays a good one
+                    check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n, steps)
+                flagged = diverged_at(trainer, records.iterations, at + n)[:sweep.runs]
+                if stop_on_divergence and (flagged >= 0).any():
+                    which = "; ".join(f"{sweep.run_name(int(r))} at env step {flagged[r]}"
+                                      for r in np.flatnonzero(flagged >= 0))
+                    raise DivergedError(f"Q left the bound its rewards allow in {(flagged >= 0).sum()} of "
+                                        f"{sweep.runs} runs: {which}")
+                finished = first + n == b.learn_iters
+                if finished or g.received or (every and (first + n) // every > first // every):
+                    save(first + n, state, records)
+                bar.show(steps, _recent_return(records.iterations, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
+                         final=finished, diverged=int((flagged >= 0).sum()))
+                if logger is not None:
+                    logger.chunk(steps, jax.tree.map(lambda x: x[:sweep.runs], m), n, bar.rate)
+                if g.received and not finished:
+                    raise guard.Interrupted(g.received, "learning", steps)
+        timings["learn"] = time.perf_counter() - t0
+        real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
+        return SweepResult(state, real.iterations, real.identification_loss,
+                           diverged_at(trainer, real.iterations, b.iterations), b, timings,
+                           list(sweep.labels), list(sweep.seeds), trainer=trainer, sweep=sweep)
 
-    t0 = time.perf_counter()
-    learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(0)).compile()
-    timings["compile_learn"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    with _Signals() as signals:
-        for start in range(done, b.learn_iters, b.chunk_iters):
-            n = min(b.chunk_iters, b.learn_iters - start)
-            state, m = learn(state, jnp.int32(start), jnp.int32(n))
-            m = trainer.runs.host(m)
-            at = b.warmup_iters + start
-            _store(records.iterations, m, at, n)
-            steps = (at + n) * b.num_envs
-            if check:  # before saving: the last checkpoint stays a good one
-                check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n, steps)
-            flagged = diverged_at(trainer, records.iterations, at + n)[:sweep.runs]
-            if stop_on_divergence and (flagged >= 0).any():
-                which = "; ".join(f"{sweep.run_name(int(r))} at env step {flagged[r]}"
-                                  for r in np.flatnonzero(flagged >= 0))
-                raise DivergedError(f"Q left the bound its rewards allow in {(flagged >= 0).sum()} of "
-                                    f"{sweep.runs} runs: {which}")
-            finished = start + n == b.learn_iters
-            if finished or signals.received or (every and (start + n) // every > start // every):
-                save(start + n, state, records)
-            bar.show(steps, _recent_return(records.iterations, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
-                     final=finished, diverged=int((flagged >= 0).sum()))
-            if signals.received and not finished:
-                raise Interrupted(signals.received, steps)
-    timings["learn"] = time.perf_counter() - t0
-    real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
-    return SweepResult(state, real.iterations, real.identification_loss,
-                       diverged_at(trainer, real.iterations, b.iterations), b, timings)
+    g = guard.active()
+    with contextlib.nullcontext(g) if g is not None else guard.RunGuard(hard_exit=False) as g:
+        return train(g)
 
 
-def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
-    """The trainer, sweep and config of a run folder (raises ValueError/FileNotFoundError)."""
+def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:
+    """The config, run labels and seeds a run folder was made with (raises ValueError/FileNotFoundError)."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
     try:
         saved = results.read_json(path)
-        config = RunConfig.from_dict(saved["config"])
-        labels, seeds = saved["labels"], saved["seeds"]
+        return RunConfig.from_dict(saved["config"]), saved["labels"], saved["seeds"]
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path} is corrupt: {err}") from None
+
+
+def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
+    """The trainer, sweep and config of a run folder (raises ValueError/FileNotFoundError)."""
+    config, labels, seeds = read_run(run_dir)
     sweep = make_sweep(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)))
     if sweep.labels != labels or sweep.seeds != seeds:
         raise ValueError(f"{path}: its runs are not a (label x seed) grid")

@@ -1,320 +1,28 @@
-"""Algorithm 1 of the paper as compiled programs, and the `train` command line.
+"""The `train` command line: parse, call the API (`api.train_sweep`), print.
 
     python -m jcpl_jax.train --env pendulum --method jcpl --seeds 10
-
-A run is N env instances (instance i keeps training context i mod K for the whole run, and
-writes to replay partition i mod K) and one agent. One *iteration* steps all N instances once and
-then takes N x `updates_per_step` gradient updates, so the paper's budget (30 000 env steps, one
-update per env step) is 30 000 / N iterations. Warm-up iterations act at random and do not learn.
-
-Programs (pure, vmapped over the runs of a sweep and sharded over the devices, jitted once each):
-- `init(method, train_contexts, key) -> RunState`
-- `warmup(state) -> (state, (metrics, identification_loss))`: every warm-up iteration in one
-  `lax.scan`, then the two-phase predictive fit of psi and D on the warm-up transitions
-  (`identification_steps` gradient steps; traced away for methods that have none);
-- `learn_chunk(state, start, n) -> (state, metrics)`: `chunk_iters` learning iterations in one
-  `lax.scan`, of which the first `n` run (the last chunk may be shorter; the rest are skipped by a
-  `lax.cond` on the unbatched iteration index, so no second program is compiled).
-The impure driver (`sweep.run_sweep`) owns progress, checkpoints and files; it only ever chunks
-the scan. `main` is the command line.
+    python -m jcpl_jax.train --resume runs/pendulum-jcpl-seed0
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import dataclasses
 import json
-import math
 import os
 import sys
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
-import jax
-import jax.numpy as jnp
-from flax import struct
-
-from jcpl_jax import agent as agent_lib
-from jcpl_jax import buffer as replay
-from jcpl_jax import envs, methods, results
-from jcpl_jax.buffer import ReplayBuffer, Transition
-from jcpl_jax.checkpoint import Checkpointer
+from jcpl_jax import api, cli, guard, parallel, results
+from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
-from jcpl_jax.contexts import ContextSet
-from jcpl_jax.envs.base import EnvState
-from jcpl_jax.methods import Method, is_off
-from jcpl_jax.parallel import RunsAxis
+from jcpl_jax.programs import validate
+
+PROG = "python -m jcpl_jax.train"
 
 
-@struct.dataclass
-class RunState:
-    """Everything one run needs to continue; a sweep stacks runs on a leading axis."""
-
-    agent: agent_lib.AgentState
-    buffer: ReplayBuffer
-    env: EnvState  # (N,) env instances
-    key: jax.Array
-    method: Method
-    contexts: jax.Array  # (N,) context value of each env instance
-
-
-class IterationMetrics(NamedTuple):
-    episode_return: jax.Array  # (N,) return of the episode that ended in this iteration, per instance
-    episode_length: jax.Array  # (N,) its length
-    episode_done: jax.Array  # (N,) bool: an episode ended
-    update: agent_lib.UpdateMetrics  # mean over the iteration's updates; zeros while warming up
-
-
-@dataclasses.dataclass(frozen=True)
-class Budget:
-    """How a run's env-step budget maps onto iterations, updates and replay slots."""
-
-    num_envs: int  # N
-    num_partitions: int  # K = |C_train|
-    warmup_iters: int
-    learn_iters: int
-    updates_per_iter: int  # N x updates_per_step
-    capacity: int  # replay slots per partition
-    chunk_iters: int  # learning iterations per compiled chunk
-
-    @property
-    def iterations(self) -> int:
-        return self.warmup_iters + self.learn_iters
-
-    @property
-    def env_steps(self) -> int:
-        return self.iterations * self.num_envs
-
-    @property
-    def updates(self) -> int:
-        return self.learn_iters * self.updates_per_iter
-
-
-def make_budget(config: RunConfig, contexts: ContextSet) -> Budget:
-    """The run's budget; raises ValueError naming the bad value."""
-    k = len(contexts.train)
-    n = config.num_envs or k
-    for name in ("seeds", "steps", "updates_per_step", "log_every"):
-        if getattr(config, name) <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
-    if config.num_envs < 0 or n % k:
-        raise ValueError(f"--num-envs must be a positive multiple of |C_train| = {k} for {config.env}, "
-                         f"got {config.num_envs}")
-    if config.eval_episodes < 0:
-        raise ValueError(f"--eval-episodes must be >= 0, got {config.eval_episodes}")
-    sac, enc = config.sac, config.encoder
-    if enc.identification_steps < 0:
-        raise ValueError(f"--identification-steps must be >= 0, got {enc.identification_steps}")
-    for name, value in (("batch_size", sac.batch_size), ("replay_size", sac.replay_size),
-                        ("policy_frequency", sac.policy_frequency), ("latent_size", enc.latent_size),
-                        ("context_list_size", enc.context_list_size)):
-        if value <= 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
-    if sac.learning_starts < 0:
-        raise ValueError(f"--learning-starts must be >= 0, got {sac.learning_starts}")
-    if config.steps <= sac.learning_starts:
-        raise ValueError(f"--steps ({config.steps}) must exceed the warm-up --learning-starts "
-                         f"({sac.learning_starts}): nothing would be learned")
-    iterations = math.ceil(config.steps / n)
-    warmup = max(1, math.ceil(sac.learning_starts / n))  # at least one: updates need data
-    if iterations <= warmup:
-        raise ValueError(f"--steps ({config.steps}) leaves no learning iteration after the warm-up "
-                         f"with {n} env instances")
-    learn = iterations - warmup
-    capacity = min(math.ceil(sac.replay_size / k), iterations * (n // k))
-    chunk = max(1, min(learn, math.ceil(config.log_every / n)))
-    return Budget(n, k, warmup, learn, n * config.updates_per_step, capacity, chunk)
-
-
-class Trainer:
-    """The compiled programs of one env and configuration; runs (methods, seeds) are data.
-
-    `static_method`: the one method every run of the sweeps will use, specialised into the
-    program (what it never uses is not computed); None keeps the method traced, so one program
-    serves sweeps that mix methods.
-    """
-
-    def __init__(self, config: RunConfig, static_method: Method | None = None,
-                 runs_axis: RunsAxis | None = None):
-        self.config = config
-        self.static_method = None if static_method is None else methods.specialise(static_method)
-        self.runs = RunsAxis() if runs_axis is None else runs_axis  # devices the runs are spread over
-        self.env = envs.from_config(config)
-        self.contexts = self.env.contexts
-        self.budget = make_budget(config, self.contexts)
-        self.agent = agent_lib.AgentDef.for_env(self.env, config.sac, config.encoder)
-        self._update = agent_lib.make_update(self.agent)
-        self._identify = agent_lib.make_identify(self.agent)
-        b = self.budget
-        self.partition = jnp.arange(b.num_envs, dtype=jnp.int32) % b.num_partitions  # (N,)
-        self.traces = collections.Counter()  # how often each program was traced (tests assert 1)
-        self.init = jax.jit(self.runs.map(self._init, (True, True, True)))
-        self.warmup = jax.jit(self.runs.map(self._warmup, (True,)), donate_argnums=0)
-        self.learn_chunk = jax.jit(self.runs.map(self._learn_chunk, (True, False, False)), donate_argnums=0)
-
-    # ---- pure pieces ----------------------------------------------------------------------------
-
-    def _init(self, method: Method, train_contexts: jax.Array, key: jax.Array) -> RunState:
-        k_agent, k_env, k_run = jax.random.split(key, 3)
-        contexts = train_contexts[self.partition]
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.budget.num_envs), contexts)
-        o = jnp.zeros((self.env.observation_size,), jnp.float32)
-        example = Transition(obs=o, action=jnp.zeros((self.env.action_size,), jnp.float32),
-                             reward=jnp.float32(0), next_obs=o, terminated=jnp.bool_(False),
-                             context=jnp.float32(0))
-        return RunState(
-            agent=agent_lib.init(self.agent, k_agent, method),
-            buffer=replay.init(example, self.budget.num_partitions, self.budget.capacity),
-            env=env_state, key=k_run, method=method, contexts=contexts)
-
-    def _env_step(self, state: RunState, action: jax.Array, key: jax.Array):
-        """Steps all instances, stores their transitions; returns (state, episode part of metrics)."""
-        keys = jax.random.split(key, self.budget.num_envs)
-        env_state, reached = jax.vmap(lambda s, a, c, k: envs.step_auto_reset(self.env, s, a, c, k))(
-            state.env, action, state.contexts, keys)
-        transition = Transition(obs=state.env.obs, action=action, reward=reached.reward,
-                                next_obs=reached.obs, terminated=reached.terminated, context=state.contexts)
-        buffer = replay.add(state.buffer, transition, self.partition)
-        done = reached.done
-        return state.replace(env=env_state, buffer=buffer), (reached.episode_return, reached.time, done)
-
-    def _method(self, state: RunState) -> Method:
-        return state.method if self.static_method is None else self.static_method
-
-    def _zero_update_metrics(self) -> agent_lib.UpdateMetrics:
-        return agent_lib.UpdateMetrics(*([jnp.zeros((), jnp.float32)] * len(agent_lib.UpdateMetrics._fields)))
-
-    def _warmup_iteration(self, state: RunState, _) -> tuple[RunState, IterationMetrics]:
-        key, k_action, k_env = jax.random.split(state.key, 3)
-        action = jax.random.uniform(k_action, (self.budget.num_envs, self.env.action_size),
-                                    minval=-1.0, maxval=1.0)
-        state, episodes = self._env_step(state.replace(key=key), action, k_env)
-        return state, IterationMetrics(*episodes, self._zero_update_metrics())
-
-    def _warmup(self, state: RunState) -> tuple[RunState, tuple[IterationMetrics, jax.Array]]:
-        self.traces["warmup"] += 1
-        state, metrics = jax.lax.scan(self._warmup_iteration, state, None, length=self.budget.warmup_iters)
-        state, identification_loss = self._identification(state)
-        return state, (metrics, identification_loss)
-
-    def _identification(self, state: RunState) -> tuple[RunState, jax.Array]:
-        """Two-phase predictive identification (the paper's section 3.1): psi and D fitted on the
-        warm-up transitions, batches as in learning; -> (state, (identification_steps,) losses).
-
-        The key is split whatever the method, so a traced sweep and a specialised program give a
-        run the same random streams.
-        """
-        steps = self.config.encoder.identification_steps
-        key, k_fit = jax.random.split(state.key)
-        state = state.replace(key=key)
-        method = self._method(state)
-        if steps == 0 or is_off(method.identify_first):
-            return state, jnp.zeros((steps,), jnp.float32)
-        h, b = self.config.encoder.context_list_size, self.config.sac.batch_size
-
-        def one(agent_state, key):
-            k_batch, k_lists = jax.random.split(key)
-            batch, partition = replay.sample(state.buffer, k_batch, b)
-            lists, valid = replay.sample_context(state.buffer, k_lists, partition, h)
-            return self._identify(agent_state, batch, lists, valid, method)
-
-        agent_state, loss = jax.lax.scan(one, state.agent, jax.random.split(k_fit, steps))
-        return state.replace(agent=agent_state), loss * method.identify_first
-
-    def _learn_iteration(self, state: RunState, iteration: jax.Array) -> tuple[RunState, IterationMetrics]:
-        """Algorithm 1, one env step of every instance and its gradient updates.
-
-        `iteration` (unbatched int32) counts learning iterations from 0; it fixes which updates
-        take actor steps, identically for every run.
-        """
-        h = self.config.encoder.context_list_size
-        key, k_lists, k_action, k_env, k_updates = jax.random.split(state.key, 5)
-        # act on s + l, l from h transitions of each instance's own context (0 if none stored)
-        method = self._method(state)
-        lists, valid = replay.sample_context(state.buffer, k_lists, self.partition, h)
-        action = self.agent.act(state.agent.params, state.env.obs, state.contexts, lists, valid,
-                                method, k_action)
-        state, episodes = self._env_step(state.replace(key=key), action, k_env)
-
-        u = self.budget.updates_per_iter
-        freq = self.config.sac.policy_frequency
-
-        def one_update(agent_state, xs):
-            j, key = xs
-            k_batch, k_lists, k_update = jax.random.split(key, 3)
-            batch, partition = replay.sample(state.buffer, k_batch, self.config.sac.batch_size)
-            lists, valid = replay.sample_context(state.buffer, k_lists, partition, h)
-            actor_step = (iteration * u + j) % freq == freq - 1
-            return self._update(agent_state, batch, lists, valid, method, k_update, actor_step)
-
-        agent_state, m = jax.lax.scan(one_update, state.agent,
-                                      (jnp.arange(u), jax.random.split(k_updates, u)))
-        actor_steps = jnp.sum(m.actor_steps)
-        per_actor_step = jnp.maximum(jnp.sum(m.actor_steps > 0), 1)
-        update = agent_lib.UpdateMetrics(
-            critic_loss=jnp.mean(m.critic_loss), q=jnp.mean(m.q), predictor_loss=jnp.mean(m.predictor_loss),
-            actor_loss=jnp.sum(m.actor_loss) / per_actor_step, alpha_loss=jnp.sum(m.alpha_loss) / per_actor_step,
-            alpha=m.alpha[-1], entropy=jnp.sum(m.entropy) / per_actor_step, actor_steps=actor_steps)
-        return state.replace(agent=agent_state), IterationMetrics(*episodes, update)
-
-    def _learn_chunk(self, state: RunState, start: jax.Array, n: jax.Array):
-        self.traces["learn_chunk"] += 1
-        metrics_shape = jax.eval_shape(lambda s: self._learn_iteration(s, start)[1], state)
-
-        def body(state, i):
-            def skip(state):
-                return state, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), metrics_shape)
-            return jax.lax.cond(i < n, lambda s: self._learn_iteration(s, start + i), skip, state)
-
-        return jax.lax.scan(body, state, jnp.arange(self.budget.chunk_iters))
-
-
-# ---- the command line ---------------------------------------------------------------------------
-
-EXIT_USAGE, EXIT_FAILED, EXIT_NONFINITE, EXIT_DIVERGED = 2, 1, 3, 4
-MAX_ITERATIONS = 2**31 - 1  # iteration indices are int32 inside the programs
-
-
-def validate(config: RunConfig) -> None:
-    """Checks everything the run will need before anything is written (raises ValueError)."""
-    if config.env not in envs.REGISTRY:
-        raise ValueError(f"unknown environment {config.env!r}; valid names: {', '.join(envs.REGISTRY)}")
-    env = envs.from_config(config)
-    name, options = methods.parse_label(config.method, encoder_grad=config.encoder_grad,
-                                        predictive_variant=config.predictive_variant,
-                                        explicit_context=config.explicit_context)
-    methods.make_method(name, env.contexts, **options)
-    budget = make_budget(config, env.contexts)
-    if budget.iterations * budget.updates_per_iter > MAX_ITERATIONS:
-        raise ValueError(f"--steps {config.steps} x --updates-per-step {config.updates_per_step} is too large "
-                         f"(more than {MAX_ITERATIONS} gradient updates per run)")
-    check_memory(config, budget, env, config.seeds)
-
-
-def device_memory_bytes() -> int:
-    """Memory the default device can hold: the GPU's limit, or the host's RAM on a CPU."""
-    stats = jax.devices()[0].memory_stats() or {}
-    if "bytes_limit" in stats:
-        return int(stats["bytes_limit"])
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-
-
-def check_memory(config: RunConfig, budget: Budget, env, runs: int) -> None:
-    """Refuses a sweep whose replay and update working set cannot fit the device."""
-    o, a = env.observation_size, env.action_size
-    replay_bytes = budget.num_partitions * budget.capacity * (2 * o + a + 3) * 4
-    h, b = config.encoder.context_list_size, config.sac.batch_size
-    widest = max(config.sac.hidden_sizes + config.encoder.encoder_hidden_sizes)
-    update_bytes = b * (h * (2 * o + a + widest) + 16 * widest) * 4 * 3  # activations + their gradients
-    widths = (o + a + 3,) + tuple(config.sac.hidden_sizes) + (2 * a,)
-    weights = sum(x * y for x, y in zip(widths[:-1], widths[1:]))
-    param_bytes = weights * 5 * 4 * 4  # actor + 2 critics + 2 targets; params, 2 Adam moments, gradient
-    need = runs * (replay_bytes + update_bytes + param_bytes)
-    have = device_memory_bytes()
-    if need > 0.9 * have:
-        raise ValueError(f"{runs} run(s) need about {need / 2**30:.1f} GiB (replay {replay_bytes / 2**20:.0f} MiB "
-                         f"per run), more than this device's {have / 2**30:.1f} GiB: lower --seeds, "
-                         f"--steps, --replay-size or --batch-size")
+def resume_command(folder: str) -> str:
+    return f"{PROG} --resume {folder}"
 
 
 def default_out(config: RunConfig) -> str:
@@ -323,10 +31,12 @@ def default_out(config: RunConfig) -> str:
 
 def _parser() -> OneLineParser:
     parser = OneLineParser(
-        prog="python -m jcpl_jax.train",
+        prog=PROG,
         description="Train SAC with one of the paper's context methods on a contextual env; "
                     "every default reproduces the paper.")
     add_arguments(parser, RunConfig)
+    cli.add_launch_arguments(parser)
+    cli.add_logging_arguments(parser)
     group = parser.add_argument_group("run control", "not part of the experiment's config")
     group.add_argument("--checkpoint-every", type=int, default=5000, dest="checkpoint_every",
                        help="env steps between checkpoints (0: after the warm-up and at the end only) "
@@ -337,9 +47,6 @@ def _parser() -> OneLineParser:
                        help="stop (exit status 4, last checkpoint kept) when a run's Q leaves the bound its rewards "
                             "allow; by default diverged runs are flagged in the progress line and summary.json "
                             "and go on")
-    group.add_argument("--distributed", action="store_true",
-                       help="join a multi-host job (jax.distributed, from the standard environment variables) "
-                            "and spread the seeds over every host's devices; run the same command on each host")
     return parser
 
 
@@ -358,18 +65,14 @@ def _explicit_flags(parser: OneLineParser, argv: Sequence[str] | None) -> set[st
     return set(vars(quiet.parse_known_args(argv)[0]))
 
 
-def parse_args(argv: Sequence[str] | None = None) -> tuple[RunConfig, argparse.Namespace]:
-    """(config, namespace); with --resume the config is the saved one, and flags given must agree."""
-    parser = _parser()
-    ns = parser.parse_args(argv)
+def config_of(parser: OneLineParser, ns: argparse.Namespace, argv: Sequence[str] | None) -> RunConfig:
+    """The run's config; with --resume the saved one, and flags given must agree with it."""
     if ns.checkpoint_every < 0:
         parser.error(f"--checkpoint-every must be >= 0, got {ns.checkpoint_every}")
     config = from_arguments(RunConfig, ns)
     if ns.resume is not None:
-        from jcpl_jax import sweep as sweep_lib
-
         try:
-            _, _, saved = sweep_lib.load_run(ns.resume)
+            saved, _, _ = sweep_lib.read_run(ns.resume)
         except (FileNotFoundError, ValueError) as err:
             parser.error(f"cannot resume: {err}")
         given = _explicit_flags(parser, argv) - {"resume", "checkpoint_every"}
@@ -386,76 +89,60 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[RunConfig, argparse.N
         validate(config)
     except ValueError as err:
         parser.error(str(err))
-    return config, ns
+    return config
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    # The canonical modules (not `__main__`, when run as `python -m jcpl_jax.train`).
-    from jcpl_jax import evaluate, parallel, sweep as sweep_lib, train as train_lib
-
-    if "--distributed" in (sys.argv[1:] if argv is None else argv):
-        parallel.initialize()  # before anything asks JAX for its devices
-    config, ns = parse_args(argv)
-    if not parallel.is_writer():  # multi-host: process 0 writes the run folder
-        results.disable_writes()
-    out = ns.resume or default_out(config)
-    prog = "python -m jcpl_jax.train"
-    seeds = list(range(config.seed, config.seed + config.seeds))
-    method = sweep_lib.specialised(sweep_lib.make_sweep(config, [config.method], seeds[:1]))
-    trainer = train_lib.Trainer(config, static_method=method)
-    sweep = sweep_lib.for_trainer(config, [config.method], seeds, trainer)
-    checkpointer, start = None, None
-    try:
-        if ns.resume is None:
-            results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
-            checkpointer = Checkpointer(os.path.join(out, "checkpoint"))
-        else:
-            if results.get_status(out) == "finished":
-                print(f"{prog}: {out} has already finished; nothing to resume", file=sys.stderr)
-                return 0
-            checkpointer = Checkpointer(os.path.join(out, "checkpoint"))
-            start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
-            results.set_status(out, "running")
-    except OSError as err:
-        print(f"{prog}: error: cannot write the run folder {out}: {err.strerror or err}", file=sys.stderr)
-        return EXIT_USAGE
-    except ValueError as err:
-        print(f"{prog}: error: cannot resume: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer,
-                                     checkpoint_every=ns.checkpoint_every, start=start,
-                                     stop_on_divergence=ns.stop_on_divergence)
-        summary = results.write_training(out, config, sweep, result)
-        if config.eval_episodes:
-            evaluation = evaluate.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
-            evaluate.write_scores(out, config.env, evaluation, sweep.labels, sweep.seeds, config.eval_episodes,
-                                  config.steps, config.ant_mass)
-            summary = results.add_evaluation(out, evaluation)
-    except sweep_lib.Interrupted as err:
-        results.set_status(out, "failed", f"{err}; resume with: {prog} --resume {out}")
-        print(f"{prog}: {err}; checkpoint saved, resume with: {prog} --resume {out}", file=sys.stderr)
-        return 128 + err.signum
-    except (sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
-        results.set_status(out, "failed", str(err))
-        print(f"{prog}: error: {err}; the last good checkpoint is kept in {out}/checkpoint", file=sys.stderr)
-        return EXIT_NONFINITE if isinstance(err, sweep_lib.NonFiniteError) else EXIT_DIVERGED
-    except OSError as err:
-        results.set_status(out, "failed", f"{type(err).__name__}: {err}")
-        print(f"{prog}: error: writing results to {out} failed: {err}", file=sys.stderr)
-        return EXIT_FAILED
-    except BaseException as err:
-        results.set_status(out, "failed", f"{type(err).__name__}: {err}")
-        raise
-    results.set_status(out, "finished")
-    final = summary["final_return_mean"]
-    final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"
-    print(f"final return {final} (mean over {config.seeds} seed(s)); results in {out}", file=sys.stderr)
-    if summary["diverged"]:
-        print(f"warning: Q diverged in {len(summary['diverged'])} of {config.seeds} run(s): "
-              + ", ".join(f"seed {d['seed']} from env step {d['env_step']}" for d in summary["diverged"]),
-              file=sys.stderr)
-    return 0
+    with guard.RunGuard(resume=resume_command) as g:  # signals are handled from here on
+        parser = _parser()
+        ns = parser.parse_args(argv)
+        cli.launch(ns, parser)  # before anything asks JAX for its devices
+        config = config_of(parser, ns, argv)
+        out = ns.resume or default_out(config)
+        if ns.resume is not None and results.get_status(out) == "finished":
+            print(f"{PROG}: {out} has already finished; nothing to resume", file=sys.stderr)
+            return cli.EXIT_OK
+        seeds = list(range(config.seed, config.seed + config.seeds))
+        try:
+            if results.writes_enabled():
+                os.makedirs(out, exist_ok=True)
+                results.check_writable(out)
+            cli.make_logger(ns, None, [], [], config)  # an unusable --wandb fails here, before anything runs
+        except OSError as err:
+            return cli.fail(PROG, f"cannot write the run folder {out}: {err.strerror or err}", cli.EXIT_USAGE)
+        except ValueError as err:
+            parser.error(str(err))
+        try:
+            api.train_sweep(config, [config.method], seeds, out=out, checkpoint_every=ns.checkpoint_every,
+                                     resume=ns.resume is not None, stop_on_divergence=ns.stop_on_divergence,
+                                     logger=lambda: cli.make_logger(ns, out, [config.method] * len(seeds), seeds,
+                                                                    config))
+        except guard.Interrupted as err:
+            print(f"{PROG}: {err}; resume with: {resume_command(out)}", file=sys.stderr)
+            return 128 + err.signum
+        except (sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
+            status = cli.EXIT_NONFINITE if isinstance(err, sweep_lib.NonFiniteError) else cli.EXIT_DIVERGED
+            return cli.fail(PROG, f"{err}; the last good checkpoint is kept in {out}/checkpoint", status)
+        except OSError as err:
+            return cli.fail(PROG, f"writing results to {out} failed: {err.strerror or err}", cli.EXIT_FAILED)
+        except ValueError as err:
+            return cli.fail(PROG, f"cannot resume: {err}", cli.EXIT_USAGE)
+        except Exception as err:
+            if parallel.is_distributed():
+                return cli.lost_peer(PROG, err)
+            raise
+        g.set_phase("done")
+        parallel.finish()
+    summary = results.read_json(os.path.join(out, "summary.json")) if results.writes_enabled() else None
+    if summary is not None:
+        final = summary["final_return_mean"]
+        final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"
+        print(f"final return {final} (mean over {config.seeds} seed(s)); results in {out}", file=sys.stderr)
+        if summary["diverged"]:
+            print(f"warning: Q diverged in {len(summary['diverged'])} of {config.seeds} run(s): "
+                  + ", ".join(f"seed {d['seed']} from env step {d['env_step']}" for d in summary["diverged"]),
+                  file=sys.stderr)
+    return cli.EXIT_OK
 
 
 if __name__ == "__main__":

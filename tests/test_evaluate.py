@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax import evaluate, methods, networks, train
+from jcpl_jax import envs, evaluation, methods, networks, programs
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
@@ -14,7 +14,7 @@ CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
 
 
 def _trained():
-    trainer = train.Trainer(CONFIG)
+    trainer = programs.Trainer(CONFIG)
     sweep = sweep_lib.for_trainer(CONFIG, ["jcpl"], [0, 1], trainer)
     return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False).state
 
@@ -23,9 +23,9 @@ TRAINER, SWEEP, STATE = _trained()
 
 
 def _evaluate(state, trace=True, episodes=2):
-    ev = evaluate.make_evaluator(TRAINER.env, TRAINER.agent, episodes, 4, trace=trace)
+    ev = jax.jit(evaluation.make_evaluator(TRAINER.env, TRAINER.agent, episodes, 4, trace=trace))
     contexts = jnp.asarray([0.1, 1.0, 5.0])
-    return ev(state.agent.params, state.method, contexts, evaluate.eval_keys(SWEEP.seeds))
+    return ev(state.agent.params, state.method, contexts, evaluation.eval_keys(SWEEP.seeds), jnp.zeros(2, bool))
 
 
 def test_shapes_and_first_latent_is_zero():
@@ -36,8 +36,8 @@ def test_shapes_and_first_latent_is_zero():
     assert np.all(np.abs(np.asarray(out.trace[..., 1, :])) > 0)  # then on the episode's own list
     assert np.all(np.asarray(out.lengths) == 200)
     # the authors' Table 4 protocol: per-step latents of the first episode, the initial 0 included
-    assert out.latent_steps.shape == (2, 3, evaluate.STEP_LATENTS, 2)
-    np.testing.assert_array_equal(out.latent_steps, out.trace[:, :, 0, :evaluate.STEP_LATENTS])
+    assert out.latent_steps.shape == (2, 3, evaluation.STEP_LATENTS, 2)
+    np.testing.assert_array_equal(out.latent_steps, out.trace[:, :, 0, :evaluation.STEP_LATENTS])
 
 
 def test_evaluation_never_reads_the_training_replay():
@@ -54,12 +54,12 @@ def test_latent_is_the_mean_embedding_of_the_episode_so_far():
     params = jax.tree.map(lambda x: x[0], STATE.agent.params)
     method = methods.make_method("jcpl", TRAINER.contexts)
     env = TRAINER.env
-    ev = evaluate.make_evaluator(env, TRAINER.agent, 1, 4, trace=True)
+    ev = jax.jit(evaluation.make_evaluator(env, TRAINER.agent, 1, 4, trace=True))
     out = ev(jax.tree.map(lambda x: x[None], params), methods.stack([method]), jnp.asarray([0.5]),
-             evaluate.eval_keys([0]))
+             evaluation.eval_keys([0]), jnp.zeros(1, bool))
     trace = np.asarray(out.trace[0, 0, 0])  # (T, 2) latent acted on at each step
     # replay the same episode: same keys as the evaluator
-    key = jax.random.fold_in(evaluate.eval_keys([0])[0], 0)
+    key = jax.random.fold_in(evaluation.eval_keys([0])[0], 0)
     key = jax.random.split(key, 1)[0]
     k_reset, k_steps = jax.random.split(key)
     state = env.reset(k_reset, jnp.float32(0.5))
@@ -75,30 +75,40 @@ def test_latent_is_the_mean_embedding_of_the_episode_so_far():
 
 
 def test_random_reference_is_reproducible_and_per_context():
-    a = evaluate.evaluate_random("pendulum", [0, 1], 3)
-    b = evaluate.evaluate_random("pendulum", [0, 1], 3)
+    a = evaluation.evaluate_random("pendulum", [0, 1], 3)
+    b = evaluation.evaluate_random("pendulum", [0, 1], 3)
     np.testing.assert_array_equal(np.asarray(a.returns), np.asarray(b.returns))
     assert a.returns.shape == (2, 10, 3)
     assert not np.allclose(a.returns[0], a.returns[1])  # seeds differ
 
 
+def test_random_reference_rows_of_the_sweeps_evaluation_equal_the_reference_alone():
+    """The random reference as a mode of the one compiled evaluator: rows after the sweep's runs
+    act uniformly at random and give what the reference evaluated alone gives."""
+    trained, rand = evaluation.evaluate_sweep(TRAINER, STATE, SWEEP, 3, random_seeds=[0, 1])
+    alone = evaluation.evaluate_random("pendulum", [0, 1], 3)
+    np.testing.assert_allclose(rand.returns, np.asarray(alone.returns), rtol=1e-5)
+    assert trained.returns.shape == (2, 10, 3)
+    np.testing.assert_allclose(trained.returns, evaluation.evaluate_sweep(TRAINER, STATE, SWEEP, 3).returns,
+                               rtol=1e-5)
+
+
 def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
     """scores.npz carries each Ant episode's mean forward velocity (m/s), to tell walking from standing."""
     from jcpl_jax import agent as agent_lib
-    from jcpl_jax import envs
 
     env = envs.make("ant")
     agent = agent_lib.AgentDef.for_env(env, CONFIG.sac, CONFIG.encoder)
     method = methods.make_method("hidden", env.contexts)
     params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(jax.random.split(jax.random.PRNGKey(0), 1))
-    ev = evaluate.make_evaluator(env, agent, 2, 4, static_method=method, random_policy=True)
-    out = ev(params, methods.stack([method]), jnp.asarray([1.0, 100.0]), evaluate.eval_keys([0]))
+    ev = jax.jit(evaluation.make_evaluator(env, agent, 2, 4, static_method=method))
+    out = ev(params, methods.stack([method]), jnp.asarray([1.0, 100.0]), evaluation.eval_keys([0]), jnp.ones(1, bool))
     velocity = np.asarray(out.info["forward_velocity"])
     assert velocity.shape == (1, 2, 2) and np.isfinite(velocity).all() and np.abs(velocity).max() > 0
     assert np.abs(velocity).max() < 5.0  # a random policy does not run (m/s)
     full = dict(out._asdict(), returns=np.zeros((1, 11, 2)), lengths=np.ones((1, 11, 2)),
                 latents=np.zeros((1, 11, 2, 2)), info={"forward_velocity": np.zeros((1, 11, 2))})
-    evaluate.write_scores(str(tmp_path), "ant", evaluate.Evaluation(**full), ["hidden"], [0], 2, 100)
+    evaluation.write_scores(str(tmp_path), "ant", evaluation.Evaluation(**full), ["hidden"], [0], 2, 100)
     with np.load(tmp_path / "scores.npz") as f:
         assert f["forward_velocity"].shape == (1, 11, 2) and str(f["ant_mass"]) == "relative"
     pendulum = _evaluate(STATE)

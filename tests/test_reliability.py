@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jcpl_jax import methods, results, train
+from jcpl_jax import methods, programs, results, train
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
@@ -126,7 +126,7 @@ def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):
     sweep.methods = bad.replace(context_scale=bad.context_scale.at[1].set(jnp.nan))
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
     with pytest.raises(sweep_lib.NonFiniteError) as err:
-        sweep_lib.run_sweep(train.Trainer(config), sweep, progress=False, checkpointer=checkpointer,
+        sweep_lib.run_sweep(programs.Trainer(config), sweep, progress=False, checkpointer=checkpointer,
                             checkpoint_every=100)
     msg = str(err.value)
     assert "1 of 3 runs" in msg and "run 1 (method explicit, seed 1)" in msg and "by env step 500" in msg
@@ -137,7 +137,7 @@ def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):
 def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
     """MJX's state holds zero-size arrays (Data.act), which orbax cannot store as they are."""
     config = RunConfig(env="ant", method="jcpl", steps=3000, sac=SACConfig(learning_starts=600))
-    trainer = train.Trainer(config)
+    trainer = programs.Trainer(config)
     sweep = sweep_lib.for_trainer(config, ["jcpl"], [0, 1], trainer)
     state = trainer.init(*sweep_lib.init_inputs(trainer, sweep))
     assert any(x.size == 0 for x in jax.tree.leaves(state))  # the case this test is about

@@ -35,7 +35,7 @@ def test_every_file_is_written(grid):
                  "train/summary.json", "train/status"):
         assert (env / name).is_file(), name
     assert (grid / "summary.md").is_file() and (grid / "timings.json").is_file()
-    assert (env / "train" / "status").read_text().strip() == "finished"
+    assert (env / "train" / "status").read_text().splitlines()[0] == "finished"
     summary = json.load(open(env / "summary.json"))
     kept = len(summary["contexts"]) - len(summary["degenerate_contexts"])
     for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
@@ -77,10 +77,10 @@ def test_rerun_skips_finished_parts(grid):
     assert "pendulum: train" not in timings
 
 
-def test_a_different_config_is_not_silently_reused(grid):
-    with pytest.raises(SystemExit, match="was made with another config"):
-        _reproduce().main(["--envs", "pendulum", "--out", str(grid)] + TINY[:-2] + ["--bootstrap-reps", "200",
-                                                                                  "--tau", "0.01"])
+def test_a_different_config_is_not_silently_reused(grid, capsys):
+    code = _reproduce().main(["--envs", "pendulum", "--out", str(grid)] + TINY[:-2] + ["--bootstrap-reps", "200",
+                                                                                     "--tau", "0.01"])
+    assert code == 2 and "was made with another config (sac)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("script", sorted(f for f in os.listdir(os.path.join(HERE, "..", "experiments"))

@@ -8,7 +8,7 @@ import sys
 
 SCRIPT = r'''
 import json, jax, numpy as np
-from jcpl_jax import evaluate, train, sweep as sweep_lib
+from jcpl_jax import evaluation, programs, sweep as sweep_lib
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 from jcpl_jax.parallel import RunsAxis
 
@@ -19,10 +19,10 @@ config = RunConfig(env="pendulum", steps=500, log_every=100,
 labels, seeds = ["hidden", "jcpl", "predictive"], [0, 1]        # 6 runs: padded to 8 on 4 devices
 out = {}
 for name, axis in (("one", RunsAxis(jax.devices()[:1])), ("four", RunsAxis())):
-    trainer = train.Trainer(config, runs_axis=axis)
+    trainer = programs.Trainer(config, runs_axis=axis)
     sweep = sweep_lib.for_trainer(config, labels, seeds, trainer)
     result = sweep_lib.run_sweep(trainer, sweep, progress=False)
-    ev = evaluate.evaluate_sweep(trainer, result.state, sweep, 2)
+    ev = evaluation.evaluate_sweep(trainer, result.state, sweep, 2)
     params = np.asarray(result.state.agent.params.critic["params"]["VmapMLP_0"]["Dense_0"]["kernel"])
     shards = len(result.state.agent.params.log_alpha.sharding.device_set)
     out[name] = dict(padding=sweep.padding, shards=shards, critic=result.metrics.update.critic_loss,

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from jcpl_jax import metrics, train
+from jcpl_jax import envs, metrics, programs, train
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
@@ -24,17 +24,17 @@ def _run(config, names, seeds, static=True):
     key = (config, tuple(names) if static else None, len(seeds))
     if key not in _TRAINERS:
         method = sweep_lib.specialised(sweep_lib.make_sweep(config, names, seeds[:1])) if static else None
-        _TRAINERS[key] = train.Trainer(config, static_method=method)
+        _TRAINERS[key] = programs.Trainer(config, static_method=method)
     trainer = _TRAINERS[key]
     sweep = sweep_lib.for_trainer(config, names, seeds, trainer)
     return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False)
 
 
 def test_budget_matches_the_paper():
-    b = train.make_budget(RunConfig(env="pendulum"), train.envs.make("pendulum").contexts)
+    b = programs.make_budget(RunConfig(env="pendulum"), envs.make("pendulum").contexts)
     assert (b.num_envs, b.num_partitions, b.warmup_iters, b.learn_iters) == (5, 5, 1000, 5000)
     assert b.env_steps == 30_000 and b.updates == 25_000 and b.capacity == 6000
-    b = train.make_budget(RunConfig(env="ant"), train.envs.make("ant").contexts)
+    b = programs.make_budget(RunConfig(env="ant"), envs.make("ant").contexts)
     assert b.num_envs == 6 and b.warmup_iters == 834 and b.env_steps == 30_000
 
 
@@ -127,8 +127,9 @@ def test_cli_writes_a_run_folder(tmp_path):
     argv = ["--steps", "500", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
             "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "0"]
     assert train.main(argv) == 0
-    assert sorted(os.listdir(out)) == ["checkpoint", "config.json", "curves.npz", "status", "summary.json"]
-    assert (out / "status").read_text() == "finished\n"
+    assert sorted(os.listdir(out)) == ["checkpoint", "config.json", "curves.npz", "status", "summary.json",
+                                       "tensorboard"]
+    assert (out / "status").read_text().splitlines()[0] == "finished"
     config = json.load(open(out / "config.json"))
     assert config["seeds"] == [0, 1] and config["config"]["sac"]["batch_size"] == 16
     curves = np.load(out / "curves.npz")
@@ -206,3 +207,25 @@ def test_stop_on_divergence_stops_and_keeps_the_checkpoint(tmp_path):
 def test_a_stable_run_is_not_flagged(tmp_path):
     _, _, result = _run(TINY, ["jcpl"], [0])
     assert np.all(result.diverged_at == -1)
+
+
+def test_tensorboard_has_one_series_per_run_at_every_chunk(tmp_path):
+    from jcpl_jax import tensorboard
+
+    out = tmp_path / "run"
+    argv = ["--steps", "1400", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
+            "--log-every", "200", "--seeds", "2", "--out", str(out), "--eval-episodes", "0", "--method", "hidden"]
+    assert train.main(argv) == 0
+    scalars = tensorboard.read_scalars(str(out / "tensorboard"))
+    assert sorted(scalars) == ["hidden-seed0", "hidden-seed1"]
+    chunks = [400, 600, 800, 1000, 1200, 1400]  # env steps at each chunk boundary after the warm-up
+    for run in scalars.values():
+        assert [s for s, _ in run["loss/critic"]] == chunks
+        assert {"loss/actor", "loss/alpha", "q", "alpha", "entropy"} <= set(run)
+        assert [s for s, _ in run["episode_return"]] == [1000]  # 5 instances end a 200-step episode at 1000
+    curves = np.load(out / "curves.npz")
+    # the same numbers as curves.npz where a window and a chunk coincide (both 200 env steps)
+    np.testing.assert_allclose([v for _, v in scalars["hidden-seed1"]["loss/critic"]],
+                               curves["critic_loss"][1, 1:], rtol=1e-5)
+    assert train.main(argv[:-2] + ["--out", str(tmp_path / "quiet"), "--no-tensorboard"]) == 0
+    assert not (tmp_path / "quiet" / "tensorboard").exists()

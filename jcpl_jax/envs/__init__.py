@@ -58,10 +58,19 @@ def make(name: str, ant_mass: str = "relative") -> ContextualEnv:
     return factory(ant_mass)
 
 
+def contexts_of(name: str):
+    """The paper's context sets of env `name`, without building the env (Ant loads brax)."""
+    from jcpl_jax.contexts import context_set
+
+    if name not in REGISTRY:
+        raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(REGISTRY)}")
+    return context_set("ant" if name == "ant-ignore-context" else name)
+
+
 def from_config(config) -> ContextualEnv:
     """The env of a `RunConfig`, with its env options."""
     return make(config.env, ant_mass=config.ant_mass)
 
 
-__all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "from_config", "make",
-           "step_auto_reset"]
+__all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_of", "from_config",
+           "make", "step_auto_reset"]

@@ -1,0 +1,104 @@
+"""What every command line shares: exit statuses, the launch flags (several processes, the
+compilation cache, TensorBoard), and turning the API's exceptions into one line and a status.
+
+Exit statuses: 0 done, 1 failed (a write, an unexpected error), 2 bad input, 3 NaN/Inf in
+training, 4 Q diverged with --stop-on-divergence, 128 + signal when interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NONFINITE, EXIT_DIVERGED = 0, 1, 2, 3, 4
+
+
+def default_cache_dir() -> str:
+    """The persistent XLA compilation cache: $JCPL_COMPILE_CACHE, else the user's cache folder."""
+    if os.environ.get("JCPL_COMPILE_CACHE"):
+        return os.environ["JCPL_COMPILE_CACHE"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jcpl_jax", "xla")
+
+
+def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
+    """--distributed and its launch settings, the compilation cache."""
+    group = parser.add_argument_group("launch", "several processes, compilation cache")
+    group.add_argument("--distributed", action="store_true",
+                       help="join a job of several processes (jax.distributed) and spread the runs over every "
+                            "process's devices; start the same command in each (see --coordinator)")
+    group.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="with --distributed: process 0's address (default: $JAX_COORDINATOR_ADDRESS, "
+                            "else SLURM / Open MPI auto-detection)")
+    group.add_argument("--num-processes", type=int, default=None, metavar="N",
+                       help="with --distributed: processes in the job (default: $JAX_NUM_PROCESSES)")
+    group.add_argument("--process-id", type=int, default=None, metavar="I",
+                       help="with --distributed: this process's index, 0..N-1 (default: $JAX_PROCESS_ID)")
+    group.add_argument("--compile-cache", default=default_cache_dir(), metavar="DIR",
+                       help="persistent XLA compilation cache (default: %(default)s)")
+    group.add_argument("--no-compile-cache", action="store_true",
+                       help="compile every program afresh (no persistent cache)")
+
+
+def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """Joins the job (before anything asks JAX for its devices) and turns the cache on; a bad
+    launch setting is a one-line parser error."""
+    import jax
+
+    from jcpl_jax import parallel, results
+
+    if args.distributed:
+        try:
+            parallel.initialize(args.coordinator, args.num_processes, args.process_id)
+        except ValueError as err:
+            parser.error(str(err))
+    elif args.coordinator or args.num_processes is not None or args.process_id is not None:
+        parser.error("--coordinator, --num-processes and --process-id need --distributed")
+    if not args.no_compile_cache:
+        jax.config.update("jax_compilation_cache_dir", args.compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    if not parallel.is_writer():  # process 0 writes every file
+        results.disable_writes()
+
+
+def add_logging_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("curves", "TensorBoard (on by default) and Weights & Biases")
+    group.add_argument("--tensorboard", default=None, metavar="DIR",
+                       help="TensorBoard event files, one series per (method, seed) "
+                            "(default: <run folder>/tensorboard)")
+    group.add_argument("--no-tensorboard", action="store_true", help="write no TensorBoard files")
+    group.add_argument("--wandb", default=None, metavar="PROJECT",
+                       help="also log the same series to Weights & Biases (needs the wandb package)")
+
+
+def make_logger(args, run_dir: str | None, labels, seeds, config):
+    """The sweep's `tensorboard.SweepLogger` (None when neither TensorBoard nor wandb is wanted, or
+    on a process that writes no files). With `run_dir` None only checks that wandb can be had."""
+    from jcpl_jax import parallel, tensorboard
+
+    if run_dir is None:
+        if args.wandb:
+            try:
+                import wandb  # noqa: F401
+            except ImportError:
+                raise ValueError("--wandb needs the wandb package (pip install wandb)") from None
+        return None
+    folder = None if args.no_tensorboard else (args.tensorboard or os.path.join(run_dir, "tensorboard"))
+    if not parallel.is_writer() or (folder is None and not args.wandb):
+        return None
+    return tensorboard.SweepLogger(folder, labels, seeds, config, wandb_project=args.wandb)
+
+
+def fail(prog: str, message: str, status: int) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return status
+
+
+def lost_peer(prog: str, err: BaseException) -> int:
+    """A job of several processes whose peer went away: one line, then exit at once (JAX's own
+    shutdown would wait for the lost process and abort)."""
+    from jcpl_jax import parallel
+
+    print(f"{prog}: error: {parallel.describe_failure(err)}", file=sys.stderr, flush=True)
+    os._exit(EXIT_FAILED)

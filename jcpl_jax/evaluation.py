@@ -1,0 +1,196 @@
+"""Algorithm 2 of the paper: zero-shot evaluation on C_eval (the `evaluate` command line is `evaluate.py`).
+
+Each evaluation episode starts with latent l = 0 and an empty context list, and uses only its
+own transitions (never the training replay). Every step: act on s + [c] + [l] with a sampled
+(stochastic) action, as the authors' code does; step; append (s, a, s') to the list; then
+l = psi(list): the mean embedding of the whole list while it holds at most h transitions, else of
+h transitions drawn uniformly with replacement from it. Since psi averages per-transition
+embeddings, the list is kept as embeddings, (T, latent) per episode.
+
+One compiled call evaluates a whole sweep: vmapped over runs x eval contexts x episodes.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jcpl_jax import agent as agent_lib
+from jcpl_jax import contexts as contexts_lib
+from jcpl_jax import envs, faults, methods, results
+from jcpl_jax.methods import Method, is_off
+from jcpl_jax.parallel import RunsAxis
+
+EVAL_STREAM = 0x5EED_E7A1  # folded into a run's seed: evaluation never reuses training randomness
+
+
+class Evaluation(NamedTuple):
+    returns: jax.Array  # (runs, contexts, episodes) undiscounted episodic return
+    lengths: jax.Array  # (runs, contexts, episodes) steps until the episode ended
+    latents: jax.Array  # (runs, contexts, episodes, latent) the latent held at the episode's end
+    trace: jax.Array | None  # (runs, contexts, episodes, T, latent) latent acted on at each step
+    info: dict  # name -> (runs, contexts, episodes) episode mean of the env's per-step measure
+    #             (Ant: forward_velocity, m/s)
+    latent_steps: jax.Array  # (runs, contexts, STEP_LATENTS, latent) latent acted on at each of the first
+    #                          steps of each context's first episode, the initial 0 included, NaN after
+    #                          the episode ended (Table 4, the authors' protocol)
+
+
+STEP_LATENTS = 20  # per-step latents kept from one episode per context (the authors' Table 4 script)
+
+
+def eval_keys(seeds: Sequence[int]) -> jax.Array:
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), EVAL_STREAM) for s in seeds])
+
+
+def make_episode(env, agent: agent_lib.AgentDef, list_size: int, static_method: Method | None = None,
+                 trace: bool = False, record_states: bool = False):
+    """`episode(params, method, context, key, random) -> (return, length, latent at the end, info means,
+    per-step latents[, latents at every step][, physics])`: one evaluation episode of Algorithm 2 for
+    one run. `record_states` also returns the env's physics before the first step and after every
+    step, stacked (T + 1, ...) (for rendering).
+
+    `random` (() bool, traced) replaces the policy's action with a uniform one (the `random`
+    reference, as a mode of the same program). Jittable and vmappable.
+    """
+    static = None if static_method is None else methods.specialise(static_method)
+    T, L = env.episode_length, agent.encoder_cfg.latent_size
+
+    def episode(params: agent_lib.AgentParams, method: Method, context, key, random=False):
+        method = method if static is None else static
+        uses_latent = not is_off(method.use_latent)
+        k_reset, k_steps = jax.random.split(key)
+        state = env.reset(k_reset, context)
+
+        def step(carry, xs):
+            state, emb, emb_sum, latent, ret, info, alive = carry
+            t, key = xs
+            k_act, k_list = jax.random.split(key)
+            s = agent.augment(state.obs, context, latent, method)
+            action = jnp.where(random, jax.random.uniform(k_act, (env.action_size,), minval=-1.0, maxval=1.0),
+                               agent.policy(params.actor, s, k_act)[0])
+            nxt = env.step(state, action, context)
+            acted_on = latent
+            if uses_latent:
+                e = agent.encoder.apply(params.encoder, state.obs, action, nxt.obs)  # (L,)
+                emb = emb.at[t].set(e)
+                emb_sum = emb_sum + e
+                n = t + 1  # transitions in this episode's list
+                drawn = jax.random.randint(k_list, (list_size,), 0, n)
+                latent = jnp.where(n <= list_size, emb_sum / n, jnp.mean(emb[drawn], 0))
+            ret = ret + jnp.where(alive, nxt.reward, 0.0)
+            info = {k: v + jnp.where(alive, nxt.info[k], 0.0) for k, v in info.items()}
+            alive_after = alive & ~nxt.done
+            length_inc = alive.astype(jnp.int32)
+            per_step = (length_inc, acted_on, latent, alive) + ((nxt.physics,) if record_states else ())
+            return (nxt, emb, emb_sum, latent, ret, info, alive_after), per_step
+
+        zero = jnp.zeros((L,))
+        info = {k: jnp.zeros((), jnp.float32) for k in state.info}
+        carry = (state, jnp.zeros((T, L)), zero, zero, jnp.zeros(()), info, jnp.ones((), bool))
+        carry, (length_inc, acted_on, held, alive, *physics) = jax.lax.scan(
+            step, carry, (jnp.arange(T), jax.random.split(k_steps, T)))
+        # the latent held when the episode ended (its last alive step)
+        length = jnp.sum(length_inc)
+        info_mean = {k: v / length for k, v in carry[5].items()}
+        steps = jnp.where(alive[:STEP_LATENTS, None], acted_on[:STEP_LATENTS], jnp.nan)  # NaN once it ended
+        out = (carry[4], length, held[length - 1], info_mean, steps) + ((acted_on,) if trace else ())
+        if record_states:
+            out += (jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state.physics, physics[0]),)
+        return out
+
+    return episode
+
+
+def episode_key(run_key: jax.Array, context_index, episode, episodes: int) -> jax.Array:
+    """The key of one evaluation episode: the run's eval key, folded with the context's index, split
+    into `episodes` (what `make_evaluator` gives episode `episode` of context `context_index`)."""
+    return jax.random.split(jax.random.fold_in(run_key, context_index), episodes)[episode]
+
+
+def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int,
+                   static_method: Method | None = None, trace: bool = False,
+                   runs_axis: RunsAxis | None = None):
+    """`evaluate(params, method, contexts, keys, random) -> Evaluation`, vmapped over runs (and
+    sharded over `runs_axis`'s devices, if given); not jitted (`programs.Trainer` compiles it).
+
+    params / method / keys / random carry a leading runs axis; `contexts` (C,) is shared by all runs.
+    `random` (runs,) bool: rows that act uniformly at random (the `random` reference) instead of by
+    their policy. `trace` also returns the latent acted on at every step (for tests and plots:
+    memory grows with the episode length).
+    """
+    episode = make_episode(env, agent, list_size, static_method, trace)
+
+    def per_run(params, method, contexts, key, random):
+        def per_context(i, context):
+            keys = jax.vmap(lambda e: episode_key(key, i, e, episodes))(jnp.arange(episodes))
+            return jax.vmap(episode, (None, None, None, 0, None))(params, method, context, keys, random)
+        return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts)
+
+    over_runs = (runs_axis or RunsAxis([jax.local_devices()[0]])).map(per_run, (True, True, False, True, True))
+
+    def evaluate(params, method, contexts, keys, random) -> Evaluation:
+        out = over_runs(params, method, contexts, keys, random)
+        return Evaluation(out[0], out[1], out[2], out[5] if trace else None, out[3], out[4][:, :, 0])
+
+    return evaluate
+
+
+def evaluate_sweep(trainer, state, sweep, episodes: int, random_seeds: Sequence[int] = ()) -> Evaluation:
+    """Evaluates every run of a trained sweep (`trainer`, final `state`) on C_eval (host arrays,
+    padded runs dropped). With `random_seeds`, the same compiled program also evaluates the
+    `random` reference, one row per seed, returned as a second Evaluation."""
+    rows = sweep.runs + sweep.padding
+    n_random = len(random_seeds)
+    extra = n_random + (-(rows + n_random) % trainer.runs.size) if n_random else 0
+    params, method = state.agent.params, state.method
+    if extra:
+        grow = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], extra, 0)])
+        params, method = jax.tree.map(grow, params), jax.tree.map(grow, method)
+    seeds = sweep.seeds + sweep.seeds[-1:] * sweep.padding + list(random_seeds) + [0] * (extra - n_random)
+    keys = trainer.runs.put(np.asarray(eval_keys(seeds)))
+    random = trainer.runs.put(np.arange(rows + extra) >= rows)
+    contexts = jnp.asarray(trainer.contexts.eval, jnp.float32)
+    evaluate = trainer.compiled_evaluator(episodes, rows + extra)
+    faults.point("evaluation")
+    out = trainer.runs.host(evaluate(params, method, contexts, keys, random))
+    trained = jax.tree.map(lambda x: x[:sweep.runs], out)
+    if not n_random:
+        return trained
+    return trained, jax.tree.map(lambda x: x[rows:rows + n_random], out)
+
+
+def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int, ant_mass: str = "relative") -> Evaluation:
+    """The `random` reference alone: uniform random actions, through the same evaluation program."""
+    from jcpl_jax.config import RunConfig
+
+    config = RunConfig(env=env_name, ant_mass=ant_mass)
+    env = envs.from_config(config)
+    agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
+    method = methods.make_method("hidden", env.contexts)
+    runs = len(seeds)
+    params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(
+        jax.random.split(jax.random.PRNGKey(0), runs))
+    evaluate = jax.jit(make_evaluator(env, agent, episodes, config.encoder.context_list_size, static_method=method))
+    return evaluate(params, methods.stack([method] * runs), jnp.asarray(env.contexts.eval, jnp.float32),
+                    eval_keys(seeds), jnp.ones((runs,), bool))
+
+
+def write_scores(out: str, env_name: str, evaluation: Evaluation, labels: Sequence[str],
+                 seeds: Sequence[int], episodes: int, steps: int | None, ant_mass: str = "relative") -> None:
+    """`scores.npz` (returns per run, context, episode, and the env's per-episode measures such as
+    Ant's `forward_velocity`) and `latents.npz` of one evaluation."""
+    cs = envs.contexts_of(env_name)
+    meta = dict(env=np.array(env_name), contexts=np.asarray(cs.eval, np.float32),
+                interpolation=contexts_lib.interpolation_mask(cs.eval, cs.train),
+                methods=np.array(list(labels)), seeds=np.asarray(seeds), episodes=np.int64(episodes),
+                train_steps=np.int64(-1 if steps is None else steps), ant_mass=np.array(ant_mass))
+    info = {k: np.asarray(v) for k, v in evaluation.info.items()}
+    results.write_npz(os.path.join(out, "scores.npz"), returns=np.asarray(evaluation.returns),
+                      lengths=np.asarray(evaluation.lengths), **info, **meta)
+    results.write_npz(os.path.join(out, "latents.npz"), latents=np.asarray(evaluation.latents),
+                      latent_steps=np.asarray(evaluation.latent_steps), **meta)

@@ -1,0 +1,36 @@
+"""Named fault-injection points, for the reliability tests: `JCPL_FAULT=<point>:<SIGNAL>` makes the
+process send itself SIGNAL (SIGTERM, SIGINT or SIGKILL) the first time it reaches <point>;
+`JCPL_FAULT=<point>:<ERRNO>` (ENOSPC, EROFS) raises that OSError there instead (a full disk, a
+read-only folder). `<point>#<n>` acts on the n-th time the point is reached (default: the first).
+
+Points: `compile` (waiting for a compilation), `warmup` (the warm-up program running),
+`checkpoint-write` (orbax writing, before it is waited for), `chunk` (between two learning chunks),
+`evaluation` (the evaluation program running), `measures` (host-side measures), and
+`file-write:<name>` (a file written, before its rename: `file-write:scores.npz`). Unset, a point
+costs one dictionary lookup.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+
+_HITS: dict[str, int] = {}
+
+
+def point(name: str) -> None:
+    spec = os.environ.get("JCPL_FAULT")
+    if not spec:
+        return
+    where, _, sig = spec.rpartition(":")
+    where, _, nth = where.partition("#")
+    if where != name:
+        return
+    _HITS[name] = _HITS.get(name, 0) + 1
+    if _HITS[name] != int(nth or 1):
+        return
+    if sig.startswith("E"):
+        code = getattr(errno, sig)
+        raise OSError(code, os.strerror(code))
+    os.kill(os.getpid(), getattr(signal, sig))

@@ -1,0 +1,254 @@
+"""The paper's whole experimental grid in one process, pipelined so that the device rarely waits.
+
+Per env, into <out>/<env>/:
+1. one sweep of every method x seed as ONE compiled program (the method is traced data)
+                                                              -> train/ (config, curves, checkpoint)
+2. its zero-shot evaluation, and the `random` reference as more rows of the same evaluation
+   program (uniform actions selected by data)                 -> train/scores.npz, references/
+3. measures (IQM + CIs, profiles, AUC, random-forest MSE), the paper's tables 1, 2, 4 and the
+   figures                                                     -> summary.json, tables.md, figures/
+and <out>/summary.md with every env's tables, <out>/timings.json.
+
+The pipeline (`run_grid`): env k+1's programs compile in background threads while env k trains
+(XLA compiles on the host and releases the GIL; with the persistent compilation cache a re-run
+skips most of it), and env k's measures and figures run in a worker process while env k+1
+trains (on a machine with more than two cores; inline otherwise). Finished parts are read from
+disk and skipped (their config must match); an unfinished or stale sweep continues from its last
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+from jcpl_jax import checkpoint, evaluation, faults, guard, parallel, references, report, results
+from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.config import RunConfig
+from jcpl_jax.programs import Trainer
+
+DEFAULT_METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSettings:
+    out: str  # results root
+    labels: tuple[str, ...]  # method labels of every sweep (default among them)
+    seeds: int
+    episodes: int  # eval episodes per eval context
+    reps: int = 2000  # bootstrap replications
+    force: bool = False  # recompute parts already on disk
+    checkpoint_every: int = 10_000
+    latent_protocol: str = "episode-end"
+    stop_on_divergence: bool = False
+    workers: int | None = None  # measure processes; None: by the core count (0 on two cores: inline)
+
+
+def same_config(run_dir: str, config: RunConfig, labels: list[str], seeds: list[int]) -> str | None:
+    """None if the run folder was made with this config and runs; else what differs."""
+    saved = results.read_json(os.path.join(run_dir, "config.json"))
+    old = RunConfig.from_dict(saved["config"]).to_dict()
+    new = config.to_dict()
+    same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-safe
+    diff = [k for k in new if not same(old.get(k), new[k])]
+    if saved["labels"] != labels or saved["seeds"] != seeds:
+        diff.append("runs (methods x seeds)")
+    return ", ".join(diff) or None
+
+
+class GridError(Exception):
+    """A part of the grid on disk stands in the way (another config, another live process)."""
+
+
+@dataclasses.dataclass
+class EnvJob:
+    """One env of the grid: its folders, programs and what is left to do."""
+
+    env: str
+    config: RunConfig
+    env_dir: str
+    train_dir: str
+    trainer: Trainer | None = None  # None when its sweep has finished already
+    sweep: sweep_lib.Sweep | None = None
+    resume: bool = False
+    seconds: float = 0.0  # spent preparing (tracing; the compiles go on in threads)
+
+
+def plan(env: str, config: RunConfig, s: GridSettings) -> EnvJob:
+    """What is on disk for `env` and what must run; raises GridError when the folder is in the way."""
+    env_dir = os.path.join(s.out, env)
+    job = EnvJob(env, config, env_dir, os.path.join(env_dir, "train"))
+    status = results.get_status(job.train_dir)
+    if status is not None and not s.force:
+        run_seeds = [seed for _ in s.labels for seed in range(s.seeds)]  # labels outermost, as make_sweep
+        differs = same_config(job.train_dir, config, _labels(s), run_seeds)
+        if differs:
+            raise GridError(f"{job.train_dir} was made with another config ({differs}); pass --force to redo it, "
+                            f"or choose another --out")
+        if status == "running" and not results.is_stale(job.train_dir):
+            info = results.read_status(job.train_dir)
+            raise GridError(f"{job.train_dir} is being trained by another live process (pid {info.get('pid')} on "
+                            f"{info.get('host')}); wait for it or stop it first")
+        if status == "running":
+            print(f"{env}: {results.describe_status(job.train_dir)}: resuming it", file=sys.stderr)
+    job.resume = status in ("running", "failed") and not s.force
+    if s.force or status != "finished":
+        job.trainer = Trainer(config)  # method traced: one program for every method of the sweep
+    return job
+
+
+def _labels(s: GridSettings) -> list[str]:
+    return [l for l in s.labels for _ in range(s.seeds)]
+
+
+def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
+    """Builds the sweep and starts compiling its programs (training and evaluation) in the background."""
+    if job.trainer is None:
+        return job
+    t0 = time.perf_counter()
+    seeds = list(range(s.seeds))
+    job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), seeds, job.trainer)
+    rows = job.sweep.runs + job.sweep.padding
+    job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
+                                eval_rows=_eval_rows(rows, s.seeds, job.trainer.runs.size))
+    job.seconds = time.perf_counter() - t0
+    return job
+
+
+def _eval_rows(rows: int, random_seeds: int, devices: int) -> int:
+    """The evaluation program's runs: the sweep's and the random reference's, padded for the devices."""
+    return rows + random_seeds + (-(rows + random_seeds) % devices)
+
+
+def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings: dict) -> None:
+    """The device part of one env: train its sweep (or continue it) and evaluate it together with
+    the random reference; writes train/ and references/."""
+    env, trainer, sweep = job.env, job.trainer, job.sweep
+    os.makedirs(job.env_dir, exist_ok=True)
+    ckpt_dir = os.path.join(job.train_dir, "checkpoint")
+    start = None
+    if job.resume:
+        if results.writes_enabled():  # process 0 of a job of several
+            results.remove_temporaries(job.train_dir)
+            checkpoint.remove_incomplete(ckpt_dir)
+        checkpointer = checkpoint.Checkpointer(ckpt_dir)
+        if checkpointer.all_steps():
+            start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
+    else:
+        results.prepare_run_dir(job.train_dir, job.config, sweep.labels, sweep.seeds)
+        checkpointer = checkpoint.Checkpointer(ckpt_dir)
+    g.track(job.train_dir)
+    try:
+        result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
+                                     start=start, stop_on_divergence=s.stop_on_divergence)
+        g.set_phase("writing files")
+        results.write_training(job.train_dir, job.config, sweep, result)
+        t = result.timings
+        timings[f"{env}: compile (waited for)"] = t.get("compile_warmup", 0) + t["compile_learn"] + job.seconds
+        timings[f"{env}: train"] = t.get("warmup", 0) + t["learn"]
+        timings[f"{env}: checkpoints"] = t["checkpoint"]
+        t0 = time.perf_counter()
+        g.set_phase("evaluation")
+        seeds = list(range(s.seeds))
+        trained, rand = evaluation.evaluate_sweep(trainer, result.state, sweep, s.episodes, random_seeds=seeds)
+        g.set_phase("writing files")
+        evaluation.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
+                                job.config.ant_mass)
+        results.add_evaluation(job.train_dir, trained)
+        rand_dir = os.path.join(job.env_dir, "random")
+        if parallel.is_writer():
+            os.makedirs(rand_dir, exist_ok=True)
+        evaluation.write_scores(rand_dir, env, rand, ["random"] * len(seeds), seeds, s.episodes, None,
+                                job.config.ant_mass)
+        if parallel.is_writer():
+            references.save(job.env_dir, "random", os.path.join(rand_dir, "scores.npz"))
+        timings[f"{env}: evaluate + random reference"] = time.perf_counter() - t0
+    except guard.Interrupted:
+        raise
+    except BaseException as err:
+        g.finish(job.train_dir, "failed", str(err) if isinstance(err, (sweep_lib.NonFiniteError,
+                                                                        sweep_lib.DivergedError))
+                 else f"{type(err).__name__}: {err}")
+        raise
+    g.finish(job.train_dir)
+
+
+def measures(env_dir: str, reps: int, latent_protocol: str) -> tuple[dict, float]:
+    """The host part of one env (in a worker process where there is one): the default reference,
+    every measure, tables and figures. Returns (summary, seconds)."""
+    t0 = time.perf_counter()
+    faults.point("measures")
+    train_dir = os.path.join(env_dir, "train")
+    with np.load(os.path.join(train_dir, "scores.npz")) as f:
+        is_default = f["methods"].astype(str) == "default"
+    references.save(env_dir, "default", os.path.join(train_dir, "scores.npz"), rows=is_default)
+    if not os.path.exists(references.path(env_dir, "random")):
+        raise GridError(f"{env_dir} has no random reference: run again with --force")
+    summary = report.env_report(env_dir, reps=reps, latent_protocol=latent_protocol)
+    return summary, time.perf_counter() - t0
+
+
+def _worker_init() -> None:
+    os.environ["JAX_PLATFORMS"] = "cpu"  # a measures worker never touches the accelerator
+
+
+def _measure_pool(workers: int | None):
+    cores = os.cpu_count() or 1
+    n = (0 if cores <= 2 else min(4, cores // 4 or 1)) if workers is None else workers
+    if n <= 0:
+        return None
+    return concurrent.futures.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_worker_init)
+
+
+def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) -> tuple[list[dict], dict]:
+    """Every env of `configs`, pipelined (see the module docstring); returns (summaries, timings)."""
+    timings: dict[str, float] = {}
+    jobs = [plan(env, config, s) for env, config in configs.items()]  # GridError before anything runs
+    prep = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jcpl-prepare")
+    pool = _measure_pool(s.workers) if parallel.is_writer() else None
+    pending: dict[str, concurrent.futures.Future] = {}
+    summaries: dict[str, dict] = {}
+    ready = prep.submit(prepare, jobs[0], s)
+    try:
+        for k, job in enumerate(jobs):
+            job = ready.result()
+            if k + 1 < len(jobs):  # the next env compiles while this one trains
+                ready = prep.submit(prepare, jobs[k + 1], s)
+            if job.trainer is not None:
+                train_and_evaluate(job, s, g, timings)
+            if not parallel.is_writer():
+                continue
+            if pool is None:
+                g.set_phase("measures")
+                summaries[job.env], seconds = measures(job.env_dir, s.reps, s.latent_protocol)
+                timings[f"{job.env}: measures + figures"] = seconds
+            else:
+                pending[job.env] = pool.submit(measures, job.env_dir, s.reps, s.latent_protocol)
+        t0 = time.perf_counter()
+        g.set_phase("measures")
+        for env, future in pending.items():
+            summaries[env], seconds = future.result()
+            timings[f"{env}: measures + figures (worker)"] = seconds
+        if pending:
+            timings["waiting for the last measures"] = time.perf_counter() - t0
+    finally:
+        prep.shutdown(wait=False, cancel_futures=True)
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+    return [summaries[env] for env in configs if env in summaries], timings
+
+
+def write_overview(out: str, summaries: list[dict], timings: dict, total: float) -> str:
+    """<out>/summary.md (every env's tables) and <out>/timings.json; returns the tables."""
+    tables = report.tables(summaries)
+    results.atomic_write(os.path.join(out, "summary.md"), (tables + "\n").encode())
+    results.write_json(os.path.join(out, "timings.json"), {**timings, "total": total})
+    return tables

@@ -1,0 +1,205 @@
+"""A command's run folders from its first moment to its last: signals, phases, heartbeat, status.
+
+Every command (`train`, `evaluate`, `reproduce`) runs inside one `RunGuard`, entered before
+anything is compiled. It owns the `status` file of each run folder it tracks:
+
+- **Signals.** SIGINT/SIGTERM at any moment end the command with exit status 128 + signal and
+  every tracked, unfinished folder's status set to `failed: interrupted by SIG... at <phase>;
+  resume with: ...`. In the learning phase the driver polls (`polling`): it checkpoints at the
+  next chunk boundary and raises `Interrupted`. In every other phase (compilation, warm-up,
+  evaluation, measures, file writing) a watchdog thread acts at once, also while the main thread
+  is inside a long C++ call such as an XLA compile (Python runs signal handlers only between
+  bytecodes; the watchdog wakes on `signal.set_wakeup_fd` instead): it waits for the critical
+  section in progress (a checkpoint or an atomic file write, `results.critical`) to finish,
+  writes the statuses and exits. A second signal does the same in the learning phase too.
+  From the Python API (`hard_exit=False`: a notebook must survive an interrupt) the signal is
+  raised as `Interrupted` in the main thread instead, at the next bytecode.
+- **Heartbeat.** A thread rewrites each running folder's status every `HEARTBEAT_S` seconds with
+  host, pid, phase and time, so a run killed by SIGKILL (which no handler sees) is recognisable:
+  `results.describe_status` reports it as `stale (last heartbeat ...)`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+
+from jcpl_jax import results
+
+HEARTBEAT_S = 10.0
+POLLED_PHASES = ("learning",)  # the driver handles a first signal itself, at a chunk boundary
+
+
+class Interrupted(Exception):
+    """SIGINT/SIGTERM arrived; what could be saved was saved."""
+
+    def __init__(self, signum: int, phase: str, step: int | None = None):
+        self.signum, self.phase, self.step = signum, phase, step
+        at = f"at {phase}" + (f", env step {step}" if step is not None else "")
+        super().__init__(f"interrupted by {signal.Signals(signum).name} {at}")
+
+
+class RunGuard:
+    """Signals, phases, heartbeat and status of one command's run folders (see the module docstring).
+
+    `resume`: the command that continues a folder, given the folder (shown in its status).
+    Outside the main thread (a notebook's worker, a test thread) it tracks status and heartbeat
+    but leaves the process's signal handlers alone.
+    """
+
+    def __init__(self, resume=lambda folder: f"python -m jcpl_jax.train --resume {folder}", hard_exit: bool = True):
+        self.resume = resume
+        self.hard_exit = hard_exit
+        self.phase = "start"
+        self.received: int | None = None
+        self.signal_phase: str | None = None  # the phase the main thread was in when the signal came
+        self._folders: dict[str, str] = {}  # folder -> its state as this guard wrote it
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._old_handlers: dict = {}
+        self._wakeup = None
+        self._threads: list[threading.Thread] = []
+
+    # ---- what the command tells the guard --------------------------------------------------------
+
+    def set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self._heartbeat()
+
+    def track(self, folder: str) -> None:
+        """From now on `folder`'s status is this command's: running, with a heartbeat."""
+        with self._lock:
+            self._folders[folder] = "running"
+        self._write(folder, "running")
+
+    def finish(self, folder: str, state: str = "finished", reason: str = "") -> None:
+        """The folder's final status (finished, or failed with the reason); no more heartbeats."""
+        with self._lock:
+            self._folders[folder] = state
+        self._write(folder, state, reason)
+
+    @contextlib.contextmanager
+    def polling(self, phase: str = "learning"):
+        """A phase in which the driver checks `received` between chunks and stops there itself."""
+        previous = self.phase
+        self.set_phase(phase)
+        yield self  # left as it was on an exception: the status names the phase that failed
+        self.phase = previous
+
+    # ---- entering and leaving ----------------------------------------------------------------------
+
+    def __enter__(self) -> "RunGuard":
+        if threading.current_thread() is threading.main_thread():
+            read, write = os.pipe()
+            os.set_blocking(write, False)
+            self._wakeup = (read, write)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old_handlers[sig] = signal.signal(sig, self._handle)
+            self._old_wakeup = signal.set_wakeup_fd(write, warn_on_full_buffer=False)
+            if self.hard_exit:
+                self._start(self._watch)
+        self._start(self._beat)
+        _ACTIVE.append(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _ACTIVE.remove(self)
+        self._stop.set()
+        if self._wakeup is not None:
+            signal.set_wakeup_fd(self._old_wakeup)
+            for sig, handler in self._old_handlers.items():
+                signal.signal(sig, handler)
+            os.write(self._wakeup[1], b"\0")  # wakes the watchdog to leave
+        for t in self._threads:
+            t.join(timeout=2)
+        if self._wakeup is not None:
+            for fd in self._wakeup:
+                os.close(fd)
+
+    # ---- internals ----------------------------------------------------------------------------------
+
+    def _start(self, target) -> None:
+        t = threading.Thread(target=target, daemon=True, name=f"jcpl-guard-{target.__name__}")
+        t.start()
+        self._threads.append(t)
+
+    def _handle(self, signum, frame) -> None:
+        """The Python-level handler (main thread, between bytecodes). With `hard_exit` the watchdog
+        acts and this only records the signal; without, a signal outside a polled phase (or a
+        second one) is raised here as `Interrupted`."""
+        first = self.received is None
+        if first:
+            self.received = signum
+            self.signal_phase = self.phase
+        if not self.hard_exit and (self.phase not in POLLED_PHASES or not first):
+            raise Interrupted(signum, self.phase)
+
+    def _watch(self) -> None:
+        """Wakes on every signal byte; acts at once unless the driver is polling (first signal)."""
+        seen = 0
+        while not self._stop.is_set():
+            try:
+                data = os.read(self._wakeup[0], 64)
+            except OSError:
+                return
+            for b in data:
+                if b not in (signal.SIGINT, signal.SIGTERM):
+                    continue
+                seen += 1
+                self.received = self.received or b
+                phase = self.signal_phase or self.phase  # where the signal found the command
+                if phase in POLLED_PHASES and seen == 1:
+                    print(f"\n{signal.Signals(b).name} received: checkpointing at the end of this chunk "
+                          f"(send it again to stop at once)", file=sys.stderr, flush=True)
+                    continue
+                self._stop_now(b, phase)
+
+    def _stop_now(self, signum: int, phase: str) -> None:
+        results.stop_writes()  # a checkpoint or a file being written finishes first; no new one starts
+        err = Interrupted(signum, phase)
+        results.enable_final_writes()
+        self.mark_interrupted(err)
+        print(f"\n{err}", file=sys.stderr, flush=True)
+        os._exit(128 + signum)
+
+    def mark_interrupted(self, err: Interrupted) -> None:
+        """Every tracked folder that is still running: `failed: <err>; resume with: ...`."""
+        for folder, state in list(self._folders.items()):
+            if state == "running":
+                self.finish(folder, "failed", f"{err}; resume with: {self.resume(folder)}")
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            self._heartbeat()
+
+    def _heartbeat(self) -> None:
+        for folder, state in list(self._folders.items()):
+            if state == "running":
+                self._write(folder, "running")
+
+    def _write(self, folder: str, state: str, reason: str = "") -> None:
+        try:
+            results.set_status(folder, state, reason, heartbeat={
+                "host": socket.gethostname(), "pid": os.getpid(), "phase": self.phase,
+                "heartbeat": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        except OSError:
+            pass  # a folder that cannot be written: the command reports the write error itself
+
+
+_ACTIVE: list[RunGuard] = []
+
+
+def active() -> RunGuard | None:
+    """The innermost guard of this process, if a command is running inside one."""
+    return _ACTIVE[-1] if _ACTIVE else None
+
+
+def set_phase(phase: str) -> None:
+    g = active()
+    if g is not None:
+        g.set_phase(phase)

@@ -1,0 +1,382 @@
+"""Algorithm 1 of the paper as compiled programs (below the driver, `sweep`, which runs them).
+
+A run is N env instances (instance i keeps training context i mod K for the whole run, and
+writes to replay partition i mod K) and one agent. One *iteration* steps all N instances once and
+then takes N x `updates_per_step` gradient updates, so the paper's budget (30 000 env steps, one
+update per env step) is 30 000 / N iterations. Warm-up iterations act at random and do not learn.
+
+Programs (pure, vmapped over the runs of a sweep and sharded over the devices, jitted once each):
+- `init(method, train_contexts, key) -> RunState`
+- `warmup(state) -> (state, (metrics, identification_loss))`: every warm-up iteration in one
+  `lax.scan`, then the two-phase predictive fit of psi and D on the warm-up transitions
+  (`identification_steps` gradient steps; traced away for methods that have none);
+- `learn_chunk(state, start, n) -> (state, metrics)`: `chunk_iters` learning iterations in one
+  `lax.scan`, of which the first `n` run (the last chunk may be shorter; the rest are skipped by a
+  `lax.cond` on the unbatched iteration index, so no second program is compiled).
+The impure driver (`sweep.run_sweep`) owns progress, checkpoints and files; it only ever chunks
+the scan. `validate` checks a config before anything is written.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import math
+import os
+import threading
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jcpl_jax import agent as agent_lib
+from jcpl_jax import buffer as replay
+from jcpl_jax import envs, methods
+from jcpl_jax.buffer import ReplayBuffer, Transition
+from jcpl_jax.config import RunConfig
+from jcpl_jax.contexts import ContextSet
+from jcpl_jax.envs.base import EnvState
+from jcpl_jax.methods import Method, is_off
+from jcpl_jax.parallel import RunsAxis
+
+
+_COMPILER = concurrent.futures.ThreadPoolExecutor(max_workers=max(2, min(8, os.cpu_count() or 2)),
+                                                  thread_name_prefix="jcpl-compile")
+
+
+@struct.dataclass
+class RunState:
+    """Everything one run needs to continue; a sweep stacks runs on a leading axis."""
+
+    agent: agent_lib.AgentState
+    buffer: ReplayBuffer
+    env: EnvState  # (N,) env instances
+    key: jax.Array
+    method: Method
+    contexts: jax.Array  # (N,) context value of each env instance
+
+
+class IterationMetrics(NamedTuple):
+    episode_return: jax.Array  # (N,) return of the episode that ended in this iteration, per instance
+    episode_length: jax.Array  # (N,) its length
+    episode_done: jax.Array  # (N,) bool: an episode ended
+    update: agent_lib.UpdateMetrics  # mean over the iteration's updates; zeros while warming up
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """How a run's env-step budget maps onto iterations, updates and replay slots."""
+
+    num_envs: int  # N
+    num_partitions: int  # K = |C_train|
+    warmup_iters: int
+    learn_iters: int
+    updates_per_iter: int  # N x updates_per_step
+    capacity: int  # replay slots per partition
+    chunk_iters: int  # learning iterations per compiled chunk
+
+    @property
+    def iterations(self) -> int:
+        return self.warmup_iters + self.learn_iters
+
+    @property
+    def env_steps(self) -> int:
+        return self.iterations * self.num_envs
+
+    @property
+    def updates(self) -> int:
+        return self.learn_iters * self.updates_per_iter
+
+
+def make_budget(config: RunConfig, contexts: ContextSet) -> Budget:
+    """The run's budget; raises ValueError naming the bad value."""
+    k = len(contexts.train)
+    n = config.num_envs or k
+    for name in ("seeds", "steps", "updates_per_step", "log_every"):
+        if getattr(config, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    if config.num_envs < 0 or n % k:
+        raise ValueError(f"--num-envs must be a positive multiple of |C_train| = {k} for {config.env}, "
+                         f"got {config.num_envs}")
+    if config.eval_episodes < 0:
+        raise ValueError(f"--eval-episodes must be >= 0, got {config.eval_episodes}")
+    sac, enc = config.sac, config.encoder
+    if enc.identification_steps < 0:
+        raise ValueError(f"--identification-steps must be >= 0, got {enc.identification_steps}")
+    for name, value in (("batch_size", sac.batch_size), ("replay_size", sac.replay_size),
+                        ("policy_frequency", sac.policy_frequency), ("latent_size", enc.latent_size),
+                        ("context_list_size", enc.context_list_size)):
+        if value <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if sac.learning_starts < 0:
+        raise ValueError(f"--learning-starts must be >= 0, got {sac.learning_starts}")
+    if config.steps <= sac.learning_starts:
+        raise ValueError(f"--steps ({config.steps}) must exceed the warm-up --learning-starts "
+                         f"({sac.learning_starts}): nothing would be learned")
+    iterations = math.ceil(config.steps / n)
+    warmup = max(1, math.ceil(sac.learning_starts / n))  # at least one: updates need data
+    if iterations <= warmup:
+        raise ValueError(f"--steps ({config.steps}) leaves no learning iteration after the warm-up "
+                         f"with {n} env instances")
+    learn = iterations - warmup
+    capacity = min(math.ceil(sac.replay_size / k), iterations * (n // k))
+    chunk = max(1, min(learn, math.ceil(config.log_every / n)))
+    return Budget(n, k, warmup, learn, n * config.updates_per_step, capacity, chunk)
+
+
+class Trainer:
+    """The compiled programs of one env and configuration; runs (methods, seeds) are data.
+
+    `static_method`: the one method every run of the sweeps will use, specialised into the
+    program (what it never uses is not computed); None keeps the method traced, so one program
+    serves sweeps that mix methods.
+    """
+
+    def __init__(self, config: RunConfig, static_method: Method | None = None,
+                 runs_axis: RunsAxis | None = None):
+        self.config = config
+        self.static_method = None if static_method is None else methods.specialise(static_method)
+        self.runs = RunsAxis() if runs_axis is None else runs_axis  # devices the runs are spread over
+        self.env = envs.from_config(config)
+        self.contexts = self.env.contexts
+        self.budget = make_budget(config, self.contexts)
+        self.agent = agent_lib.AgentDef.for_env(self.env, config.sac, config.encoder)
+        self._update = agent_lib.make_update(self.agent)
+        self._identify = agent_lib.make_identify(self.agent)
+        b = self.budget
+        self.partition = jnp.arange(b.num_envs, dtype=jnp.int32) % b.num_partitions  # (N,)
+        self.traces = collections.Counter()  # how often each program was traced (tests assert 1)
+        self.init = jax.jit(self.runs.map(self._init, (True, True, True)))
+        self.warmup = jax.jit(self.runs.map(self._warmup, (True,)), donate_argnums=0)
+        self.learn_chunk = jax.jit(self.runs.map(self._learn_chunk, (True, False, False)), donate_argnums=0)
+        self._evaluators: dict[int, Callable] = {}  # eval episodes -> jitted evaluator
+        self._compiled: dict[tuple, concurrent.futures.Future] = {}
+        self._lock = threading.Lock()
+
+    # ---- compilation, ahead of time and in the background --------------------------------------
+    # XLA compiles on the host and releases the GIL: programs compile in parallel threads, and a
+    # driver can compile the next sweep's programs while the device trains this one.
+
+    def _compile(self, key: tuple, jitted, *args) -> concurrent.futures.Future:
+        with self._lock:
+            if key not in self._compiled:
+                self._compiled[key] = _COMPILER.submit(lambda: jitted.lower(*args).compile())
+            return self._compiled[key]
+
+    def abstract_state(self, init_inputs) -> RunState:
+        """Shapes (and shardings) of the sweep's RunState, for `init_inputs` (`sweep.init_inputs`)."""
+        return self.runs.abstract(jax.eval_shape(self.init, *init_inputs))
+
+    def start_compiling(self, init_inputs, eval_episodes: int = 0, eval_rows: int = 0) -> dict:
+        """Starts compiling every program a sweep with these inputs runs (`init`, `warmup`,
+        `learn_chunk`, and with `eval_episodes` the evaluator for `eval_rows` runs), each in its own
+        thread; returns name -> Future of the compiled program. Compiles each once per shape."""
+        rows = int(jax.tree.leaves(init_inputs)[0].shape[0])
+        state = self.abstract_state(init_inputs)
+        i32 = jax.ShapeDtypeStruct((), jnp.int32)
+        out = {"init": self._compile(("init", rows), self.init, *init_inputs),
+               "warmup": self._compile(("warmup", rows), self.warmup, state),
+               "learn_chunk": self._compile(("learn_chunk", rows), self.learn_chunk, state, i32, i32)}
+        if eval_episodes:
+            out["evaluate"] = self._evaluator_future(eval_episodes, eval_rows or rows, state)
+        return out
+
+    def _evaluator_future(self, episodes: int, rows: int, state: RunState | None = None):
+        from jcpl_jax import evaluation
+
+        if episodes not in self._evaluators:
+            self._evaluators[episodes] = jax.jit(evaluation.make_evaluator(
+                self.env, self.agent, episodes, self.config.encoder.context_list_size,
+                static_method=self.static_method, runs_axis=self.runs))
+        leaf = lambda x: jax.ShapeDtypeStruct((rows,) + x.shape[1:], x.dtype)
+        if state is None:
+            state = jax.eval_shape(self.init, *self._example_inputs(rows))
+        params, method = jax.tree.map(leaf, state.agent.params), jax.tree.map(leaf, state.method)
+        sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
+                                      jax.ShapeDtypeStruct((rows,), jnp.bool_)))
+        contexts = jax.ShapeDtypeStruct((len(self.contexts.eval),), jnp.float32)
+        return self._compile(("evaluate", episodes, rows), self._evaluators[episodes],
+                             sharded[0], sharded[1], contexts, sharded[2], sharded[3])
+
+    def _example_inputs(self, rows: int):
+        method = methods.make_method("hidden", self.contexts)
+        return (methods.stack([method] * rows), jnp.zeros((rows, self.budget.num_partitions), jnp.float32),
+                jnp.zeros((rows, 2), jnp.uint32))
+
+    def compiled_evaluator(self, episodes: int, rows: int):
+        """The compiled evaluator for `rows` runs (compiling it now, unless it was started before)."""
+        return self._evaluator_future(episodes, rows).result()
+
+    # ---- pure pieces ----------------------------------------------------------------------------
+
+    def _init(self, method: Method, train_contexts: jax.Array, key: jax.Array) -> RunState:
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        contexts = train_contexts[self.partition]
+        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.budget.num_envs), contexts)
+        o = jnp.zeros((self.env.observation_size,), jnp.float32)
+        example = Transition(obs=o, action=jnp.zeros((self.env.action_size,), jnp.float32),
+                             reward=jnp.float32(0), next_obs=o, terminated=jnp.bool_(False),
+                             context=jnp.float32(0))
+        return RunState(
+            agent=agent_lib.init(self.agent, k_agent, method),
+            buffer=replay.init(example, self.budget.num_partitions, self.budget.capacity),
+            env=env_state, key=k_run, method=method, contexts=contexts)
+
+    def _env_step(self, state: RunState, action: jax.Array, key: jax.Array):
+        """Steps all instances, stores their transitions; returns (state, episode part of metrics)."""
+        keys = jax.random.split(key, self.budget.num_envs)
+        env_state, reached = jax.vmap(lambda s, a, c, k: envs.step_auto_reset(self.env, s, a, c, k))(
+            state.env, action, state.contexts, keys)
+        transition = Transition(obs=state.env.obs, action=action, reward=reached.reward,
+                                next_obs=reached.obs, terminated=reached.terminated, context=state.contexts)
+        buffer = replay.add(state.buffer, transition, self.partition)
+        done = reached.done
+        return state.replace(env=env_state, buffer=buffer), (reached.episode_return, reached.time, done)
+
+    def _method(self, state: RunState) -> Method:
+        return state.method if self.static_method is None else self.static_method
+
+    def _zero_update_metrics(self) -> agent_lib.UpdateMetrics:
+        return agent_lib.UpdateMetrics(*([jnp.zeros((), jnp.float32)] * len(agent_lib.UpdateMetrics._fields)))
+
+    def _warmup_iteration(self, state: RunState, _) -> tuple[RunState, IterationMetrics]:
+        key, k_action, k_env = jax.random.split(state.key, 3)
+        action = jax.random.uniform(k_action, (self.budget.num_envs, self.env.action_size),
+                                    minval=-1.0, maxval=1.0)
+        state, episodes = self._env_step(state.replace(key=key), action, k_env)
+        return state, IterationMetrics(*episodes, self._zero_update_metrics())
+
+    def _warmup(self, state: RunState) -> tuple[RunState, tuple[IterationMetrics, jax.Array]]:
+        self.traces["warmup"] += 1
+        state, metrics = jax.lax.scan(self._warmup_iteration, state, None, length=self.budget.warmup_iters)
+        state, identification_loss = self._identification(state)
+        return state, (metrics, identification_loss)
+
+    def _identification(self, state: RunState) -> tuple[RunState, jax.Array]:
+        """Two-phase predictive identification (the paper's section 3.1): psi and D fitted on the
+        warm-up transitions, batches as in learning; -> (state, (identification_steps,) losses).
+
+        The key is split whatever the method, so a traced sweep and a specialised program give a
+        run the same random streams.
+        """
+        steps = self.config.encoder.identification_steps
+        key, k_fit = jax.random.split(state.key)
+        state = state.replace(key=key)
+        method = self._method(state)
+        if steps == 0 or is_off(method.identify_first):
+            return state, jnp.zeros((steps,), jnp.float32)
+        h, b = self.config.encoder.context_list_size, self.config.sac.batch_size
+
+        def one(agent_state, key):
+            k_batch, k_lists = jax.random.split(key)
+            batch, partition = replay.sample(state.buffer, k_batch, b)
+            lists, valid = replay.sample_context(state.buffer, k_lists, partition, h)
+            return self._identify(agent_state, batch, lists, valid, method)
+
+        agent_state, loss = jax.lax.scan(one, state.agent, jax.random.split(k_fit, steps))
+        return state.replace(agent=agent_state), loss * method.identify_first
+
+    def _learn_iteration(self, state: RunState, iteration: jax.Array) -> tuple[RunState, IterationMetrics]:
+        """Algorithm 1, one env step of every instance and its gradient updates.
+
+        `iteration` (unbatched int32) counts learning iterations from 0; it fixes which updates
+        take actor steps, identically for every run.
+        """
+        h = self.config.encoder.context_list_size
+        key, k_lists, k_action, k_env, k_updates = jax.random.split(state.key, 5)
+        # act on s + l, l from h transitions of each instance's own context (0 if none stored)
+        method = self._method(state)
+        lists, valid = replay.sample_context(state.buffer, k_lists, self.partition, h)
+        action = self.agent.act(state.agent.params, state.env.obs, state.contexts, lists, valid,
+                                method, k_action)
+        state, episodes = self._env_step(state.replace(key=key), action, k_env)
+
+        u = self.budget.updates_per_iter
+        freq = self.config.sac.policy_frequency
+        b = self.config.sac.batch_size
+        # Every batch and context list of this iteration's u updates in one draw: the replay does not
+        # change between them, so u x B transitions uniform over the buffer are u batches of B, and
+        # the gathers run once per iteration instead of once per update.
+        k_batch, k_blists, k_update = jax.random.split(k_updates, 3)
+        batches, partition = replay.sample(state.buffer, k_batch, u * b)
+        blists, bvalid = replay.sample_context(state.buffer, k_blists, partition, h)
+        per_update = lambda x: x.reshape((u, b) + x.shape[1:])
+        data = jax.tree.map(per_update, (batches, blists, bvalid))
+
+        def one_update(agent_state, xs):
+            j, key, (batch, lists, valid) = xs
+            actor_step = (iteration * u + j) % freq == freq - 1
+            return self._update(agent_state, batch, lists, valid, method, key, actor_step)
+
+        agent_state, m = jax.lax.scan(one_update, state.agent,
+                                      (jnp.arange(u), jax.random.split(k_update, u), data))
+        actor_steps = jnp.sum(m.actor_steps)
+        per_actor_step = jnp.maximum(jnp.sum(m.actor_steps > 0), 1)
+        update = agent_lib.UpdateMetrics(
+            critic_loss=jnp.mean(m.critic_loss), q=jnp.mean(m.q), predictor_loss=jnp.mean(m.predictor_loss),
+            actor_loss=jnp.sum(m.actor_loss) / per_actor_step, alpha_loss=jnp.sum(m.alpha_loss) / per_actor_step,
+            alpha=m.alpha[-1], entropy=jnp.sum(m.entropy) / per_actor_step, actor_steps=actor_steps)
+        return state.replace(agent=agent_state), IterationMetrics(*episodes, update)
+
+    def _learn_chunk(self, state: RunState, start: jax.Array, n: jax.Array):
+        self.traces["learn_chunk"] += 1
+        metrics_shape = jax.eval_shape(lambda s: self._learn_iteration(s, start)[1], state)
+
+        def body(state, i):
+            def skip(state):
+                return state, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), metrics_shape)
+            return jax.lax.cond(i < n, lambda s: self._learn_iteration(s, start + i), skip, state)
+
+        return jax.lax.scan(body, state, jnp.arange(self.budget.chunk_iters))
+
+
+# ---- checks of a config before anything runs --------------------------------------------------
+
+MAX_ITERATIONS = 2**31 - 1  # iteration indices are int32 inside the programs
+
+
+def validate(config: RunConfig) -> None:
+    """Checks everything the run will need before anything is written (raises ValueError)."""
+    if config.env not in envs.REGISTRY:
+        raise ValueError(f"unknown environment {config.env!r}; valid names: {', '.join(envs.REGISTRY)}")
+    env = envs.from_config(config)
+    name, options = methods.parse_label(config.method, encoder_grad=config.encoder_grad,
+                                        predictive_variant=config.predictive_variant,
+                                        explicit_context=config.explicit_context)
+    methods.make_method(name, env.contexts, **options)
+    budget = make_budget(config, env.contexts)
+    if budget.iterations * budget.updates_per_iter > MAX_ITERATIONS:
+        raise ValueError(f"--steps {config.steps} x --updates-per-step {config.updates_per_step} is too large "
+                         f"(more than {MAX_ITERATIONS} gradient updates per run)")
+    check_memory(config, budget, env, config.seeds)
+
+
+def device_memory_bytes() -> int:
+    """Memory this process's devices can hold together: the GPUs' limits, or the host's RAM on a CPU
+    (each process of a multi-process job asks only its own devices)."""
+    devices = jax.local_devices()
+    stats = [d.memory_stats() or {} for d in devices]
+    if all("bytes_limit" in s for s in stats):
+        return int(sum(s["bytes_limit"] for s in stats))
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(config: RunConfig, budget: Budget, env, runs: int) -> None:
+    """Refuses a sweep whose replay and update working set cannot fit the device."""
+    o, a = env.observation_size, env.action_size
+    replay_bytes = budget.num_partitions * budget.capacity * (2 * o + a + 3) * 4
+    h, b = config.encoder.context_list_size, config.sac.batch_size
+    widest = max(config.sac.hidden_sizes + config.encoder.encoder_hidden_sizes)
+    update_bytes = b * (h * (2 * o + a + widest) + 16 * widest) * 4 * 3  # activations + their gradients
+    widths = (o + a + 3,) + tuple(config.sac.hidden_sizes) + (2 * a,)
+    weights = sum(x * y for x, y in zip(widths[:-1], widths[1:]))
+    param_bytes = weights * 5 * 4 * 4  # actor + 2 critics + 2 targets; params, 2 Adam moments, gradient
+    local = math.ceil(runs / jax.process_count())  # the runs this process holds
+    need = local * (replay_bytes + update_bytes + param_bytes)
+    have = device_memory_bytes()
+    if need > 0.9 * have:
+        raise ValueError(f"{local} run(s) per process need about {need / 2**30:.1f} GiB (replay "
+                         f"{replay_bytes / 2**20:.0f} MiB per run), more than this process's devices' "
+                         f"{have / 2**30:.1f} GiB: lower --seeds, --steps, --replay-size or --batch-size")

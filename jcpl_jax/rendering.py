@@ -1,0 +1,229 @@
+"""Frames of a policy's episode at a given context, and the files they become.
+
+- The classic envs are drawn with matplotlib (the cart and pole, the pendulum at its own length,
+  the car on its hill), so they render anywhere.
+- Ant: MuJoCo's offscreen renderer (`mujoco.Renderer`, the model at the episode's torso mass) for
+  GIF / MP4 / PNG, through EGL on a headless machine (`MUJOCO_GL=egl`, with Mesa's surfaceless
+  platform where there is no GPU); where no OpenGL backend can be had, `--out page.html` writes
+  brax's HTML viewer instead, which needs none.
+
+`write` picks the format from the file name: `.gif` (Pillow), `.mp4` (ffmpeg, when installed),
+`.png` (a strip of frames), `.html` (Ant: brax's viewer). Every frame is titled with env, method,
+seed, context and return; `compare` puts one clip per context side by side.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+
+import numpy as np
+
+FORMATS = (".gif", ".mp4", ".png", ".html")
+
+
+@dataclasses.dataclass
+class Clip:
+    """One episode to show: what it was and the physics of each frame (host arrays)."""
+
+    env: object  # the ContextualEnv
+    label: str
+    seed: int
+    context: float
+    episode_return: float
+    physics: object  # pytree, leading axis = frames (before the first step, then after each)
+
+
+def episode_clip(policy, env, context: float, key, max_frames: int | None = None) -> Clip:
+    """Rolls out one evaluation episode of `policy` (Algorithm 2) at `context`, keeping its states."""
+    import jax
+
+    ep = jax.jit(lambda p, c, k: p.episode(env, c, k, record_states=True))(policy, context, key)
+    n = int(ep.length) + 1  # the reset state and every step the episode lived
+    physics = jax.tree.map(lambda x: np.asarray(x)[:n], ep.physics)
+    if max_frames and n > max_frames:
+        keep = np.unique(np.linspace(0, n - 1, max_frames).round().astype(int))
+        physics = jax.tree.map(lambda x: x[keep], physics)
+    return Clip(env, policy.label, policy.seed, float(context), float(ep.episode_return), physics)
+
+
+def _frames(clip: Clip) -> int:
+    import jax
+
+    return int(jax.tree.leaves(clip.physics)[0].shape[0])
+
+
+# ---- drawing one frame ------------------------------------------------------------------------------
+
+def _draw_classic(ax, clip: Clip, t: int) -> None:
+    from matplotlib.patches import Rectangle
+
+    x = np.asarray(clip.physics)[t]
+    name = clip.env.name
+    ax.set_aspect("equal")
+    ax.axis("off")
+    if name == "cartpole":
+        pos, theta = x[0], x[2]
+        ax.set_xlim(-2.6, 2.6)
+        ax.set_ylim(-0.4, 1.4)
+        ax.plot([-2.4, 2.4], [0, 0], color="0.5", lw=1)
+        ax.add_patch(Rectangle((pos - 0.25, -0.1), 0.5, 0.2, color="#1f77b4"))
+        ax.plot([pos, pos + np.sin(theta)], [0.1, 0.1 + np.cos(theta)], color="#d62728", lw=4)  # 2 x half-length
+    elif name == "pendulum":
+        theta, l = x[0], clip.context
+        r = max(l, 1e-3)
+        ax.set_xlim(-1.2 * r, 1.2 * r)
+        ax.set_ylim(-1.2 * r, 1.2 * r)
+        ax.plot([0, r * np.sin(theta)], [0, r * np.cos(theta)], color="#d62728", lw=4)  # theta = 0 is upright
+        ax.plot([0], [0], "ko", ms=4)
+    elif name == "mountaincar":
+        xs = np.linspace(-1.2, 0.6, 200)
+        ax.set_xlim(-1.25, 0.65)
+        ax.set_ylim(-1.2, 1.2)
+        ax.plot(xs, np.sin(3 * xs), color="0.4")
+        ax.plot([0.5, 0.5], [np.sin(1.5), np.sin(1.5) + 0.2], color="#2ca02c", lw=2)  # CARL's goal
+        ax.plot([x[0]], [np.sin(3 * x[0])], "s", color="#1f77b4", ms=10)
+    else:
+        raise ValueError(f"no drawing for env {name!r}")
+
+
+class _MujocoFrames:
+    """MuJoCo's offscreen renderer for the Ant, with the model at the clip's torso mass."""
+
+    def __init__(self, clip: Clip, height: int, width: int):
+        import mujoco
+
+        env = clip.env
+        model = env._brax.sys.mj_model
+        if env.physics_uses_context and env.mass == "relative":
+            from jcpl_jax.envs.ant import scaled_mj_model
+
+            model = scaled_mj_model(model, env.torso_index, clip.context / env.contexts.default)
+        elif env.physics_uses_context:
+            import copy
+
+            model = copy.deepcopy(model)
+            model.body_mass[env.torso_index] = clip.context
+        self.model, self.data = model, mujoco.MjData(model)
+        self.renderer = mujoco.Renderer(model, height, width)
+        self.camera = "track" if any(model.camera(i).name == "track" for i in range(model.ncam)) else -1
+        self.clip = clip
+
+    def frame(self, t: int) -> np.ndarray:
+        import mujoco
+
+        self.data.qpos[:] = np.asarray(self.clip.physics.qpos)[t]
+        self.data.qvel[:] = np.asarray(self.clip.physics.qvel)[t]
+        mujoco.mj_forward(self.model, self.data)
+        self.renderer.update_scene(self.data, camera=self.camera)
+        return self.renderer.render()
+
+    def close(self):
+        self.renderer.close()
+
+
+def gl_problem() -> str | None:
+    """None if MuJoCo's offscreen renderer works here; else why not (one line)."""
+    try:
+        import mujoco
+
+        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
+        r = mujoco.Renderer(model, 16, 16)
+        r.update_scene(mujoco.MjData(model))
+        r.render()
+        r.close()
+        return None
+    except Exception as err:  # a missing library, no display, no EGL device
+        return f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '(unset)')}: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+
+
+def _title(clip: Clip) -> str:
+    cs = clip.env.contexts
+    return f"{clip.env.name} | {clip.label} seed {clip.seed} | {cs.feature} = {clip.context:g} | return {clip.episode_return:.1f}"
+
+
+def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> list[np.ndarray]:
+    """RGB frames (H, W, 3) uint8, the clips side by side, each panel titled; clips of different
+    lengths hold their last frame."""
+    import matplotlib.pyplot as plt
+
+    n = max(_frames(c) for c in clips)
+    ant = [_MujocoFrames(c, height, width) if c.env.name.startswith("ant") else None for c in clips]
+    fig, axes = plt.subplots(1, len(clips), figsize=(3.4 * len(clips), 3.2), squeeze=False)
+    out = []
+    try:
+        for t in range(n):
+            for ax, clip, mj in zip(axes[0], clips, ant):
+                ax.clear()
+                k = min(t, _frames(clip) - 1)
+                if mj is None:
+                    _draw_classic(ax, clip, k)
+                else:
+                    ax.imshow(mj.frame(k))
+                    ax.axis("off")
+                ax.set_title(_title(clip).replace(" | ", "\n", 1), fontsize=7)
+            fig.canvas.draw()
+            out.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    finally:
+        plt.close(fig)
+        for mj in ant:
+            if mj is not None:
+                mj.close()
+    return out
+
+
+def write(path: str, clips: list[Clip], fps: int = 20, strip: int = 5) -> str:
+    """Writes the clips to `path` (format by its extension, see the module docstring)."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in FORMATS:
+        raise ValueError(f"--out must end in one of {', '.join(FORMATS)}, got {path!r}")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    if ext == ".html":
+        return _write_html(path, clips)
+    if any(c.env.name.startswith("ant") for c in clips):
+        problem = gl_problem()
+        if problem is not None:
+            raise ValueError(f"no OpenGL backend for MuJoCo's renderer ({problem}); set MUJOCO_GL=egl or osmesa, "
+                             f"or write brax's HTML viewer, which needs none: --out page.html")
+    frames = render_frames(clips)
+    from PIL import Image
+
+    if ext == ".png":
+        picks = np.unique(np.linspace(0, len(frames) - 1, strip).round().astype(int))
+        Image.fromarray(np.concatenate([frames[i] for i in picks], 0)).save(path)
+    elif ext == ".gif":
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    else:
+        if shutil.which("ffmpeg") is None:
+            raise ValueError("writing .mp4 needs ffmpeg on the PATH; write a .gif instead")
+        import matplotlib.animation as animation
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=(frames[0].shape[1] / 100, frames[0].shape[0] / 100), dpi=100)
+        im = plt.figimage(frames[0])
+        writer = animation.FFMpegWriter(fps=fps)
+        with writer.saving(fig, path, dpi=100):
+            for f in frames:
+                im.set_data(f)
+                writer.grab_frame()
+        plt.close(fig)
+    return path
+
+
+def _write_html(path: str, clips: list[Clip]) -> str:
+    """brax's HTML viewer, one per clip (Ant only), in one page."""
+    import jax
+    from brax.io import html
+
+    if not all(c.env.name.startswith("ant") for c in clips):
+        raise ValueError("--out page.html is brax's viewer, for the Ant; write a .gif or .png for the classic envs")
+    parts = []
+    for c in clips:
+        sys_ = c.env.model(c.context)
+        states = [jax.tree.map(lambda x: x[t], c.physics) for t in range(_frames(c))]
+        parts.append(f"<h3>{_title(c)}</h3>\n" + html.render(sys_, states, height=360, colab=False))
+    with open(path, "w") as f:
+        f.write("<!doctype html><meta charset='utf-8'>\n" + "\n<hr>\n".join(parts))
+    return path

@@ -1,0 +1,119 @@
+"""Fault injection: a run killed at any moment resumes to the numbers of an uninterrupted run.
+
+Each case starts `python -m jcpl_jax.train` in a subprocess with `JCPL_FAULT=<point>:<signal>`
+(`jcpl_jax.faults`): the process signals itself on reaching that point. SIGTERM must end it with
+status 143, `status` saying `failed: interrupted by SIGTERM at <phase>; resume with: ...` and no
+half-written file; SIGKILL leaves a `running` status that readers see as stale. Either way
+`--resume` must finish the run, its curves and scores bitwise those of the uninterrupted run.
+"""
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jcpl_jax import results
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "2", "--steps", "1200", "--learning-starts", "400",
+        "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--checkpoint-every", "300",
+        "--eval-episodes", "2", "--no-tensorboard"]
+PHASES = {"compile": "compilation", "warmup": "warm-up", "checkpoint-write": "warm-up",  # the warm-up's checkpoint
+          "checkpoint-write#2": "learning", "chunk": "learning", "evaluation": "evaluation",
+          "file-write:scores.npz": "writing files", "file-write:summary.json": "writing files"}
+
+
+def _train(args, fault=None, timeout=300):
+    env = {**os.environ}
+    env.pop("JCPL_FAULT", None)
+    if fault:
+        env["JCPL_FAULT"] = fault
+    return subprocess.run([sys.executable, "-m", "jcpl_jax.train", *args], env=env, capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def _outputs(run):
+    curves, scores = np.load(run / "curves.npz"), np.load(run / "scores.npz")
+    return {**{f"curves.{k}": curves[k] for k in curves.files}, **{f"scores.{k}": scores[k] for k in scores.files}}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults") / "uninterrupted"
+    proc = _train(TINY + ["--out", str(out)])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out
+
+
+def _leftovers(run):
+    """Temporary files of atomic writes and orbax folders of unfinished checkpoints."""
+    found = [p.name for p in run.iterdir() if p.name.startswith(".tmp-")]
+    ckpt = run / "checkpoint"
+    return found + ([p.name for p in ckpt.iterdir() if "tmp" in p.name] if ckpt.exists() else [])
+
+
+def _interrupt_and_resume(reference, tmp_path, point, sig):
+    run = tmp_path / "run"
+    proc = _train(TINY + ["--out", str(run)], fault=f"{point}:{sig}")
+    status = results.read_status(str(run))
+    if sig == "SIGTERM":
+        assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-2000:]
+        assert status["state"] == "failed", status
+        assert status["reason"].startswith(f"interrupted by SIGTERM at {PHASES[point]}"), status
+        assert f"resume with: python -m jcpl_jax.train --resume {run}" in status["reason"]
+        assert not [f for f in _leftovers(run) if f.startswith(".tmp-")]  # every file written whole
+    else:
+        assert proc.returncode == -signal.SIGKILL
+        assert status["state"] == "running" and results.is_stale(str(run))
+        assert results.describe_status(str(run)).startswith("stale (last heartbeat")
+    resumed = _train(["--resume", str(run)])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert results.get_status(str(run)) == "finished"
+    assert _leftovers(run) == []
+    ours, theirs = _outputs(run), _outputs(reference)
+    assert ours.keys() == theirs.keys()
+    for k in theirs:
+        np.testing.assert_array_equal(ours[k], theirs[k], err_msg=k)
+    return proc, resumed
+
+
+FAST = ["chunk", "checkpoint-write#2", "file-write:scores.npz"]
+SLOW = ["compile", "warmup", "checkpoint-write", "evaluation", "file-write:summary.json"]
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+@pytest.mark.parametrize("point", FAST)
+def test_fault_then_resume(reference, tmp_path, point, sig):
+    _interrupt_and_resume(reference, tmp_path, point, sig)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+@pytest.mark.parametrize("point", SLOW)
+def test_fault_then_resume_in_the_other_phases(reference, tmp_path, point, sig):
+    _, resumed = _interrupt_and_resume(reference, tmp_path, point, sig)
+    if point in ("compile", "warmup"):  # nothing was checkpointed yet: the run starts afresh
+        assert "holds no complete checkpoint yet: starting it afresh" in resumed.stderr
+
+
+@pytest.mark.parametrize("errno_name", ["ENOSPC", "EROFS"])
+def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path, errno_name):
+    """A full disk or a read-only folder while a checkpoint is written (the first one after the
+    warm-up's): one line, status failed, the warm-up's checkpoint kept, and a resume that finishes."""
+    run = tmp_path / "run"
+    first = _train(TINY + ["--out", str(run)], fault=f"checkpoint-write#2:{errno_name}")
+    assert first.returncode == 1, first.stderr[-2000:]
+    lines = [l for l in first.stderr.splitlines() if "error" in l]
+    assert len(lines) == 1 and f"writing results to {run} failed" in lines[0] and "Traceback" not in first.stderr
+    status = results.read_status(str(run))
+    assert status["state"] == "failed" and os.strerror(getattr(errno, errno_name)) in status["reason"]
+    assert "0" in [p.name for p in (run / "checkpoint").iterdir()]  # the warm-up's checkpoint is kept
+    resumed = _train(["--resume", str(run)])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    ours, theirs = _outputs(run), _outputs(reference)
+    for k in theirs:
+        np.testing.assert_array_equal(ours[k], theirs[k], err_msg=k)

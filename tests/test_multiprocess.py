@@ -1,0 +1,170 @@
+"""Several JAX processes on this machine (CPU devices, gloo collectives, a coordinator on the
+loopback address): `--distributed` train, evaluate and reproduce, a lost process, and bad launches.
+
+A 2-process x 2-device job gives each run bitwise what a 1-process job on 4 devices gives (every
+device holds the same runs either way); against 1 device the curves agree to ~1e-3 of their scale
+(the batched matmuls round differently), as `test_sharding` shows.
+"""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from jcpl_jax import results
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "4", "--steps", "1200", "--learning-starts", "400",
+        "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--checkpoint-every", "300",
+        "--eval-episodes", "2", "--no-tensorboard"]
+TIMEOUT = 300  # seconds a launch may take before the test fails (and kills what is left)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(devices: int, **extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROC", "JAX_PROCESS"))}
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **extra)
+    env.pop("JCPL_FAULT", None)
+    return env
+
+
+def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = False) -> list[subprocess.Popen]:
+    """The README's launch: the same command in each process, with its index (flags, or JAX_* variables)."""
+    port, procs = _free_port(), []
+    for i in range(processes):
+        if env_vars:
+            extra, env = [], _env(2, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES=str(processes),
+                                  JAX_PROCESS_ID=str(i))
+        else:
+            extra, env = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes),
+                          "--process-id", str(i)], _env(2)
+        procs.append(subprocess.Popen([sys.executable, "-m", f"jcpl_jax.{command}", *args, "--distributed", *extra],
+                                      env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    return procs
+
+
+def _wait(procs) -> list[tuple[int, str]]:
+    out = []
+    try:
+        for p in procs:
+            _, err = p.communicate(timeout=TIMEOUT)
+            out.append((p.returncode, err))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    return out
+
+
+def _single(command: str, args: list[str], devices: int = 4) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", f"jcpl_jax.{command}", *args], env=_env(devices), cwd=ROOT,
+                          capture_output=True, text=True, timeout=TIMEOUT)
+
+
+def _arrays(run, files=("curves.npz", "scores.npz")):
+    out = {}
+    for name in files:
+        with np.load(run / name) as f:
+            out.update({f"{name}:{k}": f[k] for k in f.files})
+    return out
+
+
+def _assert_bitwise(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The 1-process job on 4 devices."""
+    out = tmp_path_factory.mktemp("mp") / "single"
+    proc = _single("train", TINY + ["--out", str(out)])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out
+
+
+def test_two_processes_give_each_run_what_one_process_gives(reference, tmp_path):
+    out = tmp_path / "two"
+    (rc0, err0), (rc1, err1) = _wait(_launch("train", TINY + ["--out", str(out)]))
+    assert rc0 == 0 and rc1 == 0, err0[-2000:] + err1[-2000:]
+    assert "final return" in err0 and "final return" not in err1  # process 0 alone reports and writes
+    assert "[pendulum jcpl]" not in err1  # ... and shows the progress
+    assert results.get_status(str(out)) == "finished" and (out / "checkpoint").is_dir()
+    _assert_bitwise(_arrays(out), _arrays(reference))
+    one_device = tmp_path / "one"
+    assert _single("train", TINY + ["--out", str(one_device)], devices=1).returncode == 0
+    a, b = np.load(out / "curves.npz")["critic_loss"], np.load(one_device / "curves.npz")["critic_loss"]
+    assert np.nanmax(np.abs(a - b)) <= 1e-3 * np.nanmax(np.abs(b))
+
+
+def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, tmp_path):
+    out = tmp_path / "lost"
+    procs = _launch("train", TINY + ["--out", str(out)], env_vars=True)  # the JAX_* variables' launch
+    deadline = time.time() + TIMEOUT
+    while not (out / "checkpoint" / "60").is_dir():
+        assert time.time() < deadline and procs[0].poll() is None, "no checkpoint came"
+        time.sleep(0.1)
+    procs[1].send_signal(signal.SIGKILL)
+    (rc0, err0), _ = _wait(procs)
+    assert rc0 == 1, err0[-2000:]
+    errors = [l for l in err0.splitlines() if "error" in l.lower() and "Gloo" not in l[:6]]
+    assert errors[-1].startswith("python -m jcpl_jax.train: error: lost process 1 of the 2-process job")
+    assert "Traceback" not in err0 and "Check failure" not in err0
+    status = results.read_status(str(out))
+    assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
+    resumed = _wait(_launch("train", ["--resume", str(out)]))
+    assert all(rc == 0 for rc, _ in resumed), resumed[0][1][-2000:] + resumed[1][1][-2000:]
+    assert results.get_status(str(out)) == "finished"
+    _assert_bitwise(_arrays(out), _arrays(reference))
+
+
+def test_evaluate_distributed_rewrites_the_same_scores(reference, tmp_path):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(reference, run)
+    (run / "scores.npz").unlink()
+    outcome = _wait(_launch("evaluate", [str(run), "--episodes", "2"]))
+    assert all(rc == 0 for rc, _ in outcome), outcome[0][1][-2000:]
+    _assert_bitwise(_arrays(run, ("scores.npz",)), _arrays(reference, ("scores.npz",)))
+
+
+@pytest.mark.slow
+def test_reproduce_distributed(tmp_path):
+    args = ["--envs", "pendulum", "--methods", "hidden", "default", "--seeds", "2", "--steps", "1200",
+            "--learning-starts", "400", "--episodes", "2", "--hidden-sizes", "32", "32", "--batch-size", "32",
+            "--log-every", "200", "--bootstrap-reps", "100", "--workers", "0"]
+    outcome = _wait(_launch("reproduce", args + ["--out", str(tmp_path / "two")]))
+    assert all(rc == 0 for rc, _ in outcome), outcome[0][1][-2000:] + outcome[1][1][-2000:]
+    single = _single("reproduce", args + ["--out", str(tmp_path / "one")])
+    assert single.returncode == 0, single.stderr[-2000:]
+    two, one = tmp_path / "two" / "pendulum", tmp_path / "one" / "pendulum"
+    assert (two / "summary.json").is_file() and (two / "figures" / "violins.png").is_file()
+    _assert_bitwise(_arrays(two / "train"), _arrays(one / "train"))
+    _assert_bitwise(_arrays(two / "references", ("random.npz",)), _arrays(one / "references", ("random.npz",)))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--distributed"], "--distributed found no cluster to join"),
+    (["--distributed", "--coordinator", "127.0.0.1:1"], "--distributed needs --num-processes"),
+    (["--distributed", "--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"],
+     "--coordinator must be HOST:PORT"),
+    (["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "7"],
+     "--process-id must be in 0..1, got 7"),
+    (["--coordinator", "127.0.0.1:1"], "need --distributed"),
+])
+def test_a_bad_launch_is_one_line(args, message):
+    proc = subprocess.run([sys.executable, "-m", "jcpl_jax.train", *args], env=_env(1), cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

@@ -1,0 +1,102 @@
+"""Rendering: a few frames of each env on the CPU, the Ant through MuJoCo's renderer (EGL) and brax's
+HTML viewer, and the command line end to end."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from jcpl_jax import agent as agent_lib
+from jcpl_jax import envs, evaluation, methods, rendering
+from jcpl_jax.config import EncoderConfig, SACConfig
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+GL_ENV = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "EGL_PLATFORM": "surfaceless"}
+
+
+def random_clip(name: str, context: float, frames: int = 6) -> rendering.Clip:
+    """A clip of the random policy (the `random` mode of the evaluation episode), cut to `frames`."""
+    env = envs.make(name)
+    agent = agent_lib.AgentDef.for_env(env, SACConfig(hidden_sizes=(8,)), EncoderConfig())
+    method = methods.make_method("hidden", env.contexts)
+    params = agent_lib.init(agent, jax.random.PRNGKey(0), method).params
+    episode = jax.jit(evaluation.make_episode(env, agent, 4, method, record_states=True))
+    out = episode(params, method, jnp.float32(context), jax.random.PRNGKey(1), True)
+    physics = jax.tree.map(lambda x: np.asarray(x)[:frames], out[-1])
+    return rendering.Clip(env, "random", 0, context, float(out[0]), physics)
+
+
+@pytest.mark.parametrize("name, contexts", [("cartpole", [0.02, 0.12]), ("pendulum", [0.1, 4.64]),
+                                            ("mountaincar", [-4.0, 6.0])])
+def test_classic_envs_render_to_gif_and_png(tmp_path, name, contexts):
+    clips = [random_clip(name, c) for c in contexts]
+    frames = rendering.render_frames(clips)
+    assert len(frames) == 6 and frames[0].ndim == 3 and frames[0].dtype == np.uint8
+    assert frames[0].std() > 5 and not np.array_equal(frames[0], frames[-1])  # drawn, and it moves
+    assert f"{envs.make(name).contexts.feature} = {contexts[1]:g}" in rendering._title(clips[1])
+    gif = rendering.write(str(tmp_path / "clip.gif"), clips)
+    with Image.open(gif) as im:
+        assert im.n_frames == 6
+    png = rendering.write(str(tmp_path / "strip.png"), clips, strip=3)
+    with Image.open(png) as im:
+        assert im.size[1] == 3 * frames[0].shape[0]  # three frames stacked
+    with pytest.raises(ValueError, match="brax's viewer, for the Ant"):
+        rendering.write(str(tmp_path / "page.html"), clips)
+
+
+def test_ant_html_viewer_needs_no_opengl(tmp_path):
+    clips = [random_clip("ant", 1.0, 4), random_clip("ant", 100.0, 4)]
+    page = rendering.write(str(tmp_path / "page.html"), clips)
+    text = open(page).read()
+    assert text.count("<h3>") == 2 and "mass_torso = 100" in text and "<script" in text
+
+
+ANT_SCRIPT = r'''
+import numpy as np, sys
+sys.path.insert(0, "tests")
+from jcpl_jax import rendering
+problem = rendering.gl_problem()
+if problem:
+    print("NO-GL", problem); sys.exit(0)
+from test_render import random_clip
+light, heavy = random_clip("ant", 1.0, 3), random_clip("ant", 100.0, 3)
+frames = rendering.render_frames([light, heavy], height=120, width=160)
+assert len(frames) == 3 and frames[0].std() > 5
+rendering.write(sys.argv[1], [light, heavy])
+print("OK", frames[0].shape)
+'''
+
+
+def test_ant_renders_through_mujoco_offscreen(tmp_path):
+    out = tmp_path / "ant.gif"
+    proc = subprocess.run([sys.executable, "-c", ANT_SCRIPT, str(out)], capture_output=True, text=True, timeout=600,
+                          cwd=ROOT, env={**os.environ, **GL_ENV})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    if proc.stdout.startswith("NO-GL"):
+        pytest.skip(f"no OpenGL backend for MuJoCo's renderer on this machine ({proc.stdout.strip()}); "
+                    "the Ant's fallback, brax's HTML viewer, is tested above")
+    with Image.open(out) as im:
+        assert im.n_frames == 3
+
+
+def test_render_command_line(tmp_path):
+    run = tmp_path / "run"
+    train = [sys.executable, "-m", "jcpl_jax.train", "--env", "pendulum", "--method", "jcpl", "--steps", "600",
+             "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
+             "--eval-episodes", "0", "--no-tensorboard", "--out", str(run)]
+    assert subprocess.run(train, capture_output=True, cwd=ROOT, timeout=600).returncode == 0
+    render = [sys.executable, "-m", "jcpl_jax.render", str(run), "--compare", "0.1", "1", "10", "--frames", "8",
+              "--out", str(tmp_path / "cmp.gif")]
+    proc = subprocess.run(render, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stderr.count("pendulum jcpl seed 0 at l = ") == 3
+    with Image.open(tmp_path / "cmp.gif") as im:
+        assert im.n_frames == 8 and im.size[0] > 2 * im.size[1]  # three panels side by side
+    bad = subprocess.run(render[:4] + ["--context", "-1"], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert bad.returncode == 2 and "must lie in (0.0, inf), got -1.0" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
