@@ -24,22 +24,27 @@ def _forest(seed: int, n_estimators: int):
     return RandomForestRegressor(n_estimators=n_estimators, random_state=seed, n_jobs=-1)
 
 
+def _mse_per_seed(xs, ys, make_cv, seed: int, n_estimators: int) -> np.ndarray:
+    """[seeds] mean test MSE of a random forest per seed: features xs[s], targets ys[s], splits make_cv(seed')."""
+    from sklearn.model_selection import cross_val_score
+
+    return np.array([-np.mean(cross_val_score(_forest(seed + s, n_estimators), x, y, cv=make_cv(seed + s),
+                                              scoring="neg_mean_squared_error"))
+                     for s, (x, y) in enumerate(zip(xs, ys))])
+
+
 def latent_mse(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: int = 0,
                n_estimators: int = 100) -> np.ndarray:
     """[seeds] cross-validated MSE of RandomForestRegressor(latent) -> context, one per seed
     (`episode-end`: latents [seeds, contexts, episodes, latent])."""
-    from sklearn.model_selection import KFold, cross_val_score
+    from sklearn.model_selection import KFold
 
     latents = np.asarray(latents, np.float64)
     seeds, num_contexts, episodes, size = latents.shape
     y = np.repeat(np.asarray(contexts, np.float64), episodes)
-    out = np.empty(seeds)
-    for s in range(seeds):
-        x = latents[s].reshape(num_contexts * episodes, size)
-        cv = KFold(n_splits=folds, shuffle=True, random_state=seed + s)
-        out[s] = -np.mean(cross_val_score(_forest(seed + s, n_estimators), x, y, cv=cv,
-                                          scoring="neg_mean_squared_error"))
-    return out
+    xs = [latents[s].reshape(num_contexts * episodes, size) for s in range(seeds)]
+    return _mse_per_seed(xs, [y] * seeds, lambda r: KFold(n_splits=folds, shuffle=True, random_state=r),
+                         seed, n_estimators)
 
 
 def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: int = 5, test_size: float = 0.2,
@@ -47,16 +52,13 @@ def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: i
     """[seeds] the authors' protocol: per seed, the per-step latents [contexts, steps, latent] of one
     episode per context (NaN rows, after an episode ended, dropped) against the context value, mean
     test MSE over `splits` random splits of `test_size`."""
-    from sklearn.model_selection import ShuffleSplit, cross_val_score
+    from sklearn.model_selection import ShuffleSplit
 
     latent_steps = np.asarray(latent_steps, np.float64)
     seeds, num_contexts, steps, size = latent_steps.shape
-    y_all = np.repeat(np.asarray(contexts, np.float64), steps)
-    out = np.empty(seeds)
-    for s in range(seeds):
-        x = latent_steps[s].reshape(num_contexts * steps, size)
-        keep = np.all(np.isfinite(x), 1)
-        cv = ShuffleSplit(n_splits=splits, test_size=test_size, random_state=seed + s)
-        out[s] = -np.mean(cross_val_score(_forest(seed + s, n_estimators), x[keep], y_all[keep], cv=cv,
-                                          scoring="neg_mean_squared_error"))
-    return out
+    y = np.repeat(np.asarray(contexts, np.float64), steps)
+    xs = [latent_steps[s].reshape(num_contexts * steps, size) for s in range(seeds)]
+    keep = [np.all(np.isfinite(x), 1) for x in xs]
+    return _mse_per_seed([x[k] for x, k in zip(xs, keep)], [y[k] for k in keep],
+                         lambda r: ShuffleSplit(n_splits=splits, test_size=test_size, random_state=r),
+                         seed, n_estimators)

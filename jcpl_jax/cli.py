@@ -95,6 +95,18 @@ def fail(prog: str, message: str, status: int) -> int:
     return status
 
 
+def stopped(prog: str, err: BaseException, then: str) -> int:
+    """One line and the exit status of a command whose sweep stopped early (`STOPPED`): interrupted
+    (128 + signal), NaN/Inf (3), Q diverged (4); `then` says what to do next."""
+    from jcpl_jax import guard, sweep
+
+    if isinstance(err, guard.Interrupted):
+        print(f"{prog}: {err}; {then}", file=sys.stderr)
+        return 128 + err.signum
+    status = EXIT_NONFINITE if isinstance(err, sweep.NonFiniteError) else EXIT_DIVERGED
+    return fail(prog, f"{err}; the last good checkpoint is kept; {then}", status)
+
+
 def lost_peer(prog: str, err: BaseException) -> int:
     """A job of several processes whose peer went away: one line, then exit at once (JAX's own
     shutdown would wait for the lost process and abort)."""

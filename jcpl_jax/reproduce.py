@@ -86,7 +86,7 @@ def parse(parser: OneLineParser, args) -> tuple[grid.GridSettings, dict[str, Run
 
 
 def main(argv=None) -> int:
-    again = f"run the same command again to resume"
+    again = "run the same command again to resume"
     with guard.RunGuard(resume=lambda folder: PROG + " ... (the same command)") as g:
         parser = _parser()
         args = parser.parse_args(argv)
@@ -97,13 +97,10 @@ def main(argv=None) -> int:
             summaries, timings = grid.run_grid(configs, settings, g)
         except grid.GridError as err:
             return cli.fail(PROG, str(err), cli.EXIT_USAGE)
-        except guard.Interrupted as err:
-            g.mark_interrupted(err)
-            print(f"{PROG}: {err}; {again}", file=sys.stderr)
-            return 128 + err.signum
-        except (sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
-            status = cli.EXIT_NONFINITE if isinstance(err, sweep_lib.NonFiniteError) else cli.EXIT_DIVERGED
-            return cli.fail(PROG, f"{err}; the last good checkpoint is kept; {again}", status)
+        except (guard.Interrupted, sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
+            if isinstance(err, guard.Interrupted):
+                g.mark_interrupted(err)
+            return cli.stopped(PROG, err, again)
         except Exception as err:
             if parallel.is_distributed():
                 return cli.lost_peer(PROG, err)

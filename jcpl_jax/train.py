@@ -117,12 +117,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      resume=ns.resume is not None, stop_on_divergence=ns.stop_on_divergence,
                                      logger=lambda: cli.make_logger(ns, out, [config.method] * len(seeds), seeds,
                                                                     config))
-        except guard.Interrupted as err:
-            print(f"{PROG}: {err}; resume with: {resume_command(out)}", file=sys.stderr)
-            return 128 + err.signum
-        except (sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
-            status = cli.EXIT_NONFINITE if isinstance(err, sweep_lib.NonFiniteError) else cli.EXIT_DIVERGED
-            return cli.fail(PROG, f"{err}; the last good checkpoint is kept in {out}/checkpoint", status)
+        except (guard.Interrupted, sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
+            return cli.stopped(PROG, err, f"resume with: {resume_command(out)}")
         except OSError as err:
             return cli.fail(PROG, f"writing results to {out} failed: {err.strerror or err}", cli.EXIT_FAILED)
         except ValueError as err:

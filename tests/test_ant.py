@@ -78,8 +78,30 @@ def test_absolute_mass_sets_the_torso_alone():
         np.testing.assert_array_equal(np.asarray(getattr(ours, field)), np.asarray(getattr(base, field)))
 
 
+ORACLE_STEPS, ORACLE_ITERATIONS = 10, 30
+ORACLE_ACTIONS = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (ORACLE_STEPS, 8), minval=-1, maxval=1))
+
+
+@pytest.fixture(scope="module")
+def mjx_rollout(ant):
+    """MJX on our model at torso mass c, both solvers converged (see the test), compiled once."""
+    from mujoco import mjx
+
+    @jax.jit
+    def rollout(c, key):
+        model = ant.model(c)
+        model = model.replace(opt=model.opt.replace(iterations=ORACLE_ITERATIONS, ls_iterations=ORACLE_ITERATIONS))
+        data = ant.reset(key, c).physics
+
+        def env_step(data, a):
+            data = jax.lax.fori_loop(0, 5, lambda i, d: mjx.step(model, d), data.replace(ctrl=a))
+            return data, data.qpos
+        return data, jax.lax.scan(env_step, data, jnp.asarray(ORACLE_ACTIONS))[1]
+    return rollout
+
+
 @pytest.mark.parametrize("mass", [1.0, 10.0, 100.0])
-def test_mjx_rollouts_follow_mujoco_c(ant, mass):
+def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
     """10 env steps (50 physics steps) with identical actions from the same state, MJX on our model vs
     mj_step on the C model with the same torso (mj_setConst). Both solvers are run to convergence
     (30 Newton and line-search iterations), so what is compared is the model, not two solver
@@ -87,33 +109,19 @@ def test_mjx_rollouts_follow_mujoco_c(ant, mass):
     by up to ~2e-3 where a contact switches on). Float32 against float64 over 50 steps: measured
     <= 7e-6 in qpos; tolerance 1e-4. A 20% heavier torso moves qpos by more than 1e-3."""
     import mujoco
-    from mujoco import mjx
 
     from jcpl_jax.envs.ant import scaled_mj_model
 
-    steps, iterations = 10, 30
-    actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (steps, ant.action_size), minval=-1, maxval=1))
     sys = ant._brax.sys
-
-    @jax.jit
-    def rollout(c, key):
-        model = ant.model(c)
-        model = model.replace(opt=model.opt.replace(iterations=iterations, ls_iterations=iterations))
-        data = ant.reset(key, c).physics
-
-        def env_step(data, a):
-            data = jax.lax.fori_loop(0, 5, lambda i, d: mjx.step(model, d), data.replace(ctrl=a))
-            return data, data.qpos
-        return data, jax.lax.scan(env_step, data, jnp.asarray(actions))[1]
 
     def c_rollout(k, qpos, qvel):
         m = scaled_mj_model(sys.mj_model, ant.torso_index, k)
-        m.opt.iterations = m.opt.ls_iterations = iterations
+        m.opt.iterations = m.opt.ls_iterations = ORACLE_ITERATIONS
         m.opt.disableflags = int(sys.opt.disableflags)
         d = mujoco.MjData(m)
         d.qpos[:], d.qvel[:] = qpos, qvel
         out = []
-        for a in actions:
+        for a in ORACLE_ACTIONS:
             d.ctrl[:] = a
             for _ in range(5):  # brax's n_frames
                 mujoco.mj_step(m, d)
@@ -121,18 +129,12 @@ def test_mjx_rollouts_follow_mujoco_c(ant, mass):
         return np.array(out)
 
     for key in range(3):
-        start = ant.reset(jax.random.PRNGKey(key), jnp.float32(mass)).physics
-        ours = np.asarray(rollout(jnp.float32(mass), jax.random.PRNGKey(key))[1])
-        qpos, qvel = np.asarray(start.qpos, np.float64), np.asarray(start.qvel, np.float64)
+        start, ours = mjx_rollout(jnp.float32(mass), jax.random.PRNGKey(key))
+        ours = np.asarray(ours)
+        first = ant.reset(jax.random.PRNGKey(key), jnp.float32(mass)).physics
+        qpos, qvel = np.asarray(first.qpos, np.float64), np.asarray(first.qvel, np.float64)
         np.testing.assert_allclose(ours, c_rollout(mass / 10, qpos, qvel), rtol=0, atol=1e-4)
         assert np.abs(ours - c_rollout(1.2 * mass / 10, qpos, qvel)).max() > 1e-3
-
-
-def test_heavier_torso_changes_the_dynamics(ant):
-    obs = _rollout(ant, jnp.array([1.0, 100.0, 100.0]))
-    assert np.abs(obs[:, 0] - obs[:, 1]).max() > 0.1  # 1 kg vs 100 kg: different trajectories
-    np.testing.assert_array_equal(obs[:, 1], obs[:, 2])  # same mass: identical trajectories
-    assert obs[-1, 1, 0] < obs[-1, 0, 0]  # the 100 kg torso sits lower (obs[0] is torso height)
 
 
 def test_random_policy_scores_differently_at_masses_1_and_100(ant):

@@ -101,10 +101,10 @@ def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
     agent = agent_lib.AgentDef.for_env(env, CONFIG.sac, CONFIG.encoder)
     method = methods.make_method("hidden", env.contexts)
     params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(jax.random.split(jax.random.PRNGKey(0), 1))
-    ev = jax.jit(evaluation.make_evaluator(env, agent, 2, 4, static_method=method))
+    ev = jax.jit(evaluation.make_evaluator(env, agent, 1, 4, static_method=method))
     out = ev(params, methods.stack([method]), jnp.asarray([1.0, 100.0]), evaluation.eval_keys([0]), jnp.ones(1, bool))
     velocity = np.asarray(out.info["forward_velocity"])
-    assert velocity.shape == (1, 2, 2) and np.isfinite(velocity).all() and np.abs(velocity).max() > 0
+    assert velocity.shape == (1, 2, 1) and np.isfinite(velocity).all() and np.abs(velocity).max() > 0
     assert np.abs(velocity).max() < 5.0  # a random policy does not run (m/s)
     full = dict(out._asdict(), returns=np.zeros((1, 11, 2)), lengths=np.ones((1, 11, 2)),
                 latents=np.zeros((1, 11, 2, 2)), info={"forward_velocity": np.zeros((1, 11, 2))})

@@ -117,3 +117,30 @@ def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path,
     ours, theirs = _outputs(run), _outputs(reference)
     for k in theirs:
         np.testing.assert_array_equal(ours[k], theirs[k], err_msg=k)
+
+
+def test_reproduce_resumes_a_stale_grid_and_evaluate_names_it(tmp_path):
+    """A grid killed with SIGKILL mid-training leaves its sweep `running`: readers call it stale, and
+    the same reproduce command resumes it to the numbers of an uninterrupted grid."""
+    args = ["--envs", "pendulum", "--methods", "hidden", "default", "--seeds", "1", "--steps", "1200",
+            "--learning-starts", "400", "--episodes", "2", "--hidden-sizes", "32", "32", "--batch-size", "32",
+            "--log-every", "100", "--checkpoint-every", "300", "--bootstrap-reps", "50", "--workers", "0"]
+    reproduce = lambda out, fault=None: subprocess.run(
+        [sys.executable, "-m", "jcpl_jax.reproduce", *args, "--out", str(out)], capture_output=True, text=True,
+        timeout=600, cwd=ROOT, env={**{k: v for k, v in os.environ.items() if k != "JCPL_FAULT"},
+                                    **({"JCPL_FAULT": fault} if fault else {})})
+    whole = reproduce(tmp_path / "whole")
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    killed = reproduce(tmp_path / "killed", fault="chunk#3:SIGKILL")
+    assert killed.returncode == -signal.SIGKILL
+    train = tmp_path / "killed" / "pendulum" / "train"
+    assert results.is_stale(str(train))
+    evaluate = subprocess.run([sys.executable, "-m", "jcpl_jax.evaluate", str(train)], capture_output=True,
+                              text=True, timeout=300, cwd=ROOT)
+    assert evaluate.returncode == 2 and "status: stale (last heartbeat" in evaluate.stderr
+    again = reproduce(tmp_path / "killed")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "stale (last heartbeat" in again.stderr and "resuming it" in again.stderr
+    ours, theirs = _outputs(train), _outputs(tmp_path / "whole" / "pendulum" / "train")
+    for k in theirs:
+        np.testing.assert_array_equal(ours[k], theirs[k], err_msg=k)

@@ -3,12 +3,14 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 import jcpl_jax
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
+SITE_PACKAGES = [p for p in sys.path if os.path.basename(p) in ("site-packages", "dist-packages")]
 
 
 @pytest.mark.slow
@@ -22,9 +24,15 @@ def test_wheel_and_sdist_install_and_run(tmp_path):
     assert wheel.name == f"jcpl_jax-{jcpl_jax.__version__}-py3-none-any.whl"  # the version's one place
     for artefact in (wheel, sdist):
         venv = tmp_path / f"venv-{artefact.suffix}"
-        # a fresh venv that borrows this one's (large) dependencies, so nothing is downloaded twice
-        subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=120)
+        # a fresh venv that borrows this interpreter's (large) dependencies, so nothing is downloaded
+        # twice: `--system-site-packages` alone would reach the base Python's, not this venv's, so a
+        # .pth names this interpreter's site-packages folders (never the checkout, which an editable
+        # install puts on sys.path too)
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
         python = venv / "bin" / "python"
+        purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                 capture_output=True, text=True, check=True, timeout=60).stdout.strip()
+        (Path(purelib) / "borrowed.pth").write_text("\n".join(SITE_PACKAGES) + "\n")
         install = subprocess.run([str(python), "-m", "pip", "install", "-q", "--no-deps", str(artefact)],
                                  capture_output=True, text=True, timeout=600)
         assert install.returncode == 0, install.stderr[-2000:]

@@ -1,4 +1,5 @@
-"""Checkpoints and bitwise-exact resume, crash-safe status, the non-finite guard, determinism."""
+"""Checkpoints and bitwise-exact resume, crash-safe status, the non-finite guard, determinism
+(SIGKILL and SIGTERM at every phase: test_faults.py)."""
 
 import os
 import signal
@@ -72,22 +73,6 @@ def test_sigint_then_resume_is_bitwise_identical(uninterrupted, tmp_path):
     status = (out / "status").read_text()
     assert status.startswith("failed: interrupted by SIGINT") and f"--resume {out}" in status
     assert not (out / "scores.npz").exists()
-    assert train.main(["--resume", str(out)]) == 0
-    _assert_bitwise(_final(uninterrupted), _final(out))
-
-
-def test_killed_process_resumes_from_its_last_checkpoint(uninterrupted, tmp_path):
-    out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "jcpl_jax.train", *TINY, "--out", str(out)],
-                            stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-    ckpt = out / "checkpoint"
-    deadline = time.time() + 120
-    while time.time() < deadline and not (ckpt.exists() and any(p.name.isdigit() and int(p.name) >= 40
-                                                                for p in ckpt.iterdir())):
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert results.get_status(str(out)) == "running"  # a killed run cannot say more
     assert train.main(["--resume", str(out)]) == 0
     _assert_bitwise(_final(uninterrupted), _final(out))
 

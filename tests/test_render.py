@@ -20,8 +20,20 @@ GL_ENV = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "EGL_PLATFORM": "surfa
 
 
 def random_clip(name: str, context: float, frames: int = 6) -> rendering.Clip:
-    """A clip of the random policy (the `random` mode of the evaluation episode), cut to `frames`."""
+    """A clip of the random policy (the `random` mode of the evaluation episode), cut to `frames`;
+    the Ant's, a few steps of its own (a whole 1000-step MJX episode is slow on a CPU)."""
     env = envs.make(name)
+    if name == "ant":
+        actions = jax.random.uniform(jax.random.PRNGKey(1), (frames - 1, env.action_size), minval=-1, maxval=1)
+
+        @jax.jit
+        def roll(c):
+            s0 = env.reset(jax.random.PRNGKey(0), c)
+            last, states = jax.lax.scan(lambda s, a: (env.step(s, a, c),) * 2, s0, actions)
+            both = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), s0.physics, states.physics)
+            return both, last.episode_return
+        physics, ret = roll(jnp.float32(context))
+        return rendering.Clip(env, "random", 0, context, float(ret), jax.tree.map(np.asarray, physics))
     agent = agent_lib.AgentDef.for_env(env, SACConfig(hidden_sizes=(8,)), EncoderConfig())
     method = methods.make_method("hidden", env.contexts)
     params = agent_lib.init(agent, jax.random.PRNGKey(0), method).params

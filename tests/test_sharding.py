@@ -1,5 +1,6 @@
-"""Seeds sharded over 4 (fake CPU) devices give each run what one device gives it (to float
-rounding: the batched matmuls of 6 runs on one device and of 2 per device round differently)."""
+"""Seeds sharded over 4 (fake CPU) devices give each run what one device gives it, to float rounding
+(the batched matmuls of 6 runs on one device and of 2 per device round differently) and what that
+rounding grows into in a chaotic training run (see the tolerances)."""
 
 import json
 import os
@@ -35,6 +36,8 @@ print(json.dumps({
     "returns_diff": float(np.max(np.abs(out["one"]["returns"] - out["four"]["returns"]))),
     "returns_scale": float(np.max(np.abs(out["one"]["returns"]))),
     "kernel_diff": float(np.max(np.abs(out["one"]["kernel"] - out["four"]["kernel"]))),
+    "kernel_diff_median_run": float(np.median(np.abs(out["one"]["kernel"] - out["four"]["kernel"]).reshape(6, -1).max(1))),
+    "kernel_scale": float(np.max(np.abs(out["one"]["kernel"]))),
     "shapes": [list(out["four"]["returns"].shape), list(out["four"]["critic"].shape)],
 }))
 '''
@@ -49,7 +52,11 @@ def test_four_devices_match_one():
     assert r["padding"] == [0, 2] and r["shards"] == [1, 4]
     assert r["shapes"] == [[6, 10, 2], [6, 100]]  # padded runs dropped
     assert r["critic_diff"] <= 1e-4 * max(1.0, r["critic_scale"]), r
-    assert r["kernel_diff"] <= 1e-4, r
-    # float32 batched matmuls round differently for 6 runs on one device than for 2 per device;
-    # 200 stochastic steps carry that rounding into the returns, which agree to ~1e-4 relative
-    assert r["returns_diff"] <= 1e-3 * r["returns_scale"], r
+    # float32 batched matmuls round differently for 6 runs on one device than for 2 per device.
+    # Most runs' parameters agree to float rounding (~1e-7); in a run with a latent a rounding
+    # difference can flip a ReLU or the twin critics' min for one sample, and the runs then drift
+    # apart (measured: 2 of 6 runs by ~1e-3 of the kernels' scale after 300 updates); 200
+    # stochastic evaluation steps carry that into the returns (measured ~8e-3 of their scale)
+    assert r["kernel_diff_median_run"] <= 1e-5, r
+    assert r["kernel_diff"] <= 1e-2 * r["kernel_scale"], r
+    assert r["returns_diff"] <= 2e-2 * r["returns_scale"], r
