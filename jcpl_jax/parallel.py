@@ -21,6 +21,7 @@ the command ends with a `failed:` status naming the lost process.
 from __future__ import annotations
 
 import os
+import time
 from typing import Callable, Sequence
 
 import jax
@@ -32,6 +33,7 @@ AXIS = "runs"
 
 
 HEARTBEAT_S = 20  # seconds without a heartbeat after which the job counts a process as lost
+LEAVE_S = 30  # seconds process 0 waits at the end for the others to leave the job
 
 _ENV = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES", "process_id": "JAX_PROCESS_ID"}
 
@@ -136,6 +138,12 @@ def finish() -> None:
     client = _client()
     if client is not None:
         client.wait_at_barrier("jcpl_jax: leaving", 60_000)  # milliseconds
+        if jax.process_index() == 0:
+            # with recoverable tasks JAX's own shutdown barrier does not wait for the others, and a
+            # process whose disconnect finds the service gone aborts: process 0 leaves last
+            others, deadline = list(range(1, jax.process_count())), time.monotonic() + LEAVE_S
+            while lost_processes() not in (others, None) and time.monotonic() < deadline:
+                time.sleep(0.05)
     jax.distributed.shutdown()
 
 

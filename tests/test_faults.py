@@ -70,8 +70,12 @@ def _interrupt_and_resume(reference, tmp_path, point, sig):
         assert proc.returncode == -signal.SIGKILL
         assert status["state"] == "running" and results.is_stale(str(run))
         assert results.describe_status(str(run)).startswith("stale (last heartbeat")
+    ckpt = run / "checkpoint"
+    saved = ckpt.exists() and any(p.name.isdigit() for p in ckpt.iterdir())  # a complete checkpoint
     resumed = _train(["--resume", str(run)])
     assert resumed.returncode == 0, resumed.stderr[-2000:]
+    afresh = "holds no complete checkpoint yet: starting it afresh" in resumed.stderr
+    assert afresh == (not saved), resumed.stderr[-2000:]
     assert results.get_status(str(run)) == "finished"
     assert _leftovers(run) == []
     ours, theirs = _outputs(run), _outputs(reference)
@@ -96,7 +100,10 @@ def test_fault_then_resume(reference, tmp_path, point, sig):
 @pytest.mark.parametrize("point", SLOW)
 def test_fault_then_resume_in_the_other_phases(reference, tmp_path, point, sig):
     _, resumed = _interrupt_and_resume(reference, tmp_path, point, sig)
-    if point in ("compile", "warmup"):  # nothing was checkpointed yet: the run starts afresh
+    # a signal during compilation comes before anything is saved, so the resume starts afresh; one
+    # during the warm-up may find the warm-up's checkpoint written before the process stops (the
+    # watchdog lets a write in progress finish), and `_interrupt_and_resume` checks either way
+    if point == "compile":
         assert "holds no complete checkpoint yet: starting it afresh" in resumed.stderr
 
 
