@@ -126,6 +126,7 @@ def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path,
         np.testing.assert_array_equal(ours[k], theirs[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_reproduce_resumes_a_stale_grid_and_evaluate_names_it(tmp_path):
     """A grid killed with SIGKILL mid-training leaves its sweep `running`: readers call it stale, and
     the same reproduce command resumes it to the numbers of an uninterrupted grid."""
