@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The GPU work left for issues 14 and 15, one stage per device call (each fits the call's 10 min
+# on one H100 by the 2026-12-13 grid's timings: Ant compiles in ~80 s and trains 50 runs in 60 s,
+# a classic env trains 50 runs in ~40 s, measures take ~37 s per env). Logs and results
+# (checkpoints left out: they cannot leave the machine) under $OUT.
+#   bash experiments/device_runs.sh STAGE     (after the device's wheel install line)
+# Stages, in the order they are worth running:
+#   bench       issue 14: jcpl and hidden against the bare update at S = 10 and 50 with kernel counts,
+#               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
+#   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
+#   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs
+#   seeds100-E  issue 15 item 4: 100 seeds on one classic env E (cartpole, pendulum, mountaincar)
+#   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs more
+#               than 10 min and a machine that keeps its checkpoints between calls)
+set -u
+STAGE=${1:?stage: bench, controls, ablations, seeds100-ENV or budget10x-ENV}
+LIMIT=${LIMIT:-585}  # seconds the whole script may take
+export JCPL_COMPILE_CACHE=/tmp/jcpl-xla-cache
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/device.txt"
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())" | tee -a "$OUT/device.txt"
+left() { echo $(( LIMIT - SECONDS > 10 ? LIMIT - SECONDS : 10 )); }
+
+grid() {  # grid NAME ARGS...: one reproduce command into results/NAME, cut (SIGTERM: checkpoint, status) at the limit
+  local name=$1; shift
+  ( time timeout -s TERM "$(left)" python3 -m jcpl_jax.reproduce --out "results/$name" "$@" ) \
+    > "$OUT/$name.log" 2>&1
+  grep -A40 "stage timings" "$OUT/$name.log"; tail -3 "$OUT/$name.log"
+  tar czf "$OUT/$name.tgz" --exclude=checkpoint "results/$name"
+}
+
+case "$STAGE" in
+  bench)
+    timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 50 --updates 200 \
+      --chunks 1 --methods hidden jcpl --profile --no-env-ceiling --out "$OUT/bench.json" > "$OUT/bench.log" 2>&1
+    grep -v warp "$OUT/bench.log" | tail -16
+    timeout "$(left)" python3 experiments/benchmark.py --env ant --skip-sac --peer rejax --peer-seeds 1 10 50 \
+      --no-env-ceiling --out "$OUT/peer.json" > "$OUT/peer.log" 2>&1
+    grep -v warp "$OUT/peer.log" | tail -12 ;;
+  controls)  # one process: ant-ignore-context compiles while the absolute-mass Ant trains; its physics never
+             # reads the mass, so --ant-mass does not change it
+    grid ant-controls --envs ant ant-ignore-context --ant-mass absolute ;;
+  ablations)
+    grid ablations2 --ablations encoder-grad predictive-variant explicit-context ;;
+  seeds100-*)
+    grid "seeds100/${STAGE#seeds100-}" --envs "${STAGE#seeds100-}" --seeds 100 ;;
+  budget10x-*)
+    grid "budget10x/${STAGE#budget10x-}" --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
+  *) echo "unknown stage $STAGE" >&2; exit 2 ;;
+esac
