@@ -309,8 +309,8 @@ def main(argv=None) -> int:
         for r in rows:
             print(f"| {r['method']} | {r['seeds']} | {r['kernels_per_update']:.1f} |")
     print()
-    print(f"| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
-          f"| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
+    print("| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
+          "| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
     print("| --- |" + " ---: |" * 9)
     for r in rows:
         mem = "n/a" if r["peak_memory_bytes"] is None else f"{r['peak_memory_bytes'] / 2**20:.0f}"

@@ -17,9 +17,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
-import sys
 from typing import Any, Sequence
 
 import jax
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jcpl_jax import checkpoint, evaluation, guard, methods, parallel, results
+from jcpl_jax import evaluation, guard, methods, results
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.agent import AgentDef, AgentParams
 from jcpl_jax.buffer import Transition
@@ -63,38 +63,15 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
     config = dataclasses.replace(config, seeds=len(seeds))
     validate(config)
     trainer, sweep = make_trainer(config, labels, seeds)
-    g = guard.active()
-    own_guard = g is None
-    if own_guard:
-        g = guard.RunGuard(hard_exit=False).__enter__()
-    try:
+    with _guard() as g:
         return _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence,
                       logger)
-    finally:
-        if own_guard:
-            g.__exit__(None, None, None)
 
 
 def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence, logger):
     checkpointer, start = None, None
     if out is not None:
-        ckpt_dir = os.path.join(out, "checkpoint")
-        if resume:
-            removed = []
-            if results.writes_enabled():  # process 0 of a job of several
-                results.remove_temporaries(out)
-                removed = checkpoint.remove_incomplete(ckpt_dir)
-            if removed:
-                print(f"removed incomplete checkpoint(s) {', '.join(removed)} of {out}", file=sys.stderr)
-            checkpointer = checkpoint.Checkpointer(ckpt_dir)
-            if checkpointer.all_steps():
-                start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
-            else:
-                print(f"{out} holds no complete checkpoint yet: starting it afresh from its saved config",
-                      file=sys.stderr)
-        else:
-            results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
-            checkpointer = checkpoint.Checkpointer(ckpt_dir)
+        checkpointer, start = sweep_lib.open_run_folder(trainer, sweep, config, out, resume)
         g.track(out)
     if callable(logger) and not hasattr(logger, "chunk"):
         logger = logger()
@@ -120,8 +97,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
         raise
     except BaseException as err:
         if out is not None:
-            g.finish(out, "failed", str(err) if isinstance(err, (sweep_lib.NonFiniteError, sweep_lib.DivergedError))
-                     else parallel.describe_failure(err))
+            g.finish(out, "failed", sweep_lib.failure_reason(err))
         raise
     finally:
         if logger is not None:
@@ -235,19 +211,14 @@ def reproduce_grid(envs: Sequence[str], out: str, seeds: int = 10, episodes: int
     settings = grid.GridSettings(out=out, labels=tuple(methods), seeds=seeds, episodes=episodes, reps=reps,
                                  workers=workers)
     os.makedirs(out, exist_ok=True)
-    g = guard.active()
-    with (guard.RunGuard(hard_exit=False) if g is None else _nullguard(g)) as g:
+    with _guard() as g:
         summaries, timings = grid.run_grid(configs, settings, g)
     grid.write_overview(out, summaries, timings, sum(timings.values()))
     return summaries
 
 
-class _nullguard:
-    def __init__(self, g):
-        self.g = g
-
-    def __enter__(self):
-        return self.g
-
-    def __exit__(self, *exc):
-        return None
+def _guard():
+    """The command's guard where one is running, else one of the API's own (an interrupt is
+    raised as `guard.Interrupted`, never an exit: a notebook must survive it)."""
+    g = guard.active()
+    return guard.RunGuard(hard_exit=False) if g is None else contextlib.nullcontext(g)

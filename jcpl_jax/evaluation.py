@@ -140,13 +140,19 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
     return evaluate
 
 
+def eval_rows(rows: int, random_rows: int, devices: int) -> int:
+    """The evaluator's runs for a sweep of `rows` (padding included) and `random_rows` of the random
+    reference: padded to a multiple of the devices (what `evaluate_sweep` compiles and runs)."""
+    return rows + random_rows + (-(rows + random_rows) % devices)
+
+
 def evaluate_sweep(trainer, state, sweep, episodes: int, random_seeds: Sequence[int] = ()) -> Evaluation:
     """Evaluates every run of a trained sweep (`trainer`, final `state`) on C_eval (host arrays,
     padded runs dropped). With `random_seeds`, the same compiled program also evaluates the
     `random` reference, one row per seed, returned as a second Evaluation."""
     rows = sweep.runs + sweep.padding
     n_random = len(random_seeds)
-    extra = n_random + (-(rows + n_random) % trainer.runs.size) if n_random else 0
+    extra = eval_rows(rows, n_random, trainer.runs.size) - rows  # 0 without random rows: rows are padded
     params, method = state.agent.params, state.method
     if extra:
         grow = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], extra, 0)])

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from jcpl_jax import checkpoint, evaluation, faults, guard, parallel, references, report, results
+from jcpl_jax import evaluation, faults, guard, parallel, references, report, results
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import RunConfig
 from jcpl_jax.programs import Trainer
@@ -117,14 +117,9 @@ def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
     job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), seeds, job.trainer)
     rows = job.sweep.runs + job.sweep.padding
     job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
-                                eval_rows=_eval_rows(rows, s.seeds, job.trainer.runs.size))
+                                eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size))
     job.seconds = time.perf_counter() - t0
     return job
-
-
-def _eval_rows(rows: int, random_seeds: int, devices: int) -> int:
-    """The evaluation program's runs: the sweep's and the random reference's, padded for the devices."""
-    return rows + random_seeds + (-(rows + random_seeds) % devices)
 
 
 def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings: dict) -> None:
@@ -132,18 +127,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     the random reference; writes train/ and references/."""
     env, trainer, sweep = job.env, job.trainer, job.sweep
     os.makedirs(job.env_dir, exist_ok=True)
-    ckpt_dir = os.path.join(job.train_dir, "checkpoint")
-    start = None
-    if job.resume:
-        if results.writes_enabled():  # process 0 of a job of several
-            results.remove_temporaries(job.train_dir)
-            checkpoint.remove_incomplete(ckpt_dir)
-        checkpointer = checkpoint.Checkpointer(ckpt_dir)
-        if checkpointer.all_steps():
-            start = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
-    else:
-        results.prepare_run_dir(job.train_dir, job.config, sweep.labels, sweep.seeds)
-        checkpointer = checkpoint.Checkpointer(ckpt_dir)
+    checkpointer, start = sweep_lib.open_run_folder(trainer, sweep, job.config, job.train_dir, job.resume)
     g.track(job.train_dir)
     try:
         result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
@@ -173,9 +157,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     except guard.Interrupted:
         raise
     except BaseException as err:
-        g.finish(job.train_dir, "failed", str(err) if isinstance(err, (sweep_lib.NonFiniteError,
-                                                                        sweep_lib.DivergedError))
-                 else f"{type(err).__name__}: {err}")
+        g.finish(job.train_dir, "failed", sweep_lib.failure_reason(err))
         raise
     g.finish(job.train_dir)
 

@@ -14,9 +14,7 @@ import contextlib
 import dataclasses
 import math
 import os
-import signal
 import sys
-import threading
 import time
 from typing import Any, NamedTuple, Sequence
 
@@ -25,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import agent as agent_lib
+from jcpl_jax import checkpoint as checkpoint_lib
 from jcpl_jax import divergence, envs, faults, guard, methods, parallel, results
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
@@ -266,6 +265,34 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
     return Resumed(state, jax.tree.map(np.array, records), int(meta["learn_iters_done"]))
 
 
+def open_run_folder(trainer: Trainer, sweep: Sweep, config: RunConfig, out: str,
+                    resume: bool) -> tuple[Checkpointer, Resumed | None]:
+    """A sweep's run folder, ready to train into: a new one prepared (config, status), or with
+    `resume` an existing one cleaned of half-written files and incomplete checkpoints, with where
+    its newest checkpoint stands (None: it holds none yet and starts afresh, saying so)."""
+    ckpt_dir = os.path.join(out, "checkpoint")
+    if not resume:
+        results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
+        return Checkpointer(ckpt_dir), None
+    if results.writes_enabled():  # process 0 of a job of several
+        results.remove_temporaries(out)
+        removed = checkpoint_lib.remove_incomplete(ckpt_dir)
+        if removed:
+            print(f"removed incomplete checkpoint(s) {', '.join(removed)} of {out}", file=sys.stderr)
+    checkpointer = Checkpointer(ckpt_dir)
+    if checkpointer.all_steps():
+        return checkpointer, restore_checkpoint(trainer, sweep, checkpointer)
+    print(f"{out} holds no complete checkpoint yet: starting it afresh from its saved config", file=sys.stderr)
+    return checkpointer, None
+
+
+def failure_reason(err: BaseException) -> str:
+    """The `failed: ...` status of a run folder whose sweep raised `err`."""
+    if isinstance(err, (NonFiniteError, DivergedError)):
+        return str(err)
+    return parallel.describe_failure(err)
+
+
 def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointer: Checkpointer | None = None,
               checkpoint_every: int = 0, start: Resumed | None = None, check: bool = True,
               stop_on_divergence: bool = False, eval_episodes: int = 0, eval_rows: int = 0,
@@ -380,7 +407,7 @@ def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
     config, labels, seeds = read_run(run_dir)
     sweep = make_sweep(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)))
     if sweep.labels != labels or sweep.seeds != seeds:
-        raise ValueError(f"{path}: its runs are not a (label x seed) grid")
+        raise ValueError(f"{run_dir}: its runs are not a (label x seed) grid")
     trainer = Trainer(config, static_method=specialised(sweep))
     return trainer, for_trainer(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)), trainer), config
 

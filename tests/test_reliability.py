@@ -3,8 +3,6 @@
 
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -13,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jcpl_jax import methods, programs, results, train
+from jcpl_jax import programs, results, train
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
