@@ -22,10 +22,11 @@ left() { echo $(( LIMIT - SECONDS > 10 ? LIMIT - SECONDS : 10 )); }
 
 grid() {  # grid NAME ARGS...: one reproduce command into results/NAME, cut (SIGTERM: checkpoint, status) at the limit
   local name=$1; shift
+  local file=${name//\//-}  # seeds100/cartpole -> seeds100-cartpole: $OUT holds no folders
   ( time timeout -s TERM "$(left)" python3 -m jcpl_jax.reproduce --out "results/$name" "$@" ) \
-    > "$OUT/$name.log" 2>&1
-  grep -A40 "stage timings" "$OUT/$name.log"; tail -3 "$OUT/$name.log"
-  tar czf "$OUT/$name.tgz" --exclude=checkpoint "results/$name"
+    > "$OUT/$file.log" 2>&1
+  grep -A40 "stage timings" "$OUT/$file.log"; tail -3 "$OUT/$file.log"
+  tar czf "$OUT/$file.tgz" --exclude=checkpoint "results/$name"
 }
 
 case "$STAGE" in
