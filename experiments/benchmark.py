@@ -56,9 +56,12 @@ def _timed(fn, *args, repeats=3):
     return compile_s, float(np.median(times))
 
 
-def kernels_per_call(call) -> dict:
-    """Device events in a profiler trace of one `call()` (after one untraced call), by (process, thread)."""
+def kernels_per_call(call) -> tuple[dict, dict]:
+    """Device events in a profiler trace of one `call()` (after one untraced call): counts by
+    (process, thread), and the stream lines' kernels by name with XLA's numeric suffixes dropped
+    (`loop_add_fusion_12` -> `loop_add_fusion`), so two programs' kernels can be compared."""
     import collections
+    import re
     import glob
     import gzip
     import tempfile
@@ -75,7 +78,7 @@ def kernels_per_call(call) -> dict:
     for e in events:
         if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name"):
             names[(e["name"], e["pid"], e.get("tid"))] = e["args"]["name"]
-    counts = collections.Counter()
+    counts, kernels = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") != "X":
             continue
@@ -84,13 +87,35 @@ def kernels_per_call(call) -> dict:
             continue
         thread = names.get(("thread_name", e["pid"], e.get("tid")), str(e.get("tid")))
         counts[f"{process} | {thread}"] += 1
-    return dict(counts)
+        if "stream" in thread.lower() and "xla" not in thread.lower():
+            kernels[re.sub(r"(_\d+)+$", "", str(e.get("name", "?")))[:80]] += 1
+    return dict(counts), dict(kernels.most_common(60))
 
 
 def _device_kernels(counts: dict) -> int:
     """The kernels of a trace: events on the GPU's stream lines (not the XLA-op summary lines)."""
     streams = {k: v for k, v in counts.items() if "stream" in k.lower() and "xla" not in k.lower()}
     return sum(streams.values()) if streams else sum(counts.values())
+
+
+def print_kernel_names(rows: list[dict], ceilings: dict) -> None:
+    """Per gradient update, each kernel name's count in every profiled program at the smallest S,
+    the names whose counts differ between programs first: where one method's extra kernels go."""
+    s = min(ceilings)
+    per = {"bare": (ceilings[s], ceilings[s]["kernels_per_update"])}
+    for r in rows:
+        if r["seeds"] == s:
+            per[r["method"]] = (r, r["kernels_per_update"])
+    tables = {}
+    for label, (r, per_update) in per.items():
+        total = sum(r["kernel_names"].values()) or 1
+        tables[label] = {k: v / total * per_update for k, v in r["kernel_names"].items()}
+    names = sorted({k for t in tables.values() for k in t},
+                   key=lambda k: -(max(t.get(k, 0) for t in tables.values()) - min(t.get(k, 0) for t in tables.values())))
+    print(f"\n| kernel (S={s}, per update) | " + " | ".join(tables) + " |")
+    print("| --- |" + " ---: |" * len(tables))
+    for k in names[:30]:
+        print(f"| `{k}` | " + " | ".join(f"{t.get(k, 0):.1f}" for t in tables.values()) + " |")
 
 
 def _peak_memory() -> int | None:
@@ -154,8 +179,8 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
     out = {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s}
     if profile:
         compiled = run.lower(keys).compile()
-        counts = kernels_per_call(lambda: compiled(keys))
-        out.update(trace_counts=counts, kernels_per_update=_device_kernels(counts) / updates)
+        counts, kernels = kernels_per_call(lambda: compiled(keys))
+        out.update(trace_counts=counts, kernel_names=kernels, kernels_per_update=_device_kernels(counts) / updates)
     return out
 
 
@@ -185,8 +210,9 @@ def training(config: RunConfig, label: str, seeds: int, chunks: int, profile: bo
         def call():
             holder[0], metrics = learn(holder[0], jnp.int32((chunks + 1) * b.chunk_iters), jnp.int32(b.chunk_iters))
             return metrics
-        counts = kernels_per_call(call)
-        extra = dict(trace_counts=counts, kernels_per_update=_device_kernels(counts) / (b.chunk_iters * b.updates_per_iter))
+        counts, kernels = kernels_per_call(call)
+        extra = dict(trace_counts=counts, kernel_names=kernels,
+                     kernels_per_update=_device_kernels(counts) / (b.chunk_iters * b.updates_per_iter))
     return {**extra,
         "method": label, "seeds": seeds, "compile_s": compile_s,
         "env_steps_per_s_run": iters * b.num_envs / run_s,
@@ -308,6 +334,7 @@ def main(argv=None) -> int:
             print(f"| bare update | {s_} | {c['kernels_per_update']:.1f} |")
         for r in rows:
             print(f"| {r['method']} | {r['seeds']} | {r['kernels_per_update']:.1f} |")
+        print_kernel_names(rows, ceilings)
     print()
     print("| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
           "| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")

@@ -4,9 +4,14 @@
 # a classic env trains 50 runs in ~40 s, measures take ~37 s per env). Logs and results
 # (checkpoints left out: they cannot leave the machine) under $OUT.
 #   bash experiments/device_runs.sh STAGE     (after the device's wheel install line)
+# The rejax peer needs more wheels than the project's: gymnax imports gymnasium, absent there:
+#   bash ../shared/device/wheels.sh rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast \
+#     decorator gymnasium==1.2.2 farama-notifications==0.0.4
 # Stages, in the order they are worth running:
 #   bench       issue 14: jcpl and hidden against the bare update at S = 10 and 50 with kernel counts,
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
+#   cmdbuf      issue 14: the same benchmark at S = 10 under XLA's default command buffers, then with
+#               loops (WHILE) inside CUDA graphs: does the launch-bound update get faster?
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
 #   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs
 #   seeds100-E  issue 15 item 4: 100 seeds on one classic env E (cartpole, pendulum, mountaincar)
@@ -37,6 +42,15 @@ case "$STAGE" in
     timeout "$(left)" python3 experiments/benchmark.py --env ant --skip-sac --peer rejax --peer-seeds 1 10 50 \
       --no-env-ceiling --out "$OUT/peer.json" > "$OUT/peer.log" 2>&1
     grep -v warp "$OUT/peer.log" | tail -12 ;;
+  cmdbuf)
+    for flags in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"; do
+      tag=${flags:+while}; tag=${tag:-default}
+      echo "== XLA_FLAGS=$flags" | tee "$OUT/cmdbuf-$tag.log"
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
+        --updates 200 --chunks 1 --methods hidden jcpl --profile --no-env-ceiling --out "$OUT/cmdbuf-$tag.json" \
+        >> "$OUT/cmdbuf-$tag.log" 2>&1
+      grep -v warp "$OUT/cmdbuf-$tag.log" | grep -E "^\||ratio|ceiling" | head -48
+    done ;;
   controls)  # one process: ant-ignore-context compiles while the absolute-mass Ant trains; its physics never
              # reads the mass, so --ant-mass does not change it
     grid ant-controls --envs ant ant-ignore-context --ant-mass absolute ;;
