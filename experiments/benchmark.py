@@ -36,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jcpl_jax import agent as agent_lib  # noqa: E402
-from jcpl_jax import envs, methods, programs  # noqa: E402
+from jcpl_jax import envs, methods, programs, xla_options  # noqa: E402
 from jcpl_jax import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.buffer import Transition  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
@@ -45,7 +45,7 @@ from jcpl_jax.config import RunConfig  # noqa: E402
 def _timed(fn, *args, repeats=3):
     """(compile seconds, median run seconds) of a jitted fn; outputs blocked on."""
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
+    compiled = xla_options.compile(fn, *args)  # the options the real programs compile with
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(*args))  # warm-up run
     times = []
@@ -178,7 +178,7 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
     compile_s, run_s = _timed(run, keys)
     out = {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s}
     if profile:
-        compiled = run.lower(keys).compile()
+        compiled = xla_options.compile(run, keys)
         counts, kernels = kernels_per_call(lambda: compiled(keys))
         out.update(trace_counts=counts, kernel_names=kernels, kernels_per_update=_device_kernels(counts) / updates)
     return out
@@ -193,7 +193,7 @@ def training(config: RunConfig, label: str, seeds: int, chunks: int, profile: bo
     state = trainer.init(*sweep_lib.init_inputs(trainer, sweep))
     state, _ = trainer.warmup(state)
     t0 = time.perf_counter()
-    learn = trainer.learn_chunk.lower(state, jnp.int32(0), jnp.int32(b.chunk_iters)).compile()
+    learn = xla_options.compile(trainer.learn_chunk, state, jnp.int32(0), jnp.int32(b.chunk_iters))
     compile_s = time.perf_counter() - t0
     state, m = learn(state, jnp.int32(0), jnp.int32(b.chunk_iters))
     jax.block_until_ready(m)

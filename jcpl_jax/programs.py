@@ -10,9 +10,9 @@ Programs (pure, vmapped over the runs of a sweep and sharded over the devices, j
 - `warmup(state) -> (state, (metrics, identification_loss))`: every warm-up iteration in one
   `lax.scan`, then the two-phase predictive fit of psi and D on the warm-up transitions
   (`identification_steps` gradient steps; traced away for methods that have none);
-- `learn_chunk(state, start, n) -> (state, metrics)`: `chunk_iters` learning iterations in one
-  `lax.scan`, of which the first `n` run (the last chunk may be shorter; the rest are skipped by a
-  `lax.cond` on the unbatched iteration index, so no second program is compiled).
+- `learn_chunk(state, start, n) -> (state, metrics)`: the first `n` of `chunk_iters` learning
+  iterations in one loop of dynamic length (the last chunk may be shorter without a second
+  program); metrics are `chunk_iters` long, 0 after the `n`th.
 The impure driver (`sweep.run_sweep`) owns progress, checkpoints and files; it only ever chunks
 the scan. `validate` checks a config before anything is written.
 """
@@ -33,7 +33,7 @@ from flax import struct
 
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import buffer as replay
-from jcpl_jax import envs, methods
+from jcpl_jax import envs, methods, xla_options
 from jcpl_jax.buffer import ReplayBuffer, Transition
 from jcpl_jax.config import RunConfig
 from jcpl_jax.contexts import ContextSet
@@ -162,7 +162,7 @@ class Trainer:
     def _compile(self, key: tuple, jitted, *args) -> concurrent.futures.Future:
         with self._lock:
             if key not in self._compiled:
-                self._compiled[key] = _COMPILER.submit(lambda: jitted.lower(*args).compile())
+                self._compiled[key] = _COMPILER.submit(lambda: xla_options.compile(jitted, *args))
             return self._compiled[key]
 
     def abstract_state(self, init_inputs) -> RunState:
@@ -321,15 +321,20 @@ class Trainer:
         return state.replace(agent=agent_state), IterationMetrics(*episodes, update)
 
     def _learn_chunk(self, state: RunState, start: jax.Array, n: jax.Array):
+        """The first `n` of `chunk_iters` iterations as one loop of dynamic length; the metrics of
+        the iterations not run stay 0. (Not a scan with a `lax.cond` per iteration: a conditional's
+        outputs never alias its operands, so XLA copied the whole state, ~90 buffers and the
+        replay, into each iteration's outputs: 18 of hidden's 122 kernels per update on an H100.)"""
         self.traces["learn_chunk"] += 1
         metrics_shape = jax.eval_shape(lambda s: self._learn_iteration(s, start)[1], state)
+        metrics = jax.tree.map(lambda x: jnp.zeros((self.budget.chunk_iters,) + x.shape, x.dtype), metrics_shape)
 
-        def body(state, i):
-            def skip(state):
-                return state, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), metrics_shape)
-            return jax.lax.cond(i < n, lambda s: self._learn_iteration(s, start + i), skip, state)
+        def body(i, carry):
+            state, metrics = carry
+            state, m = self._learn_iteration(state, start + i)
+            return state, jax.tree.map(lambda all_, x: all_.at[i].set(x), metrics, m)
 
-        return jax.lax.scan(body, state, jnp.arange(self.budget.chunk_iters))
+        return jax.lax.fori_loop(0, jnp.minimum(n, self.budget.chunk_iters), body, (state, metrics))
 
 
 # ---- checks of a config before anything runs --------------------------------------------------

@@ -66,9 +66,11 @@ def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
     _run(config, ["jcpl"], [1])  # a second sweep of the same shape reuses the programs
     assert trainer.budget.learn_iters > 3 * trainer.budget.chunk_iters
     assert trainer.traces == {"warmup": 1, "learn_chunk": 1}
-    # under vmap a batched predicate would have become a select of both branches
+    # under vmap a batched predicate would have become a select of both branches; and the actor
+    # step is the program's only cond: one around each iteration (to skip the last chunk's tail)
+    # made XLA copy the whole state every iteration
     jaxpr = str(jax.make_jaxpr(trainer.learn_chunk)(result.state, np.int32(0), np.int32(1)))
-    assert jaxpr.count("cond[") >= 2
+    assert jaxpr.count("cond[") == 1 and jaxpr.count("while[") == 1, jaxpr.count("cond[")
 
 
 def test_episodes_and_curves_have_the_right_shape():
