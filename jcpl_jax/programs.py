@@ -322,9 +322,9 @@ class Trainer:
 
     def _learn_chunk(self, state: RunState, start: jax.Array, n: jax.Array):
         """The first `n` of `chunk_iters` iterations as one loop of dynamic length; the metrics of
-        the iterations not run stay 0. (Not a scan with a `lax.cond` per iteration: a conditional's
-        outputs never alias its operands, so XLA copied the whole state, ~90 buffers and the
-        replay, into each iteration's outputs: 18 of hidden's 122 kernels per update on an H100.)"""
+        the iterations not run stay 0. (Not a scan with a `lax.cond` around each iteration: on an
+        H100 that cost hidden 9% and jcpl 8% of their updates/s at 10 runs, for ~1.4 kernels per
+        update; most likely the predicate's trip to the host that a GPU conditional waits for.)"""
         self.traces["learn_chunk"] += 1
         metrics_shape = jax.eval_shape(lambda s: self._learn_iteration(s, start)[1], state)
         metrics = jax.tree.map(lambda x: jnp.zeros((self.budget.chunk_iters,) + x.shape, x.dtype), metrics_shape)
