@@ -14,7 +14,7 @@ Programs (pure, vmapped over the runs of a sweep and sharded over the devices, j
   iterations in one loop of dynamic length (the last chunk may be shorter without a second
   program); metrics are `chunk_iters` long, 0 after the `n`th.
 The impure driver (`sweep.run_sweep`) owns progress, checkpoints and files; it only ever chunks
-the scan. `validate` checks a config before anything is written.
+the learning loop. `validate` checks a config before anything is written.
 """
 
 from __future__ import annotations

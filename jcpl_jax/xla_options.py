@@ -2,9 +2,9 @@
 
 - CPU: XLA's YNNPACK fusions off (`xla_cpu_experimental_ynn_fusion_type` empty). One run's update
   is a chain of small matmuls (batch 256, 256-wide MLPs, an 8-4 encoder); with those fusions, JAX
-  0.10.2's default, `python -m jcpl_jax.train --env pendulum` took 202 s and 175 s on the 2-core
-  machine, without them 176 s and 146 s (alternating pairs, 2026-12-13; experiments/PERF_NOTES.md).
-- GPU: XLA's defaults. Command buffers around the scanned loop (`WHILE`) measured slower on an
+  0.10.2's default, `python -m jcpl_jax.train --env pendulum` took 171 s twice on the 2-core
+  machine, with these options 152 s and 157 s (alternating pairs, 2026-12-13; PERF_NOTES.md).
+- GPU: XLA's defaults. Command buffers around the learning loop (`WHILE`) measured slower on an
   H100 (PERF_NOTES, fifth session).
 
 An XLA that does not know an option keeps its defaults (probed once per backend), and
@@ -30,9 +30,9 @@ def _supported(backend: str) -> bool:
     return True
 
 
-def compiler_options(backend: str | None = None) -> dict | None:
-    """The options for programs of `backend` (default: JAX's default backend), or None."""
-    backend = backend or jax.default_backend()
+def compiler_options() -> dict | None:
+    """The options for programs of JAX's default backend, or None."""
+    backend = jax.default_backend()
     if os.environ.get("JCPL_XLA_DEFAULTS") == "1" or backend not in _OPTIONS or not _supported(backend):
         return None
     return dict(_OPTIONS[backend])

@@ -68,9 +68,26 @@ def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
     assert trainer.traces == {"warmup": 1, "learn_chunk": 1}
     # under vmap a batched predicate would have become a select of both branches; and the actor
     # step is the program's only cond: one around each iteration (to skip the last chunk's tail)
-    # made XLA copy the whole state every iteration
+    # cost 8-9% of the updates/s on an H100
     jaxpr = str(jax.make_jaxpr(trainer.learn_chunk)(result.state, np.int32(0), np.int32(1)))
     assert jaxpr.count("cond[") == 1 and jaxpr.count("while[") == 1, jaxpr.count("cond[")
+
+
+def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
+    """xla_options: the trainer's compile path turns XLA's YNNPACK fusions off on the CPU (measured
+    faster), and JCPL_XLA_DEFAULTS=1 gives XLA's defaults back."""
+    from jcpl_jax import xla_options
+
+    f = jax.jit(lambda a, b: jax.nn.relu(a @ b + 1.0))
+    a = np.ones((256, 256), np.float32)
+    assert xla_options.compiler_options() == {"xla_cpu_experimental_ynn_fusion_type": ""}
+    assert "__ynn_fusion" not in xla_options.compile(f, a, a).as_text()  # the fusion kind, not this test's name
+    trainer, _, _ = _run(TINY, ["hidden"], [0])  # the programs a sweep runs compile the same way
+    learn = [f.result() for key, f in trainer._compiled.items() if key[0] == "learn_chunk"]
+    assert learn and all("__ynn_fusion" not in c.as_text() for c in learn)
+    monkeypatch.setenv("JCPL_XLA_DEFAULTS", "1")
+    assert xla_options.compiler_options() is None
+    assert "__ynn_fusion" in xla_options.compile(f, a, a).as_text()
 
 
 def test_episodes_and_curves_have_the_right_shape():
