@@ -1,17 +1,25 @@
 """Replay partitioned by training context: pure functions over a `ReplayBuffer` pytree.
 
-Layout: every field of `data` is shaped `[K, capacity, ...]`, partition k holding the transitions
-of training context k, written as a ring. `position[k]` is the next slot to write and `count[k]`
-the filled slots, which are always `[0, count[k])`.
+Layout: one float32 array `rows` shaped `[K, capacity, width]`, partition k holding the transitions
+of training context k, written as a ring; each transition is packed into one row, fields in the
+order of `ReplayBuffer.layout` (s, a, s' first and adjacent: a context list's encoder input is one
+slice of the rows). `position[k]` is the next slot to write and `count[k]` the filled slots, which
+are always `[0, count[k])`.
 
+- `add`: one scatter of packed rows.
 - `sample`: uniform over all stored transitions (a partition with probability count/total, then
   a slot): one index draw, one gather.
 - `sample_context`: h transitions of a given partition per batch element (Algorithm 1's context
   lists), uniform with replacement: one gather of shape [B, h].
-No Python loops, no host round-trips, static shapes; vmap over seeds from outside.
+One packed row instead of a field each: on a GPU each gather or scatter is a kernel launch of
+its own, and an update is launch-bound (experiments/PERF_NOTES.md). Fields are float32 or bool,
+both exact in float32. No Python loops, no host round-trips, static shapes; vmap over seeds from
+outside.
 """
 
 from __future__ import annotations
+
+import math
 
 import chex
 import jax
@@ -31,11 +39,17 @@ class Transition:
     context: jax.Array  # (...,) the context value the transition was collected in
 
 
+# Packing order: s, a, s' adjacent (the encoder's input), then the rest.
+_ORDER = ("obs", "action", "next_obs", "reward", "terminated", "context")
+_EXACT = ("float32", "bool")  # dtypes a float32 row holds exactly
+
+
 @struct.dataclass
 class ReplayBuffer:
-    data: Transition  # fields [K, capacity, ...]
+    rows: jax.Array  # (K, capacity, width) float32, one packed transition per slot
     position: jax.Array  # (K,) int32, next slot to write
     count: jax.Array  # (K,) int32, filled slots
+    layout: tuple = struct.field(pytree_node=False)  # ((field, shape, dtype name), ...) in packing order
 
     @property
     def num_partitions(self) -> int:
@@ -43,15 +57,46 @@ class ReplayBuffer:
 
     @property
     def capacity(self) -> int:
-        return self.data.reward.shape[1]
+        return self.rows.shape[-2]
+
+    @property
+    def data(self) -> Transition:
+        """Every slot unpacked: fields [K, capacity, ...] (empty slots are zeros)."""
+        return unpack(self.layout, self.rows)
+
+
+def pack(layout: tuple, t: Transition) -> jax.Array:
+    """Transitions (fields (..., *shape)) -> rows (..., width) float32."""
+    parts = []
+    for name, shape, _ in layout:
+        x = jnp.asarray(getattr(t, name))
+        parts.append(x.reshape(x.shape[:x.ndim - len(shape)] + (-1,)).astype(jnp.float32))
+    return jnp.concatenate(parts, -1)
+
+
+def unpack(layout: tuple, rows: jax.Array) -> Transition:
+    """Rows (..., width) -> transitions (fields (..., *shape)), each field back in its dtype."""
+    fields, at = {}, 0
+    for name, shape, dtype in layout:
+        n = math.prod(shape)
+        x = rows[..., at:at + n].reshape(rows.shape[:-1] + shape)
+        fields[name] = x != 0 if dtype == "bool" else x.astype(dtype)
+        at += n
+    return Transition(**fields)
 
 
 def init(example: Transition, num_partitions: int, capacity: int) -> ReplayBuffer:
     """An empty buffer of `num_partitions` x `capacity` slots shaped like one `example` transition."""
-    data = jax.tree.map(
-        lambda x: jnp.zeros((num_partitions, capacity) + jnp.shape(x), jnp.asarray(x).dtype), example)
+    layout = []
+    for name in _ORDER:
+        x = jnp.asarray(getattr(example, name))
+        if x.dtype.name not in _EXACT:
+            raise ValueError(f"replay fields must be float32 or bool, got {name} of dtype {x.dtype.name}")
+        layout.append((name, tuple(x.shape), x.dtype.name))
+    width = sum(math.prod(shape) for _, shape, _ in layout)
     zeros = jnp.zeros((num_partitions,), jnp.int32)
-    return ReplayBuffer(data=data, position=zeros, count=zeros)
+    return ReplayBuffer(rows=jnp.zeros((num_partitions, capacity, width), jnp.float32), position=zeros,
+                        count=zeros, layout=tuple(layout))
 
 
 def add(buffer: ReplayBuffer, batch: Transition, partition: jax.Array) -> ReplayBuffer:
@@ -61,14 +106,17 @@ def add(buffer: ReplayBuffer, batch: Transition, partition: jax.Array) -> Replay
     """
     n = partition.shape[0]
     chex.assert_tree_shape_prefix(batch, (n,))
-    chex.assert_trees_all_equal_dtypes(batch, jax.tree.map(lambda x: x[0, 0], buffer.data))
+    for name, shape, dtype in buffer.layout:
+        x = getattr(batch, name)
+        if x.dtype.name != dtype or x.shape[1:] != shape:
+            raise ValueError(f"replay.add: {name} is {x.dtype.name}{list(x.shape[1:])} per transition, "
+                             f"the buffer holds {dtype}{list(shape)}")
     one_hot = jax.nn.one_hot(partition, buffer.num_partitions, dtype=jnp.int32)  # (N, K)
     rank = jnp.sum((jnp.cumsum(one_hot, 0) - one_hot) * one_hot, 1)  # earlier items of same partition
     slot = (buffer.position[partition] + rank) % buffer.capacity
-    data = jax.tree.map(lambda d, x: d.at[partition, slot].set(x), buffer.data, batch)
     added = jnp.sum(one_hot, 0)
-    return ReplayBuffer(
-        data=data,
+    return buffer.replace(
+        rows=buffer.rows.at[partition, slot].set(pack(buffer.layout, batch)),
         position=(buffer.position + added) % buffer.capacity,
         count=jnp.minimum(buffer.count + added, buffer.capacity),
     )
@@ -80,7 +128,7 @@ def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> tuple[Trans
     flat = jax.random.randint(key, (batch_size,), 0, ends[-1])
     partition = jnp.searchsorted(ends, flat, side="right").astype(jnp.int32)
     slot = flat - (ends[partition] - buffer.count[partition])
-    return jax.tree.map(lambda d: d[partition, slot], buffer.data), partition
+    return unpack(buffer.layout, buffer.rows[partition, slot]), partition
 
 
 def sample_context(
@@ -95,5 +143,4 @@ def sample_context(
     count = buffer.count[partition]  # (B,)
     u = jax.random.uniform(key, partition.shape + (list_size,))
     slot = jnp.minimum((u * count[:, None]).astype(jnp.int32), jnp.maximum(count[:, None] - 1, 0))
-    lists = jax.tree.map(lambda d: d[partition[:, None], slot], buffer.data)
-    return lists, count > 0
+    return unpack(buffer.layout, buffer.rows[partition[:, None], slot]), count > 0

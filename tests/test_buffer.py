@@ -91,7 +91,7 @@ def test_several_items_per_partition_in_one_add():
 def test_add_checks_dtypes_at_trace_time():
     buf = replay.init(_example(), 1, 4)
     bad = _items([1], [0]).replace(terminated=jnp.zeros((1,), jnp.float32))
-    with pytest.raises(AssertionError):
+    with pytest.raises(ValueError, match="terminated is float32"):
         replay.add(buf, bad, jnp.zeros((1,), jnp.int32))
 
 
@@ -123,3 +123,22 @@ def test_vmappable_over_seeds():
     batch, part = jax.vmap(lambda b, k: replay.sample(b, k, 7))(bufs, keys)
     assert batch.obs.shape == (3, 7, 2) and part.shape == (3, 7)
     assert not np.array_equal(np.asarray(batch.reward[0]), np.asarray(batch.reward[1]))
+
+
+def test_rows_pack_s_a_s_next_adjacent_and_unpack_exactly():
+    """One packed row per transition: s, a, s' are its first columns (the encoder's input is one
+    slice), and every field comes back with its dtype and value."""
+    buf = _fill([3], capacity=4)
+    assert buf.rows.shape == (1, 4, 2 + 1 + 2 + 3) and buf.rows.dtype == jnp.float32
+    ids = np.arange(3) + 1.0
+    np.testing.assert_array_equal(np.asarray(buf.rows[0, :3, :5]),
+                                  np.stack([ids, ids, ids, ids, -ids], -1))  # obs, action, next_obs
+    t = replay.unpack(buf.layout, buf.rows[0, :3])
+    assert t.terminated.dtype == jnp.bool_ and t.obs.shape == (3, 2) and t.reward.shape == (3,)
+    np.testing.assert_array_equal(np.asarray(t.next_obs), np.stack([ids, -ids], -1))
+    assert not bool(t.terminated.any())
+
+
+def test_init_rejects_a_field_a_float32_row_cannot_hold():
+    with pytest.raises(ValueError, match="context of dtype int32"):
+        replay.init(_example().replace(context=jnp.int32(0)), 1, 4)
