@@ -1,10 +1,14 @@
-"""Are the CIs calibrated? The same (method, seed) runs trained in two different sweeps are
-replicates: the same keys, but other batch sizes, so other floating-point reductions on the GPU,
-which RL amplifies into other trajectories. Calibrated 95% CIs of two replicates overlap almost
-always; this prints, per env and method, the raw-return IQM of each with the paper's CI (seeds x
-episodes as runs) and the seed-level CI (per-seed means as runs), and whether they overlap.
+"""Are the CIs calibrated? The same (method, seed) runs trained twice (in two sweeps of other batch
+sizes, or on two GPU models) are replicates: the same keys, but other floating-point reductions,
+which RL amplifies into other trajectories. Per env and method this prints the raw-return IQM of
+each and three 95% CIs of the first: the paper's (seeds x episodes as runs, stratified), the
+seed-level one of rliable's stratified bootstrap (each context's seeds redrawn on their own) and
+the agent-level one (whole agents redrawn, `metrics.iqm_intervals(resample="agents")`), with
+whether the second's IQM falls inside each, and whether the two replicates' CIs overlap. For a
+calibrated CI the replicate's point falls inside ~83% of the time (two independent estimates of
+equal spread: P(|Z1 - Z2| < 1.96) for Z1 - Z2 ~ N(0, 2)), and the CIs overlap ~99%.
 
-    python experiments/replicate_cis.py results/paper results/ablations
+    python experiments/replicate_cis.py results/paper results/paper-h200
 """
 
 import argparse
@@ -18,11 +22,15 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from jcpl_jax import envs, metrics, report  # noqa: E402
 
 
+KINDS = ("paper", "seed, stratified", "seed, agents")
+
+
 def intervals(returns: np.ndarray) -> tuple:
-    """Raw-return IQM over all eval contexts: (paper CI, seed-level CI), each (point, low, high)."""
+    """Raw-return IQM over all eval contexts with each CI of KINDS, each (point, low, high)."""
     every = {"all": np.ones(returns.shape[1], bool)}
-    return tuple(metrics.iqm_intervals({"m": matrix}, every)["m"]["all"]
-                 for matrix in (metrics.score_matrix(returns), metrics.seed_matrix(returns)))
+    ci = lambda matrix, resample: metrics.iqm_intervals({"m": matrix}, every, resample=resample)["m"]["all"]
+    return (ci(metrics.score_matrix(returns), "runs"), ci(metrics.seed_matrix(returns), "runs"),
+            ci(metrics.seed_matrix(returns), "agents"))
 
 
 def main() -> int:
@@ -34,20 +42,24 @@ def main() -> int:
                                               for r in (args.first, args.second))]
     if not common:
         sys.exit(f"no env has finished sweeps under both {args.first} and {args.second}")
-    print("| env | method | first, paper CI | second, paper CI | overlap | first, seed-level CI | "
-          "second, seed-level CI | overlap |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
-    overlaps, total = np.zeros(2, int), 0
-    fmt = lambda v: f"{v[0]:.1f} [{v[1]:.1f}, {v[2]:.1f}]"
+    print("| env | method | " + " | ".join(f"{k}: first [CI] | second" for k in KINDS) + " |")
+    print("| --- | --- |" + " --- | --- |" * len(KINDS))
+    inside, overlap, total = np.zeros(len(KINDS), int), np.zeros(len(KINDS), int), 0
     for env in common:
         a, b = (report.load_env(os.path.join(r, env)) for r in (args.first, args.second))
         for method in [m for m in a["returns"] if m in b["returns"]]:
-            (pa, sa), (pb, sb) = intervals(a["returns"][method]), intervals(b["returns"][method])
-            ok = [not (x[2] < y[1] or y[2] < x[1]) for x, y in ((pa, pb), (sa, sb))]
-            overlaps += ok
+            first, second = intervals(a["returns"][method]), intervals(b["returns"][method])
+            hits = [x[1] <= y[0] <= x[2] for x, y in zip(first, second)]  # each kind's own point
+            inside += hits
+            overlap += [not (x[2] < y[1] or y[2] < x[1]) for x, y in zip(first, second)]
             total += 1
-            flags = ["yes" if o else "**no**" for o in ok]
-            print(f"| {env} | {method} | {fmt(pa)} | {fmt(pb)} | {flags[0]} | {fmt(sa)} | {fmt(sb)} | {flags[1]} |")
-    print(f"\nreplicate CIs that overlap: paper's {overlaps[0]}/{total}, seed-level {overlaps[1]}/{total}")
+            cells = " | ".join(f"{x[0]:.1f} [{x[1]:.1f}, {x[2]:.1f}] | {y[0]:.1f}{'' if h else ' **out**'}"
+                               for x, y, h in zip(first, second, hits))
+            print(f"| {env} | {method} | {cells} |")
+    print(f"\nsecond's IQM inside the first's CI (calibrated: ~83%): "
+          + ", ".join(f"{k} {i}/{total}" for k, i in zip(KINDS, inside)))
+    print("the two replicates' CIs overlap (calibrated: ~99%): "
+          + ", ".join(f"{k} {o}/{total}" for k, o in zip(KINDS, overlap)))
     return 0
 
 

@@ -19,9 +19,12 @@ LATENT_PROTOCOLS = ("episode-end", "authors")
 
 
 def _forest(seed: int, n_estimators: int):
+    """One thread: with several, sklearn sums the trees' predictions in the order the threads finish
+    (an MSE that changes in its last bits between runs), and on forests of a few hundred rows the
+    threads cost more than they save (0.097 s a fit on one thread, 0.134 s on two, 2-core CPU)."""
     from sklearn.ensemble import RandomForestRegressor
 
-    return RandomForestRegressor(n_estimators=n_estimators, random_state=seed, n_jobs=-1)
+    return RandomForestRegressor(n_estimators=n_estimators, random_state=seed, n_jobs=1)
 
 
 def _mse_per_seed(xs, ys, make_cv, seed: int, n_estimators: int) -> np.ndarray:

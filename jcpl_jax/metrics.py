@@ -7,8 +7,13 @@ contexts. The stratified bootstrap resamples runs within each context.
 
 The paper's N = 200 treats the 20 episodes of one trained agent as independent runs. They are not:
 they share the agent, so that CI measures the episodes' noise, not the seeds'. `seed_matrix`
-gives the seed-level alternative, [seeds, C] of per-seed mean scores, whose bootstrap resamples
-trained agents (N = 10): wider intervals, the ones to trust when comparing methods.
+gives the seed-level alternative, [seeds, C] of per-seed mean scores, and its bootstrap
+(`resample="agents"`) draws whole trained agents (N = 10), each with its scores on every context:
+one agent is scored on all contexts, so its scores correlate across them, and rliable's
+stratified bootstrap, which redraws every context's runs independently, averages that correlation
+away: too narrow where agents differ across the board. (RESULTS.md, "Replicates": the grid rerun
+on another GPU model had its seed-level raw-return IQM inside 14 of 20 stratified CIs and 15 of 20
+agent-level ones, where calibrated CIs would hold ~17: both optimistic at 10 seeds.)
 
 Training metrics arrive per iteration, shaped [runs, iterations, ...]; iteration t ends at env
 step (t + 1) * N. Curves average them over windows of `log_every` env steps.
@@ -80,24 +85,35 @@ def degenerate(random_mean: np.ndarray, default_mean: np.ndarray,
 
 
 def iqm(scores: np.ndarray) -> float:
-    """Interquartile mean of all entries (rliable's `aggregate_iqm`: 25% trimmed mean)."""
-    from rliable import metrics as rl_metrics
+    """Interquartile mean of all entries: the value of rliable's `aggregate_iqm` (scipy's
+    `trim_mean(scores, 0.25, axis=None)`: the same partition and mean) for finite scores, without
+    scipy's per-call argument handling, whose ~0.2 ms times 2000 bootstrap reps per method and
+    subset was most of an env's measures."""
+    a = np.ravel(np.asarray(scores, np.float64))
+    low = int(0.25 * a.size)
+    return float(np.mean(np.partition(a, (low, a.size - low - 1))[low:a.size - low]))
 
-    return float(rl_metrics.aggregate_iqm(np.asarray(scores, np.float64)))
+
+RESAMPLING = ("runs", "agents")
 
 
-def iqm_intervals(score_dict: dict[str, np.ndarray], subsets: dict[str, np.ndarray],
-                  reps: int = 2000, seed: int = 0) -> dict[str, dict[str, tuple[float, float, float]]]:
-    """IQM and its 95% stratified-bootstrap CI, per method and context subset.
+def iqm_intervals(score_dict: dict[str, np.ndarray], subsets: dict[str, np.ndarray], reps: int = 2000,
+                  seed: int = 0, resample: str = "runs") -> dict[str, dict[str, tuple[float, float, float]]]:
+    """IQM and its 95% percentile-bootstrap CI, per method and context subset.
 
     score_dict: method -> [N, C] (normalised) scores; subsets: name -> [C] bool mask. Returns
     method -> subset -> (point, low, high). Contexts with NaN scores are left out of each subset.
+    resample: "runs", rliable's stratified bootstrap (each context's N runs redrawn on their own:
+    the paper's protocol, right where a context's runs are independent of the other contexts');
+    "agents", whole rows redrawn (arch's IID bootstrap): a row is one trained agent's scores on
+    every context, which are not independent (see the module docstring).
     """
     from rliable import library as rly
-    from rliable import metrics as rl_metrics
 
+    if resample not in RESAMPLING:
+        raise ValueError(f"unknown resampling {resample!r}; valid: {', '.join(RESAMPLING)}")
     out: dict[str, dict[str, tuple[float, float, float]]] = {m: {} for m in score_dict}
-    aggregate = lambda x: np.array([rl_metrics.aggregate_iqm(x)])
+    aggregate = lambda x: np.array([iqm(x)])
     for name, mask in subsets.items():
         sub = {}
         for method, scores in score_dict.items():
@@ -106,7 +122,11 @@ def iqm_intervals(score_dict: dict[str, np.ndarray], subsets: dict[str, np.ndarr
                 sub[method] = scores[:, keep]
         if not sub:
             continue
-        points, cis = _seeded(seed, rly.get_interval_estimates, sub, aggregate, reps=reps)
+        if resample == "runs":
+            points, cis = _seeded(seed, rly.get_interval_estimates, sub, aggregate, reps=reps)
+        else:
+            points = {m: aggregate(x) for m, x in sub.items()}
+            cis = {m: _agent_interval(x, aggregate, reps, seed) for m, x in sub.items()}
         for method in sub:
             out[method][name] = (float(points[method][0]), float(cis[method][0, 0]), float(cis[method][1, 0]))
     return out
@@ -125,6 +145,14 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, re
     finite = {m: s[:, np.all(np.isfinite(s), 0)] for m, s in score_dict.items()}
     profile = lambda scores: np.mean(scores[..., None] > taus, axis=tuple(range(scores.ndim)))
     return _seeded(seed, rly.get_interval_estimates, finite, profile, reps=reps)
+
+
+def _agent_interval(scores: np.ndarray, aggregate, reps: int, seed: int) -> np.ndarray:
+    """[2, 1] 95% percentile CI of `aggregate` over bootstrap draws of whole rows of `scores` [N, C]."""
+    from arch.bootstrap import IIDBootstrap
+
+    return IIDBootstrap(scores, seed=np.random.default_rng(seed)).conf_int(
+        aggregate, reps=reps, method="percentile", size=0.95)
 
 
 def _seeded(seed: int, fn, *args, **kwargs):

@@ -102,12 +102,14 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
         "random_mean": rand.tolist(),
         "default_mean": default.tolist(),
         "iqm": metrics.iqm_intervals(normalised, subsets, reps=reps),  # the paper's protocol: seeds x episodes
-        "iqm_seed": metrics.iqm_intervals(per_seed, subsets, reps=reps),  # seed level: per-seed means as runs
+        # seed level: per-seed means, whole agents resampled (`metrics.iqm_intervals`, resample="agents")
+        "iqm_seed": metrics.iqm_intervals(per_seed, subsets, reps=reps, resample="agents"),
         # raw returns, no normalisation (every context kept): the verdicts without the references
         "iqm_raw": metrics.iqm_intervals({l: metrics.score_matrix(r) for l, r in d["returns"].items()},
                                          subsets, reps=reps),
         "iqm_raw_seed": metrics.iqm_intervals({l: metrics.seed_matrix(r) for l, r in d["returns"].items()},
-                                              subsets, reps=reps),
+                                              subsets, reps=reps, resample="agents"),
+        "seed_level_resampling": "agents",
         "auc": {l: {"mean": _nanmean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
         "latent_protocol": latent_protocol,
@@ -201,11 +203,13 @@ def table1(summaries: list[dict]) -> str:
 TABLE2_KINDS = {  # summary key -> title
     "iqm": "**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI over seeds x episodes] "
            "(1 = default agent, 0 = random; degenerate contexts left out).",
-    "iqm_seed": "**Table 2 (seed level).** IQM of per-seed mean normalised scores [95% stratified-bootstrap CI "
-                "over seeds] (1 = default agent, 0 = random; degenerate contexts left out).",
+    "iqm_seed": "**Table 2 (seed level).** IQM of per-seed mean normalised scores [95% bootstrap CI over "
+                "trained agents, each resampled with its scores on every context] (1 = default agent, "
+                "0 = random; degenerate contexts left out).",
     "iqm_raw": "**Table 2 (raw returns).** IQM of raw zero-shot returns, no normalisation, every eval context "
                "[95% CI over seeds x episodes].",
-    "iqm_raw_seed": "**Table 2 (raw returns, seed level).** IQM of per-seed mean raw returns [95% CI over seeds].",
+    "iqm_raw_seed": "**Table 2 (raw returns, seed level).** IQM of per-seed mean raw returns [95% CI over "
+                    "trained agents].",
 }
 
 

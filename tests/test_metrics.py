@@ -13,6 +13,24 @@ def test_iqm_matches_a_trimmed_mean():
     assert metrics.iqm(np.arange(8.0)) == pytest.approx(np.mean([2, 3, 4, 5]))
 
 
+def test_iqm_is_rliables_aggregate_iqm_bitwise():
+    """`iqm` replaces rliable's `aggregate_iqm` inside the bootstrap for speed: it must return the
+    same float, to the bit, for every shape (odd sizes, ties, 25% cuts that round down) and so give
+    the same intervals as rliable's own function."""
+    from rliable import metrics as rl_metrics
+
+    rng = np.random.default_rng(4)
+    for shape in [(1, 1), (3, 1), (7, 3), (10, 11), (200, 10), (13, 5)]:
+        for x in (rng.normal(size=shape), rng.integers(0, 3, size=shape).astype(float)):
+            assert metrics.iqm(x) == float(rl_metrics.aggregate_iqm(x))
+    x = rng.normal(size=(20, 6))
+    ours = metrics.iqm_intervals({"m": x}, {"all": np.ones(6, bool)}, reps=300, seed=5)["m"]["all"]
+    with pytest.MonkeyPatch.context() as mp:  # the same bootstrap through rliable's own aggregate
+        mp.setattr(metrics, "iqm", lambda s: float(rl_metrics.aggregate_iqm(s)))
+        theirs = metrics.iqm_intervals({"m": x}, {"all": np.ones(6, bool)}, reps=300, seed=5)["m"]["all"]
+    assert ours == theirs
+
+
 def test_ci_contains_the_point_estimate_and_subsets_are_respected():
     rng = np.random.default_rng(1)
     x = rng.normal(size=(200, 6)) + np.arange(6)  # contexts of increasing score
@@ -227,3 +245,23 @@ def test_latent_mse_under_both_protocols():
     # the authors' Pendulum mislabel: CartPole's tau values as targets give an MSE of their scale
     taus = np.array([0.002, 0.003, 0.006, 0.009, 0.015])
     assert analysis.latent_mse_authors(steps, taus).max() < taus.var() + 1e-9
+
+
+def test_agent_bootstrap_keeps_an_agents_contexts_together():
+    """Scores that share an agent effect across contexts (a good seed is good everywhere): redrawing
+    each context's agents independently averages the effect away, redrawing whole agents keeps it.
+    Same point estimate; the agent-level CI is the wider one, and it is seeded."""
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(10, 1)) + 0.1 * rng.normal(size=(10, 8))  # [agents, contexts]
+    every = {"all": np.ones(8, bool)}
+    runs = metrics.iqm_intervals({"m": x}, every, reps=1000, resample="runs")["m"]["all"]
+    agents = metrics.iqm_intervals({"m": x}, every, reps=1000, resample="agents")["m"]["all"]
+    assert runs[0] == agents[0] == metrics.iqm(x)
+    assert agents[1] < agents[0] < agents[2]
+    assert (agents[2] - agents[1]) > 2 * (runs[2] - runs[1])
+    again = metrics.iqm_intervals({"m": x}, every, reps=1000, resample="agents")["m"]["all"]
+    assert again == agents
+    other = metrics.iqm_intervals({"m": x}, every, reps=1000, resample="agents", seed=1)["m"]["all"]
+    assert other != agents
+    with pytest.raises(ValueError, match="unknown resampling 'seeds'"):
+        metrics.iqm_intervals({"m": x}, every, resample="seeds")
