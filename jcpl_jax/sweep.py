@@ -229,6 +229,16 @@ class Resumed:
     learn_iters_done: int
 
 
+def restore_error(err: Exception, limit: int = 200) -> str:
+    """One short line for a checkpoint orbax could not restore (its messages can hold the whole
+    state tree); a state of another structure is named as what it most likely is."""
+    first = str(err).splitlines()[0] if str(err) else ""
+    if "Structure mismatch" in first or "not found in metadata" in first:
+        return (f"its state is structured differently from this version's, most likely written by an "
+                f"older jcpl_jax: {first[:limit]}{' ...' if len(first) > limit else ''}")
+    return f"{type(err).__name__}: {first[:limit]}{' ...' if len(first) > limit else ''}"
+
+
 def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer,
                        step: int | None = None) -> Resumed:
     """The newest readable checkpoint of `sweep` (falling back to the one before if the newest is
@@ -248,8 +258,7 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
                                                         abstract_records(trainer, sweep.runs + sweep.padding))
             break
         except Exception as err:  # orbax raises many types for a damaged checkpoint
-            first = str(err).splitlines()[0] if str(err) else ""
-            errors.append(f"checkpoint {step} ({type(err).__name__}: {first})")
+            errors.append(f"checkpoint {step} ({restore_error(err)})")
     else:
         raise ValueError(f"no checkpoint in {checkpointer.directory} can be restored: {'; '.join(errors)}")
     for damaged in steps[:len(errors)]:  # newer than the one restored, and unreadable

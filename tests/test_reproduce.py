@@ -120,8 +120,29 @@ def test_results_md_sets_our_tables_beside_the_papers_with_a_verdict_per_claim(g
 
 def test_replicate_cis_of_a_grid_with_itself_always_overlap(grid, monkeypatch, capsys):
     out = _run_script("replicate_cis.py", [str(grid), str(grid)], monkeypatch, capsys)
-    assert out.strip().endswith("paper's 5/5, seed-level 5/5")
-    assert out.count("| pendulum |") == 5
+    inside, overlap = out.strip().splitlines()[-2:]
+    assert inside.endswith("paper 5/5, seed, stratified 5/5, seed, agents 5/5")
+    assert overlap.endswith("paper 5/5, seed, stratified 5/5, seed, agents 5/5")
+    assert out.count("| pendulum |") == 5 and "**out**" not in out
+
+
+def test_remeasure_recomputes_the_summaries_and_keeps_the_figures(grid, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(grid, copy)
+    path = copy / "pendulum" / "summary.json"
+    before = json.loads(path.read_text())
+    stale = {**before, "iqm_seed": {}, "iqm_raw_seed": {}}  # as if an older version had measured it
+    path.write_text(json.dumps(stale))
+    (copy / "summary.md").write_text("stale")
+    out = _run_script("remeasure.py", [str(copy)], monkeypatch, capsys)
+    assert out.strip() == f"{copy}: pendulum"
+    after = json.loads(path.read_text())
+    assert after["iqm_seed"] == before["iqm_seed"] and after["seed_level_resampling"] == "agents"
+    assert [os.path.basename(f) for f in after["figures"]] == [os.path.basename(f) for f in before["figures"]]
+    assert all(f.startswith(str(copy)) and os.path.exists(f) for f in after["figures"])
+    assert "| pendulum |" in (copy / "summary.md").read_text()
 
 
 def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypatch, capsys):
