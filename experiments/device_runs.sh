@@ -15,23 +15,24 @@
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
 #   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs
 #   seeds100-E  issue 15 item 4: 100 seeds on one classic env E (cartpole, pendulum, mountaincar)
-#   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs more
-#               than 10 min and a machine that keeps its checkpoints between calls)
+#   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
+#               calls on one warm machine: the second resumes from the checkpoints in runs/)
 set -u
 STAGE=${1:?stage: bench, controls, ablations, seeds100-ENV or budget10x-ENV}
 LIMIT=${LIMIT:-585}  # seconds the whole script may take
+ROOT=results         # where the grids write (budget10x: runs/)
 export JCPL_COMPILE_CACHE=/tmp/jcpl-xla-cache
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/device.txt"
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" | tee -a "$OUT/device.txt"
 left() { echo $(( LIMIT - SECONDS > 10 ? LIMIT - SECONDS : 10 )); }
 
-grid() {  # grid NAME ARGS...: one reproduce command into results/NAME, cut (SIGTERM: checkpoint, status) at the limit
+grid() {  # grid NAME ARGS...: one reproduce command into $ROOT/NAME, cut (SIGTERM: checkpoint, status) at the limit
   local name=$1; shift
   local file=${name//\//-}  # seeds100/cartpole -> seeds100-cartpole: $OUT holds no folders
-  ( time timeout -s TERM "$(left)" python3 -m jcpl_jax.reproduce --out "results/$name" "$@" ) \
-    > "$OUT/$file.log" 2>&1
+  ( time timeout -s TERM "$(left)" python3 -m jcpl_jax.reproduce --out "$ROOT/$name" "$@" ) \
+    >> "$OUT/$file.log" 2>&1
   grep -A40 "stage timings" "$OUT/$file.log"; tail -3 "$OUT/$file.log"
-  tar czf "$OUT/$file.tgz" --exclude=checkpoint "results/$name"
+  tar czf "$OUT/$file.tgz" --exclude=checkpoint "$ROOT/$name"
 }
 
 case "$STAGE" in
@@ -58,7 +59,8 @@ case "$STAGE" in
     grid ablations2 --ablations encoder-grad predictive-variant explicit-context ;;
   seeds100-*)
     grid "seeds100/${STAGE#seeds100-}" --envs "${STAGE#seeds100-}" --seeds 100 ;;
-  budget10x-*)
-    grid "budget10x/${STAGE#budget10x-}" --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
+  budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
+                # called again while the machine is warm resumes from the checkpoints (Ant needs two calls)
+    ROOT=runs grid "budget10x/${STAGE#budget10x-}" --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
   *) echo "unknown stage $STAGE" >&2; exit 2 ;;
 esac
