@@ -21,14 +21,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jcpl_jax import evaluation, programs  # noqa: E402
+from jcpl_jax import evaluation, programs, xla_options  # noqa: E402
 from jcpl_jax import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
 
 
 def _compile(fn, *args) -> float:
     t0 = time.perf_counter()
-    fn.lower(*args).compile()
+    xla_options.compile(fn, *args)  # with the options the real programs compile with
     return time.perf_counter() - t0
 
 
@@ -41,12 +41,14 @@ def program_times(config: RunConfig, labels: list[str], seeds: int, static: bool
     state = jax.eval_shape(trainer.init, *inputs)
     times["warmup"] = _compile(trainer.warmup, state)
     times["learn_chunk"] = _compile(trainer.learn_chunk, state, jnp.int32(0), jnp.int32(0))
-    evaluator = evaluation.make_evaluator(trainer.env, trainer.agent, config.eval_episodes,
-                                        config.encoder.context_list_size, static_method=trainer.static_method,
-                                        runs_axis=trainer.runs)
+    evaluator = jax.jit(evaluation.make_evaluator(trainer.env, trainer.agent, config.eval_episodes,
+                                                  config.encoder.context_list_size,
+                                                  static_method=trainer.static_method, runs_axis=trainer.runs))
     contexts = jnp.asarray(trainer.contexts.eval, jnp.float32)
-    keys = jax.ShapeDtypeStruct((sweep.runs + sweep.padding, 2), jnp.uint32)
-    times["evaluate"] = _compile(evaluator, state.agent.params, state.method, contexts, keys)
+    rows = sweep.runs + sweep.padding
+    keys = jax.ShapeDtypeStruct((rows, 2), jnp.uint32)
+    random = jax.ShapeDtypeStruct((rows,), jnp.bool_)  # rows that act at random (the reference)
+    times["evaluate"] = _compile(evaluator, state.agent.params, state.method, contexts, keys, random)
     return times
 
 

@@ -64,7 +64,7 @@ def make_episode(env, agent: agent_lib.AgentDef, list_size: int, static_method: 
         method = method if static is None else static
         uses_latent = not is_off(method.use_latent)
         k_reset, k_steps = jax.random.split(key)
-        state = env.reset(k_reset, context)
+        state = envs.reset_for_step(env, k_reset, context)
 
         def step(carry, xs):
             state, emb, emb_sum, latent, ret, info, alive = carry

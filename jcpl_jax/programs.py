@@ -214,7 +214,8 @@ class Trainer:
     def _init(self, method: Method, train_contexts: jax.Array, key: jax.Array) -> RunState:
         k_agent, k_env, k_run = jax.random.split(key, 3)
         contexts = train_contexts[self.partition]
-        env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.budget.num_envs), contexts)
+        env_state = jax.vmap(lambda k, c: envs.reset_for_step(self.env, k, c))(
+            jax.random.split(k_env, self.budget.num_envs), contexts)
         o = jnp.zeros((self.env.observation_size,), jnp.float32)
         example = Transition(obs=o, action=jnp.zeros((self.env.action_size,), jnp.float32),
                              reward=jnp.float32(0), next_obs=o, terminated=jnp.bool_(False),

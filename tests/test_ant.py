@@ -137,6 +137,28 @@ def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
         assert np.abs(ours - c_rollout(1.2 * mass / 10, qpos, qvel)).max() > 1e-3
 
 
+def test_reset_for_step_is_reset_as_the_step_sees_it(ant):
+    """The auto-reset's cheaper reset (kinematics, not the whole forward pass) starts episodes the
+    step cannot tell from `reset`'s: the same pytree, observation, and 5 steps (25 physics steps)
+    bitwise the same at masses 1, 10 and 100. Fields the step recomputes (contacts, accelerations)
+    may differ at the reset itself; where the full pass's qacc is not 0 they do."""
+    reset, cheap, step = jax.jit(ant.reset), jax.jit(ant.reset_for_step), jax.jit(ant.step)
+    actions = jax.random.uniform(jax.random.PRNGKey(9), (5, ant.action_size), minval=-1, maxval=1)
+    for i, mass in enumerate((1.0, 10.0, 100.0)):
+        c, key = jnp.float32(mass), jax.random.PRNGKey(i)
+        full, light = reset(key, c), cheap(key, c)
+        assert jax.tree.structure(full) == jax.tree.structure(light)
+        assert [x.shape for x in jax.tree.leaves(full)] == [x.shape for x in jax.tree.leaves(light)]
+        np.testing.assert_array_equal(light.obs, full.obs)
+        assert not np.array_equal(light.physics.qacc, full.physics.qacc)  # really the cheaper pass
+        for a in actions:
+            full, light = step(full, a, c), step(light, a, c)
+            for name, x, y in (("obs", full.obs, light.obs), ("reward", full.reward, light.reward),
+                               ("done", full.done, light.done), ("qacc", full.physics.qacc, light.physics.qacc),
+                               ("velocity", full.info["forward_velocity"], light.info["forward_velocity"])):
+                np.testing.assert_array_equal(y, x, err_msg=f"{name} at mass {mass}")
+
+
 def test_random_policy_scores_differently_at_masses_1_and_100(ant):
     """The context acts on what is scored: with today's model read relative to CARL's default, a
     light torso (c = 1) and a heavy one (c = 100) give the random policy different returns."""

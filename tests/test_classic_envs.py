@@ -159,6 +159,24 @@ def test_auto_reset_keeps_final_observation_and_bookkeeping():
     assert not np.allclose(state.obs, reached.obs)
 
 
+def test_auto_reset_restarts_from_reset_for_step_where_an_env_has_one():
+    """An env's cheaper `reset_for_step` (Ant's) is what the auto-reset starts new episodes from."""
+    base = envs.make("cartpole")
+
+    class Marked:  # cartpole whose auto-reset state is told apart by its return
+        def __getattr__(self, name):
+            return getattr(base, name)
+
+        def reset_for_step(self, key, context):
+            return base.reset(key, context).replace(episode_return=jnp.float32(-7.0))
+
+    ctx, key = jnp.float32(0.2), jax.random.PRNGKey(1)
+    state = base.reset(jax.random.PRNGKey(0), ctx).replace(time=jnp.int32(base.episode_length - 1))
+    follow, reached = envs.step_auto_reset(Marked(), state, jnp.array([1.0]), ctx, key)
+    assert bool(reached.done) and float(follow.episode_return) == -7.0
+    np.testing.assert_array_equal(follow.obs, base.reset(key, ctx).obs)
+
+
 def test_auto_reset_on_termination():
     env = envs.make("cartpole")
     ctx = jnp.float32(0.2)  # a coarse step: the pole falls within a few steps

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from jcpl_jax.envs.base import ContextualEnv, EnvState, step_auto_reset
+from jcpl_jax.envs.base import ContextualEnv, EnvState, reset_for_step, step_auto_reset
 
 
 def _ant(ant_mass: str) -> ContextualEnv:
@@ -73,4 +73,4 @@ def from_config(config) -> ContextualEnv:
 
 
 __all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_of", "from_config",
-           "make", "step_auto_reset"]
+           "make", "reset_for_step", "step_auto_reset"]

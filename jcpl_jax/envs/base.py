@@ -5,6 +5,8 @@ so one vmapped call steps instances of different contexts:
 
     state = env.reset(key, context)            # context: () float32, in the feature's unit
     state = env.step(state, action, context)   # action: (action_size,) in [-1, 1]
+    state = env.reset_for_step(key, context)   # optional: a cheaper reset for auto-reset that
+                                               # `step` cannot tell from `reset`
 
 `step` ends an episode in one of two ways, kept apart because SAC treats them differently:
 `terminated` (the MDP ended: no bootstrap) and `truncated` (the time limit `episode_length` was
@@ -89,6 +91,13 @@ class ContextualEnv(Protocol):
     def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState: ...
 
 
+def reset_for_step(env: ContextualEnv, key: jax.Array, context: jax.Array) -> EnvState:
+    """A new episode's first state, to be stepped: the env's `reset_for_step` where it has one (the
+    same state in everything `step` reads, computed more cheaply: Ant's skips an MJX forward
+    pass), else its `reset`."""
+    return getattr(env, "reset_for_step", env.reset)(key, context)
+
+
 def step_auto_reset(
     env: ContextualEnv, state: EnvState, action: jax.Array, context: jax.Array, key: jax.Array
 ) -> tuple[EnvState, EnvState]:
@@ -100,9 +109,10 @@ def step_auto_reset(
     `terminated` and `truncated`, and the finished episode's `episode_return` and length `time`.
 
     The reset is computed every step and selected with `where` (no `lax.cond`, which a vmapped
-    predicate would turn into both branches anyway).
+    predicate would turn into both branches anyway); an env whose reset costs much (Ant's MJX
+    forward pass) provides `reset_for_step`, the same state in everything `step` reads.
     """
     reached = env.step(state, action, context)
-    fresh = env.reset(key, context)
+    fresh = reset_for_step(env, key, context)
     follow = jax.tree.map(lambda f, r: jnp.where(reached.done, f, r), fresh, reached)
     return follow, reached
