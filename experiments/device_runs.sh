@@ -12,13 +12,16 @@
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
 #   cmdbuf      issue 14: the same benchmark at S = 10 under XLA's default command buffers, then with
 #               loops (WHILE) inside CUDA graphs: does the launch-bound update get faster?
+#   compileopts issue 14: cold compile seconds of Ant's programs under XLA's defaults and with GEMM
+#               autotuning off (--xla_gpu_autotune_level=0), then jcpl's update rate under each: does
+#               autotuning cost compile time that the small matmuls never pay back?
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
 #   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs
 #   seeds100-E  issue 15 item 4: 100 seeds on one classic env E (cartpole, pendulum, mountaincar)
 #   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
 #               calls on one warm machine: the second resumes from the checkpoints in runs/)
 set -u
-STAGE=${1:?stage: bench, controls, ablations, seeds100-ENV or budget10x-ENV}
+STAGE=${1:?stage: bench, cmdbuf, compileopts, controls, ablations, seeds100-ENV or budget10x-ENV}
 LIMIT=${LIMIT:-585}  # seconds the whole script may take
 ROOT=results         # where the grids write (budget10x: runs/)
 export JCPL_COMPILE_CACHE=/tmp/jcpl-xla-cache
@@ -51,6 +54,17 @@ case "$STAGE" in
         --updates 200 --chunks 1 --methods hidden jcpl --profile --no-env-ceiling --out "$OUT/cmdbuf-$tag.json" \
         >> "$OUT/cmdbuf-$tag.log" 2>&1
       grep -v warp "$OUT/cmdbuf-$tag.log" | grep -E "^\||ratio|ceiling" | head -48
+    done ;;
+  compileopts)
+    for flags in "" "--xla_gpu_autotune_level=0"; do
+      tag=${flags:+noautotune}; tag=${tag:-default}
+      echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 3 ))" python3 experiments/compile_times.py --envs ant \
+        --methods hidden --seeds 10 >> "$OUT/compile-$tag.log" 2>&1
+      grep -E "^\|" "$OUT/compile-$tag.log"
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
+        --updates 200 --chunks 1 --methods jcpl --no-env-ceiling --out "$OUT/bench-$tag.json" >> "$OUT/compile-$tag.log" 2>&1
+      grep -v warp "$OUT/compile-$tag.log" | grep -E "^\| (jcpl|hidden|bare)" | head -8
     done ;;
   controls)  # one process: ant-ignore-context compiles while the absolute-mass Ant trains; its physics never
              # reads the mass, so --ant-mass does not change it
