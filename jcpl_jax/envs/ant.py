@@ -124,6 +124,22 @@ def _torso_scaling(body: int) -> dict[str, np.ndarray]:
                 dof_m0=np.diag(m0), dof_mt=np.diag(mt), ancestors=ancestors)
 
 
+def _kinematics_init(sys, q: jax.Array, qd: jax.Array):
+    """brax.mjx.pipeline.init with `mjx.kinematics` for `mjx.forward`: the same pipeline state in
+    positions and orientations; velocities (xd) 0 and the rest as `mjx.make_data` leaves it."""
+    from brax.base import Motion, Transform
+    from brax.mjx.base import State as PipelineState
+    from brax.mjx.pipeline import _reformat_contact
+    from mujoco import mjx
+
+    data = mjx.kinematics(sys, mjx.make_data(sys).replace(qpos=q, qvel=qd))
+    contact = data._impl.contact if hasattr(data, "_impl") else data.contact  # as brax's step
+    zeros = jnp.zeros((sys.mj_model.nbody - 1, 3), jnp.float32)
+    return PipelineState(q=data.qpos, qd=data.qvel, x=Transform(pos=data.xpos[1:], rot=data.xquat[1:]),
+                         xd=Motion(vel=zeros, ang=zeros),
+                         **dict(data.__dict__, contact=_reformat_contact(sys, contact)))
+
+
 class Ant:
     """Brax `ant` (27-dim observation, 8 actions in [-1, 1]), 1000-step episodes."""
 
@@ -180,40 +196,28 @@ class Ant:
         return env
 
     def reset(self, key: jax.Array, context: jax.Array) -> EnvState:
-        s = self._brax_env(context).reset(key)
-        return initial_state(s.pipeline_state, s.obs, {"forward_velocity": jnp.zeros((), jnp.float32)})
+        return self._reset(self._brax_env(context), key)
 
     def reset_for_step(self, key: jax.Array, context: jax.Array) -> EnvState:
         """`reset(key, context)` as the next `step` sees it, for the auto-reset of every step.
 
-        The same initial qpos and qvel (brax's noise, same key), and MuJoCo's kinematics only
-        (positions and orientations: the normalised free-joint quaternion, the torso position
-        brax's velocity reward starts from) instead of the full forward pass a brax reset runs.
-        Everything else that pass computes (contacts, constraints, accelerations) is recomputed by
-        the step before it is read, and the solver's warm start is 0 in both, so every step from
-        this state is bitwise the one from `reset`'s (`tests/test_ant.py`). It keeps one of the two
-        MJX forward passes out of every env step: the auto-reset's, computed each step for every
-        instance and kept only where an episode ended.
+        Brax's own reset (the same noise, same key, same observation), with MuJoCo's kinematics
+        only (positions and orientations: the normalised free-joint quaternion, the torso position
+        brax's velocity reward starts from) in place of the full forward pass its `pipeline_init`
+        runs. Everything else that pass computes (contacts, constraints, accelerations) is
+        recomputed by the step before it is read, and the solver's warm start is 0 in both, so
+        every step from this state is bitwise the one from `reset`'s (`tests/test_ant.py`). It keeps
+        one of the two MJX forward passes out of every env step: the auto-reset's, computed each
+        step for every instance and kept only where an episode ended.
         """
-        from brax.base import Motion, Transform
-        from brax.mjx.base import State as PipelineState
-        from brax.mjx.pipeline import _reformat_contact
-        from mujoco import mjx
-
         brax_env = self._brax_env(context)
-        sys = brax_env.sys
-        _, k_q, k_qd = jax.random.split(key, 3)  # as brax's Ant.reset
-        low, hi = -brax_env._reset_noise_scale, brax_env._reset_noise_scale
-        q = sys.init_q + jax.random.uniform(k_q, (sys.q_size(),), minval=low, maxval=hi)
-        qd = hi * jax.random.normal(k_qd, (sys.qd_size(),))
-        data = mjx.kinematics(sys, mjx.make_data(sys).replace(qpos=q, qvel=qd))
-        contact = data._impl.contact if hasattr(data, "_impl") else data.contact  # as brax's step
-        fields = dict(data.__dict__, contact=_reformat_contact(sys, contact))
-        zeros = jnp.zeros((sys.mj_model.nbody - 1, 3), jnp.float32)
-        physics = PipelineState(q=data.qpos, qd=data.qvel, x=Transform(pos=data.xpos[1:], rot=data.xquat[1:]),
-                                xd=Motion(vel=zeros, ang=zeros), **fields)
-        obs = brax_env._get_obs(physics)
-        return initial_state(physics, obs, {"forward_velocity": jnp.zeros((), jnp.float32)})
+        brax_env.pipeline_init = functools.partial(_kinematics_init, brax_env.sys)  # shadows the method
+        return self._reset(brax_env, key)
+
+    @staticmethod
+    def _reset(brax_env, key: jax.Array) -> EnvState:
+        s = brax_env.reset(key)
+        return initial_state(s.pipeline_state, s.obs, {"forward_velocity": jnp.zeros((), jnp.float32)})
 
     def step(self, state: EnvState, action: jax.Array, context: jax.Array) -> EnvState:
         from brax.envs.base import State as BraxState
