@@ -126,6 +126,25 @@ def test_replicate_cis_of_a_grid_with_itself_always_overlap(grid, monkeypatch, c
     assert out.count("| pendulum |") == 5 and "**out**" not in out
 
 
+def test_ci_widths_on_all_seeds_are_the_summarys_and_one_seed_has_none(grid, monkeypatch, capsys):
+    import runpy
+    import sys
+
+    out = _run_script("ci_widths.py", [str(grid), "--seeds", "1", "2", "--bootstrap-reps", "200"], monkeypatch, capsys)
+    summary = json.load(open(grid / "pendulum" / "summary.json"))
+    rows = {line.split(" | ")[1]: line for line in out.splitlines() if line.startswith("| pendulum | ")}
+    assert sorted(rows) == sorted(summary["iqm_seed"])
+    for method, line in rows.items():
+        one, two = line.split(" | ")[2:4]
+        assert one.endswith("(0.000)")  # one agent: every resample is that agent
+        point, lo, hi = summary["iqm_seed"][method]["all"]  # the grid's own measure on its 2 seeds
+        assert two.startswith(f"{point:.3f} [{lo:.3f}, {hi:.3f}]")
+    assert "| jcpl beats predictive identification in IQM on pendulum (all eval contexts) | " in out
+    monkeypatch.setattr(sys, "argv", ["ci_widths.py", str(grid), "--seeds", "10"])
+    with pytest.raises(SystemExit, match="has 2 seeds per method, fewer than 10"):
+        runpy.run_path(os.path.join(HERE, "..", "experiments", "ci_widths.py"), run_name="__main__")
+
+
 def test_remeasure_recomputes_the_summaries_and_keeps_the_figures(grid, tmp_path, monkeypatch, capsys):
     import shutil
 

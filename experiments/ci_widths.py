@@ -1,0 +1,84 @@
+"""How much do more seeds narrow the CIs, and do the verdicts change? From one results root with many
+seeds per method (e.g. `reproduce --seeds 100`), each measure is recomputed on the first k seeds of
+every method, the default reference's included (so k = 10 is what a 10-seed grid of the same sweep
+would have reported): per env and method the seed-level IQM of normalised scores over all eval
+contexts with its 95% CI (whole agents resampled) and the CI's width at each k; then each of the
+paper's claims with its verdict at each k (`paper.claims`: paper CI, seed level, raw returns).
+
+    python experiments/ci_widths.py results/seeds100 --seeds 10 100
+"""
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from jcpl_jax import envs, metrics, paper, references, report, results  # noqa: E402
+
+
+def first_seeds(env_dir: str, k: int, reps: int) -> dict:
+    """The measures of `paper.claims` (iqm, iqm_seed, iqm_raw_seed, latent_mse) on each method's
+    first k seeds, normalised by the random reference and the default reference's first k seeds."""
+    d = report.load_env(env_dir)
+    have = min(r.shape[0] for r in d["returns"].values())
+    if k > have:
+        raise ValueError(f"{env_dir} has {have} seeds per method, fewer than {k}")
+    with np.load(references.path(env_dir, "default")) as f:
+        default = metrics.reference_mean(f["returns"][:k])
+    rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
+    every = {"all": np.ones(len(d["contexts"]), bool)}
+    returns = {l: r[:k] for l, r in d["returns"].items()}
+    norm = lambda m: metrics.normalise(m, rand, default)
+    old = results.read_json(os.path.join(env_dir, "summary.json"))
+    return {
+        "iqm": metrics.iqm_intervals({l: norm(metrics.score_matrix(r)) for l, r in returns.items()}, every, reps),
+        "iqm_seed": metrics.iqm_intervals({l: norm(metrics.seed_matrix(r)) for l, r in returns.items()}, every,
+                                          reps, resample="agents"),
+        "iqm_raw_seed": metrics.iqm_intervals({l: metrics.seed_matrix(r) for l, r in returns.items()}, every,
+                                              reps, resample="agents"),
+        "latent_mse": {l: {"per_seed": m["per_seed"][:k]} for l, m in old["latent_mse"].items()},
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("root", help="a results root written by python -m jcpl_jax.reproduce")
+    p.add_argument("--seeds", type=int, nargs="+", default=[10, 100], help="numbers of first seeds to compare")
+    p.add_argument("--bootstrap-reps", type=int, default=2000)
+    args = p.parse_args(argv)
+    if any(k < 1 for k in args.seeds):
+        sys.exit(f"--seeds must be positive, got {args.seeds}")
+    done = [e for e in envs.REGISTRY if os.path.exists(os.path.join(args.root, e, "summary.json"))]
+    if not done:
+        sys.exit(f"no finished env under {args.root}: make it with python -m jcpl_jax.reproduce --out {args.root}")
+    try:
+        at = {k: {e: first_seeds(os.path.join(args.root, e), k, args.bootstrap_reps) for e in done} for k in args.seeds}
+    except ValueError as e:
+        sys.exit(str(e))
+    ks = args.seeds
+    print("Seed-level IQM of normalised scores, all eval contexts [95% CI, whole agents resampled] (width)\n")
+    print("| env | method | " + " | ".join(f"{k} seeds" for k in ks) + f" | width {ks[0]} / width {ks[-1]} |")
+    print("| --- | --- |" + " --- |" * len(ks) + " ---: |")
+    for env in done:
+        for m in at[ks[0]][env]["iqm_seed"]:
+            cis = [at[k][env]["iqm_seed"][m].get("all") for k in ks]
+            if any(c is None for c in cis):
+                continue  # every context degenerate
+            widths = [c[2] - c[1] for c in cis]
+            ratio = f"{widths[0] / widths[-1]:.2f}" if widths[-1] > 0 else "-"
+            cells = " | ".join(f"{metrics.format_interval(c)} ({w:.3f})" for c, w in zip(cis, widths))
+            print(f"| {env} | {m} | {cells} | {ratio} |")
+    print(f"\n(Independent seeds narrow a CI by sqrt(k1 / k2): {np.sqrt(ks[-1] / ks[0]):.2f} from {ks[0]} to {ks[-1]}.)\n")
+    verdicts = {k: paper.claims(at[k]) for k in ks}
+    print("| claim | " + " | ".join(f"verdict at {k} seeds" for k in ks) + " |")
+    print("| --- |" + " --- |" * len(ks))
+    for i, (claim, _, _) in enumerate(verdicts[ks[0]]):
+        print(f"| {claim} | " + " | ".join(verdicts[k][i][1] for k in ks) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
