@@ -16,7 +16,8 @@
 #               autotuning off (--xla_gpu_autotune_level=0), then jcpl's update rate under each: does
 #               autotuning cost compile time that the small matmuls never pay back?
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
-#   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs
+#   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs (or in two calls:
+#               ablations-classic, ablations-ant)
 #   seeds100-E  issue 15 item 4: 100 seeds on one classic env E (cartpole, pendulum, mountaincar)
 #   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
 #               calls on one warm machine: the second resumes from the checkpoints in runs/)
@@ -69,8 +70,13 @@ case "$STAGE" in
   controls)  # one process: ant-ignore-context compiles while the absolute-mass Ant trains; its physics never
              # reads the mass, so --ant-mass does not change it
     grid ant-controls --envs ant ant-ignore-context --ant-mass absolute ;;
-  ablations)
+  ablations)  # all four envs in one process: ~600 s on one H100 by the first edition's per-env timings, so
+              # it may not fit one call; ablations-classic and ablations-ant split it into two
     grid ablations2 --ablations encoder-grad predictive-variant explicit-context ;;
+  ablations-classic)
+    grid ablations2 --envs cartpole pendulum mountaincar --ablations encoder-grad predictive-variant explicit-context ;;
+  ablations-ant)  # its tgz unpacks beside ablations-classic's (results/ablations2/ant); remeasure.py rewrites summary.md
+    grid ablations2 --envs ant --ablations encoder-grad predictive-variant explicit-context ;;
   seeds100-*)
     grid "seeds100/${STAGE#seeds100-}" --envs "${STAGE#seeds100-}" --seeds 100 ;;
   budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
