@@ -23,7 +23,7 @@ def remeasure(root: str, figures: bool) -> list[str]:
             continue
         old = results.read_json(path)
         new = report.env_report(env_dir, reps=old.get("bootstrap_reps", 2000), figures=figures,
-                                latent_protocol=old.get("latent_protocol", "episode-end"))
+                                latent_protocol=old.get("latent_protocol", "episode-end"), jobs=os.cpu_count() or 1)
         if not figures and "figures" in old:  # the same files, named from where they are now
             new["figures"] = [os.path.join(env_dir, "figures", os.path.basename(f)) for f in old["figures"]]
             results.write_json(path, new)

@@ -162,9 +162,9 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     g.finish(job.train_dir)
 
 
-def measures(env_dir: str, reps: int, latent_protocol: str) -> tuple[dict, float]:
+def measures(env_dir: str, reps: int, latent_protocol: str, jobs: int = 1) -> tuple[dict, float]:
     """The host part of one env (in a worker process where there is one): the default reference,
-    every measure, tables and figures. Returns (summary, seconds)."""
+    every measure, tables and figures (`jobs` processes fit its random forests). Returns (summary, seconds)."""
     t0 = time.perf_counter()
     faults.point("measures")
     train_dir = os.path.join(env_dir, "train")
@@ -173,7 +173,7 @@ def measures(env_dir: str, reps: int, latent_protocol: str) -> tuple[dict, float
     references.save(env_dir, "default", os.path.join(train_dir, "scores.npz"), rows=is_default)
     if not os.path.exists(references.path(env_dir, "random")):
         raise GridError(f"{env_dir} has no random reference: run again with --force")
-    summary = report.env_report(env_dir, reps=reps, latent_protocol=latent_protocol)
+    summary = report.env_report(env_dir, reps=reps, latent_protocol=latent_protocol, jobs=jobs)
     return summary, time.perf_counter() - t0
 
 
@@ -181,13 +181,16 @@ def _worker_init() -> None:
     os.environ["JAX_PLATFORMS"] = "cpu"  # a measures worker never touches the accelerator
 
 
-def _measure_pool(workers: int | None):
+def _measure_workers(workers: int | None) -> int:
+    """Measure processes: `workers`, or by the core count (0 on two cores or fewer: inline)."""
     cores = os.cpu_count() or 1
-    n = (0 if cores <= 2 else min(4, cores // 4 or 1)) if workers is None else workers
-    if n <= 0:
-        return None
-    return concurrent.futures.ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
-                                                  initializer=_worker_init)
+    return (0 if cores <= 2 else min(4, cores // 4 or 1)) if workers is None else workers
+
+
+def _forest_jobs(workers: int, envs: int) -> int:
+    """Processes per env for its random forests: with measure workers, the cores shared by the envs
+    they measure at once (one env: every core); inline one, as the training that follows needs the cores."""
+    return max(1, (os.cpu_count() or 1) // min(workers, envs)) if workers > 0 else 1
 
 
 def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) -> tuple[list[dict], dict]:
@@ -195,7 +198,9 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
     timings: dict[str, float] = {}
     jobs = [plan(env, config, s) for env, config in configs.items()]  # GridError before anything runs
     prep = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jcpl-prepare")
-    pool = _measure_pool(s.workers) if parallel.is_writer() else None
+    workers = _measure_workers(s.workers) if parallel.is_writer() else 0
+    pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_worker_init) if workers > 0 else None
     pending: dict[str, concurrent.futures.Future] = {}
     summaries: dict[str, dict] = {}
     ready = prep.submit(prepare, jobs[0], s)
@@ -213,7 +218,8 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
                 summaries[job.env], seconds = measures(job.env_dir, s.reps, s.latent_protocol)
                 timings[f"{job.env}: measures + figures"] = seconds
             else:
-                pending[job.env] = pool.submit(measures, job.env_dir, s.reps, s.latent_protocol)
+                pending[job.env] = pool.submit(measures, job.env_dir, s.reps, s.latent_protocol,
+                                               _forest_jobs(workers, len(jobs)))
         t0 = time.perf_counter()
         g.set_phase("measures")
         for env, future in pending.items():

@@ -66,23 +66,26 @@ def _normalised(d: dict, env_dir: str, min_span_fraction: float = metrics.MIN_SP
     return normalised, rand, default
 
 
-def latent_mses(d: dict, protocol: str = "episode-end", targets=None) -> dict[str, np.ndarray]:
+def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int = 1) -> dict[str, np.ndarray]:
     """[seeds] random-forest MSE per label with a latent, under `protocol` (`analysis`); `targets`
-    replaces the eval context values as the forest's targets (the authors' Pendulum mislabel)."""
+    replaces the eval context values as the forest's targets (the authors' Pendulum mislabel);
+    `jobs` processes fit the forests (the same numbers)."""
     y = d["contexts"] if targets is None else np.asarray(targets, np.float64)
     if protocol == "episode-end":
-        return {l: analysis.latent_mse(z, y) for l, z in _with_latents(d["latents"]).items()}
+        return {l: analysis.latent_mse(z, y, jobs=jobs) for l, z in _with_latents(d["latents"]).items()}
     if protocol != "authors":
         raise ValueError(f"unknown latent protocol {protocol!r}; valid: {', '.join(analysis.LATENT_PROTOCOLS)}")
     if d["latent_steps"] is None:
         raise ValueError("these results hold no per-step latents (made before the authors' protocol existed): "
                          "re-evaluate with python -m jcpl_jax.evaluate")
-    return {l: analysis.latent_mse_authors(z, y) for l, z in _with_latents(d["latent_steps"]).items()}
+    return {l: analysis.latent_mse_authors(z, y, jobs=jobs) for l, z in _with_latents(d["latent_steps"]).items()}
 
 
 def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
-               min_span_fraction: float = metrics.MIN_SPAN_FRACTION, latent_protocol: str = "episode-end") -> dict:
-    """Computes every measure of one env, writes summary.json, tables.md and the figures."""
+               min_span_fraction: float = metrics.MIN_SPAN_FRACTION, latent_protocol: str = "episode-end",
+               jobs: int = 1) -> dict:
+    """Computes every measure of one env, writes summary.json, tables.md and the figures (`jobs`:
+    processes for the random forests, `latent_mses`)."""
     d = load_env(env_dir)
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
     normalised, rand, default = _normalised(d, env_dir, min_span_fraction)
@@ -90,7 +93,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
                 for l, r in d["returns"].items()}
     subsets = metrics.subset_masks(interp)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
-    mse = latent_mses(d, latent_protocol)
+    mse = latent_mses(d, latent_protocol, jobs=jobs)
     train_summary = results.read_json(os.path.join(env_dir, "train", "summary.json"))
     diverged = train_summary.get("diverged", [])
     summary = {

@@ -245,6 +245,20 @@ def test_latent_mse_under_both_protocols():
     # the authors' Pendulum mislabel: CartPole's tau values as targets give an MSE of their scale
     taus = np.array([0.002, 0.003, 0.006, 0.009, 0.015])
     assert analysis.latent_mse_authors(steps, taus).max() < taus.var() + 1e-9
+    # forests fitted in two processes: the same numbers, bit for bit, in the seeds' order
+    assert np.array_equal(analysis.latent_mse(bad, contexts, jobs=2), analysis.latent_mse(bad, contexts))
+    assert np.array_equal(analysis.latent_mse_authors(steps, contexts, jobs=2), mse)
+
+
+def test_forest_jobs_share_the_cores_among_the_envs_measured_at_once(monkeypatch):
+    from jcpl_jax import grid
+
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    assert grid._measure_workers(None) == 4
+    assert grid._forest_jobs(4, 1) == 16 and grid._forest_jobs(4, 4) == 4 and grid._forest_jobs(4, 8) == 4
+    assert grid._forest_jobs(0, 4) == 1  # inline measures: one process
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert grid._measure_workers(None) == 0
 
 
 def test_agent_bootstrap_keeps_an_agents_contexts_together():
