@@ -57,14 +57,22 @@ def main(argv=None) -> int:
     p.add_argument("--envs", nargs="+", default=["pendulum", "ant"])
     p.add_argument("--methods", nargs="+", default=["hidden", "explicit", "predictive", "jcpl", "default"])
     p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--sets", nargs="+", choices=["traced", "specialised"], default=["traced", "specialised"],
+                   help="which program sets to compile")
+    p.add_argument("--full-reset", action="store_true",
+                   help="Ant's auto-reset runs brax's whole reset, as before Ant.reset_for_step (an A/B of that change)")
     args = p.parse_args(argv)
+    if args.full_reset:
+        from jcpl_jax.envs import ant
+
+        ant.Ant.reset_for_step = ant.Ant.reset
     device = jax.devices()[0]
     print(f"# {getattr(device, 'device_kind', device)} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"{time.strftime('%Y-%m-%d')}", flush=True)
+          f"{time.strftime('%Y-%m-%d')}{', full reset' if args.full_reset else ''}", flush=True)
     rows = []
     for env in args.envs:
         config = RunConfig(env=env)
-        for static in (False, True):
+        for static in [s == "specialised" for s in args.sets]:
             t = program_times(config, args.methods, args.seeds, static)
             what = args.methods[0] + " alone" if static else f"{len(args.methods)} methods traced"
             rows.append((env, what, t))
