@@ -20,8 +20,8 @@ from jcpl_jax import envs, metrics, paper, references, report, results  # noqa: 
 
 
 def first_seeds(env_dir: str, k: int, reps: int) -> dict:
-    """The measures of `paper.claims` (iqm, iqm_seed, iqm_raw_seed, latent_mse) on each method's
-    first k seeds, normalised by the random reference and the default reference's first k seeds."""
+    """The measures of `paper.claims` (`report.iqm_measures` over all eval contexts, latent_mse) on
+    each method's first k seeds, normalised by the random reference and the default reference's first k seeds."""
     d = report.load_env(env_dir)
     have = min(r.shape[0] for r in d["returns"].values())
     if k > have:
@@ -29,18 +29,11 @@ def first_seeds(env_dir: str, k: int, reps: int) -> dict:
     with np.load(references.path(env_dir, "default")) as f:
         default = metrics.reference_mean(f["returns"][:k])
     rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
-    every = {"all": np.ones(len(d["contexts"]), bool)}
-    returns = {l: r[:k] for l, r in d["returns"].items()}
-    norm = lambda m: metrics.normalise(m, rand, default)
     old = results.read_json(os.path.join(env_dir, "summary.json"))
-    return {
-        "iqm": metrics.iqm_intervals({l: norm(metrics.score_matrix(r)) for l, r in returns.items()}, every, reps),
-        "iqm_seed": metrics.iqm_intervals({l: norm(metrics.seed_matrix(r)) for l, r in returns.items()}, every,
-                                          reps, resample="agents"),
-        "iqm_raw_seed": metrics.iqm_intervals({l: metrics.seed_matrix(r) for l, r in returns.items()}, every,
-                                              reps, resample="agents"),
-        "latent_mse": {l: {"per_seed": m["per_seed"][:k]} for l, m in old["latent_mse"].items()},
-    }
+    returns = {l: r[:k] for l, r in d["returns"].items()}
+    every = {"all": np.ones(len(d["contexts"]), bool)}
+    return {**report.iqm_measures(returns, rand, default, every, reps, old["normalisation"]["min_span_fraction"]),
+            "latent_mse": {l: {"per_seed": m["per_seed"][:k]} for l, m in old["latent_mse"].items()}}
 
 
 def main(argv=None) -> int:

@@ -81,6 +81,23 @@ def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int 
     return {l: analysis.latent_mse_authors(z, y, jobs=jobs) for l, z in _with_latents(d["latent_steps"]).items()}
 
 
+def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.ndarray, subsets: dict,
+                 reps: int = 2000, min_span_fraction: float = metrics.MIN_SPAN_FRACTION) -> dict:
+    """A summary's four IQM measures of label -> returns [seeds, contexts, episodes], each
+    label -> subset -> (point, low, high): `iqm`, normalised, the paper's protocol (seeds x episodes
+    as runs, stratified); `iqm_seed`, normalised per-seed means, whole agents resampled; `iqm_raw` and
+    `iqm_raw_seed`, the same two of raw returns (every context kept: the verdicts without the references)."""
+    norm = lambda m: metrics.normalise(m, rand, default, min_span_fraction)
+    runs = {l: metrics.score_matrix(r) for l, r in returns.items()}
+    seeds = {l: metrics.seed_matrix(r) for l, r in returns.items()}
+    return {
+        "iqm": metrics.iqm_intervals({l: norm(m) for l, m in runs.items()}, subsets, reps=reps),
+        "iqm_seed": metrics.iqm_intervals({l: norm(m) for l, m in seeds.items()}, subsets, reps=reps, resample="agents"),
+        "iqm_raw": metrics.iqm_intervals(runs, subsets, reps=reps),
+        "iqm_raw_seed": metrics.iqm_intervals(seeds, subsets, reps=reps, resample="agents"),
+    }
+
+
 def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
                min_span_fraction: float = metrics.MIN_SPAN_FRACTION, latent_protocol: str = "episode-end",
                jobs: int = 1) -> dict:
@@ -88,9 +105,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
     processes for the random forests, `latent_mses`)."""
     d = load_env(env_dir)
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
-    normalised, rand, default = _normalised(d, env_dir, min_span_fraction)
-    per_seed = {l: metrics.normalise(metrics.seed_matrix(r), rand, default, min_span_fraction)
-                for l, r in d["returns"].items()}
+    _, rand, default = _normalised(d, env_dir, min_span_fraction)
     subsets = metrics.subset_masks(interp)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
     mse = latent_mses(d, latent_protocol, jobs=jobs)
@@ -104,14 +119,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
         "normalisation": {"return_scale": metrics.return_scale(rand, default), "min_span_fraction": min_span_fraction},
         "random_mean": rand.tolist(),
         "default_mean": default.tolist(),
-        "iqm": metrics.iqm_intervals(normalised, subsets, reps=reps),  # the paper's protocol: seeds x episodes
-        # seed level: per-seed means, whole agents resampled (`metrics.iqm_intervals`, resample="agents")
-        "iqm_seed": metrics.iqm_intervals(per_seed, subsets, reps=reps, resample="agents"),
-        # raw returns, no normalisation (every context kept): the verdicts without the references
-        "iqm_raw": metrics.iqm_intervals({l: metrics.score_matrix(r) for l, r in d["returns"].items()},
-                                         subsets, reps=reps),
-        "iqm_raw_seed": metrics.iqm_intervals({l: metrics.seed_matrix(r) for l, r in d["returns"].items()},
-                                              subsets, reps=reps, resample="agents"),
+        **iqm_measures(d["returns"], rand, default, subsets, reps, min_span_fraction),
         "seed_level_resampling": "agents",
         "auc": {l: {"mean": _nanmean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
