@@ -95,9 +95,16 @@ def test_fault_then_resume(reference, tmp_path, point, sig):
     _interrupt_and_resume(reference, tmp_path, point, sig)
 
 
+# SIGKILL is not handled, so what it tests is the state on disk at the kill. Killed in the warm-up it
+# leaves what a kill in compilation leaves (no checkpoint), in the evaluation a subset of what a kill
+# while scores.npz is written leaves (that case also has the file's temporary half): those two are
+# SIGTERM only, the handler's own phases.
+SLOW_CASES = [(p, s) for p in SLOW for s in ("SIGTERM", "SIGKILL")
+              if (p, s) not in {("warmup", "SIGKILL"), ("evaluation", "SIGKILL")}]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
-@pytest.mark.parametrize("point", SLOW)
+@pytest.mark.parametrize("point, sig", SLOW_CASES)
 def test_fault_then_resume_in_the_other_phases(reference, tmp_path, point, sig):
     _, resumed = _interrupt_and_resume(reference, tmp_path, point, sig)
     # a signal during compilation comes before anything is saved, so the resume starts afresh; one

@@ -2,8 +2,8 @@
 loopback address): `--distributed` train, evaluate and reproduce, a lost process, and bad launches.
 
 A 2-process x 2-device job gives each run bitwise what a 1-process job on 4 devices gives (every
-device holds the same runs either way); against 1 device the curves agree to ~1e-3 of their scale
-(the batched matmuls round differently), as `test_sharding` shows.
+device holds the same runs either way); against 1 device the runs agree to float rounding (the
+batched matmuls round differently), which `test_sharding` checks in one process.
 """
 
 import os
@@ -11,7 +11,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -38,8 +37,10 @@ def _env(devices: int, **extra) -> dict:
     return env
 
 
-def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = False) -> list[subprocess.Popen]:
-    """The README's launch: the same command in each process, with its index (flags, or JAX_* variables)."""
+def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = False,
+            faults: dict[int, str] | None = None) -> list[subprocess.Popen]:
+    """The README's launch: the same command in each process, with its index (flags, or JAX_* variables);
+    `faults` gives process i a JCPL_FAULT (`jcpl_jax.faults`)."""
     port, procs = _free_port(), []
     for i in range(processes):
         if env_vars:
@@ -48,6 +49,8 @@ def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = 
         else:
             extra, env = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes),
                           "--process-id", str(i)], _env(2)
+        if faults and i in faults:
+            env["JCPL_FAULT"] = faults[i]
         procs.append(subprocess.Popen([sys.executable, "-m", f"jcpl_jax.{command}", *args, "--distributed", *extra],
                                       env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     return procs
@@ -101,23 +104,18 @@ def test_two_processes_give_each_run_what_one_process_gives(reference, tmp_path)
     assert "final return" in err0 and "final return" not in err1  # process 0 alone reports and writes
     assert "[pendulum jcpl]" not in err1  # ... and shows the progress
     assert results.get_status(str(out)) == "finished" and (out / "checkpoint").is_dir()
-    _assert_bitwise(_arrays(out), _arrays(reference))
-    one_device = tmp_path / "one"
-    assert _single("train", TINY + ["--out", str(one_device)], devices=1).returncode == 0
-    a, b = np.load(out / "curves.npz")["critic_loss"], np.load(one_device / "curves.npz")["critic_loss"]
-    assert np.nanmax(np.abs(a - b)) <= 1e-3 * np.nanmax(np.abs(b))
+    _assert_bitwise(_arrays(out), _arrays(reference))  # against 1 device: test_sharding, in one process
 
 
 def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, tmp_path):
     out = tmp_path / "lost"
-    procs = _launch("train", TINY + ["--out", str(out)], env_vars=True)  # the JAX_* variables' launch
-    deadline = time.time() + TIMEOUT
-    while not (out / "checkpoint" / "60").is_dir():
-        assert time.time() < deadline and procs[0].poll() is None, "no checkpoint came"
-        time.sleep(0.1)
-    procs[1].send_signal(signal.SIGKILL)
-    (rc0, err0), _ = _wait(procs)
-    assert rc0 == 1, err0[-2000:]
+    # process 1 kills itself as its 4th learning chunk starts, just after the checkpoint of iteration 60
+    # (a kill from outside could land inside one of orbax's barriers, which wait 300 s for a lost peer)
+    procs = _launch("train", TINY + ["--out", str(out)], env_vars=True,  # the JAX_* variables' launch
+                    faults={1: "chunk#4:SIGKILL"})
+    (rc0, err0), (rc1, _) = _wait(procs)
+    assert rc1 == -signal.SIGKILL and rc0 == 1, err0[-2000:]
+    assert sorted(p.name for p in (out / "checkpoint").iterdir()) == ["0", "60"]
     errors = [l for l in err0.splitlines() if "error" in l.lower() and "Gloo" not in l[:6]]
     assert errors[-1].startswith("python -m jcpl_jax.train: error: lost process 1 of the 2-process job")
     assert "Traceback" not in err0 and "Check failure" not in err0

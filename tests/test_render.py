@@ -1,6 +1,7 @@
 """Rendering: a few frames of each env on the CPU, the Ant through MuJoCo's renderer (EGL) and brax's
 HTML viewer, and the command line end to end."""
 
+import functools
 import os
 import subprocess
 import sys
@@ -19,21 +20,29 @@ ROOT = os.path.join(os.path.dirname(__file__), "..")
 GL_ENV = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "EGL_PLATFORM": "surfaceless"}
 
 
+@functools.cache
+def _ant_roll(frames: int):
+    """The Ant's random rollout of `frames` states, one program for every mass (traced once)."""
+    env = envs.make("ant")
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (frames - 1, env.action_size), minval=-1, maxval=1)
+
+    @jax.jit
+    def roll(c):
+        s0 = env.reset(jax.random.PRNGKey(0), c)
+        last, states = jax.lax.scan(lambda s, a: (env.step(s, a, c),) * 2, s0, actions)
+        both = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), s0.physics, states.physics)
+        return both, last.episode_return
+    return env, roll
+
+
 def random_clip(name: str, context: float, frames: int = 6) -> rendering.Clip:
     """A clip of the random policy (the `random` mode of the evaluation episode), cut to `frames`;
     the Ant's, a few steps of its own (a whole 1000-step MJX episode is slow on a CPU)."""
-    env = envs.make(name)
     if name == "ant":
-        actions = jax.random.uniform(jax.random.PRNGKey(1), (frames - 1, env.action_size), minval=-1, maxval=1)
-
-        @jax.jit
-        def roll(c):
-            s0 = env.reset(jax.random.PRNGKey(0), c)
-            last, states = jax.lax.scan(lambda s, a: (env.step(s, a, c),) * 2, s0, actions)
-            both = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), s0.physics, states.physics)
-            return both, last.episode_return
+        env, roll = _ant_roll(frames)
         physics, ret = roll(jnp.float32(context))
         return rendering.Clip(env, "random", 0, context, float(ret), jax.tree.map(np.asarray, physics))
+    env = envs.make(name)
     agent = agent_lib.AgentDef.for_env(env, SACConfig(hidden_sizes=(8,)), EncoderConfig())
     method = methods.make_method("hidden", env.contexts)
     params = agent_lib.init(agent, jax.random.PRNGKey(0), method).params
@@ -71,14 +80,15 @@ def test_ant_html_viewer_needs_no_opengl(tmp_path):
 ANT_SCRIPT = r'''
 import numpy as np, sys
 sys.path.insert(0, "tests")
+import conftest  # the worker's compilation cache, where the viewer test above left this clip's program
 from jcpl_jax import rendering
 problem = rendering.gl_problem()
 if problem:
     print("NO-GL", problem); sys.exit(0)
 from test_render import random_clip
-light, heavy = random_clip("ant", 1.0, 3), random_clip("ant", 100.0, 3)
+light, heavy = random_clip("ant", 1.0, 4), random_clip("ant", 100.0, 4)  # the viewer test's program: a cache hit
 frames = rendering.render_frames([light, heavy], height=120, width=160)
-assert len(frames) == 3 and frames[0].std() > 5
+assert len(frames) == 4 and frames[0].std() > 5
 rendering.write(sys.argv[1], [light, heavy])
 print("OK", frames[0].shape)
 '''
@@ -93,7 +103,7 @@ def test_ant_renders_through_mujoco_offscreen(tmp_path):
         pytest.skip(f"no OpenGL backend for MuJoCo's renderer on this machine ({proc.stdout.strip()}); "
                     "the Ant's fallback, brax's HTML viewer, is tested above")
     with Image.open(out) as im:
-        assert im.n_frames == 3
+        assert im.n_frames == 4
 
 
 def test_render_command_line(tmp_path):
