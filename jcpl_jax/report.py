@@ -56,11 +56,17 @@ def load_env(env_dir: str) -> dict:
     )
 
 
+def _references(d: dict, env_dir: str) -> tuple[np.ndarray, np.ndarray]:
+    """The random and default references' mean returns [C] of an env's grid."""
+    rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
+    default = references.load(env_dir, d["env"], "default", d["contexts"], d["train_steps"], d["ant_mass"])
+    return rand, default
+
+
 def _normalised(d: dict, env_dir: str, min_span_fraction: float = metrics.MIN_SPAN_FRACTION
                 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """Normalised score matrices [N, C] per label, and the random and default means [C]."""
-    rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
-    default = references.load(env_dir, d["env"], "default", d["contexts"], d["train_steps"], d["ant_mass"])
+    rand, default = _references(d, env_dir)
     normalised = {l: metrics.normalise(metrics.score_matrix(r), rand, default, min_span_fraction)
                   for l, r in d["returns"].items()}
     return normalised, rand, default
@@ -105,7 +111,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
     processes for the random forests, `latent_mses`)."""
     d = load_env(env_dir)
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
-    _, rand, default = _normalised(d, env_dir, min_span_fraction)
+    rand, default = _references(d, env_dir)
     subsets = metrics.subset_masks(interp)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
     mse = latent_mses(d, latent_protocol, jobs=jobs)

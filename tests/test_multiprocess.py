@@ -69,8 +69,9 @@ def _wait(procs) -> list[tuple[int, str]]:
     return out
 
 
-def _single(command: str, args: list[str], devices: int = 4) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", f"jcpl_jax.{command}", *args], env=_env(devices), cwd=ROOT,
+def _single(command: str, args: list[str]) -> subprocess.CompletedProcess:
+    """The same command in one process on 4 devices (the 2 x 2 job's device count)."""
+    return subprocess.run([sys.executable, "-m", f"jcpl_jax.{command}", *args], env=_env(4), cwd=ROOT,
                           capture_output=True, text=True, timeout=TIMEOUT)
 
 
