@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    with guard.RunGuard():  # signals are handled from here on
+    with guard.RunGuard(prog=PROG):  # signals are handled from here on
         try:
             code = _main(argv)
         except guard.Interrupted as err:

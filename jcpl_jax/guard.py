@@ -17,6 +17,13 @@ anything is compiled. It owns the `status` file of each run folder it tracks:
 - **Heartbeat.** A thread rewrites each running folder's status every `HEARTBEAT_S` seconds with
   host, pid, phase and time, so a run killed by SIGKILL (which no handler sees) is recognisable:
   `results.describe_status` reports it as `stale (last heartbeat ...)`.
+- **Lost peers.** In a job of several processes a lost process normally makes this one's next
+  collective fail, and the command ends with a `failed: lost process ...` status. But an orbax
+  checkpoint's barriers do not fail: they wait 300 s for the lost peer. So the heartbeat thread also
+  asks the coordination service which processes it has lost; one still lost `LOST_GRACE_S` later
+  (the main thread has not failed by itself) ends the command the same way from here: statuses,
+  one error line, exit status 1 (an unfinished checkpoint stays an orbax temporary folder, which a
+  resume deletes).
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from jcpl_jax import results
 
 HEARTBEAT_S = 10.0
 POLLED_PHASES = ("learning",)  # the driver handles a first signal itself, at a chunk boundary
+LOST_GRACE_S = 20.0  # seconds a lost peer is left for the main thread's own failure to report it
 
 
 class Interrupted(Exception):
@@ -52,9 +60,12 @@ class RunGuard:
     but leaves the process's signal handlers alone.
     """
 
-    def __init__(self, resume=lambda folder: f"python -m jcpl_jax.train --resume {folder}", hard_exit: bool = True):
+    def __init__(self, resume=lambda folder: f"python -m jcpl_jax.train --resume {folder}", hard_exit: bool = True,
+                 prog: str = "jcpl_jax"):
         self.resume = resume
         self.hard_exit = hard_exit
+        self.prog = prog  # the command's name in its error lines
+        self._lost_since: float | None = None  # when the coordination service first reported a lost peer
         self.phase = "start"
         self.received: int | None = None
         self.signal_phase: str | None = None  # the phase the main thread was in when the signal came
@@ -176,6 +187,30 @@ class RunGuard:
     def _beat(self) -> None:
         while not self._stop.wait(HEARTBEAT_S):
             self._heartbeat()
+            if self.hard_exit:
+                self._check_peers()
+
+    def _check_peers(self) -> None:
+        """Ends the command if a peer of its job has been lost for `LOST_GRACE_S` (see the module
+        docstring); nothing outside a job of several processes or once it is being left."""
+        from jcpl_jax import parallel
+
+        lost = None if parallel.leaving() else parallel.lost_processes()
+        if not lost:
+            self._lost_since = None
+            return
+        now = time.monotonic()
+        self._lost_since = self._lost_since or now
+        if now - self._lost_since < LOST_GRACE_S:
+            return
+        results.stop_writes(wait=False)  # the write in progress may be the checkpoint that waits for the peer
+        results.enable_final_writes()
+        reason = parallel.lost_message(lost, f"noticed at {self.phase}, where this process waited for it")
+        for folder, state in list(self._folders.items()):
+            if state == "running":
+                self.finish(folder, "failed", f"{reason}; resume with: {self.resume(folder)}")
+        print(f"{self.prog}: error: {reason}", file=sys.stderr, flush=True)
+        os._exit(1)  # cli.EXIT_FAILED, as when the main thread notices the loss itself
 
     def _heartbeat(self) -> None:
         for folder, state in list(self._folders.items()):

@@ -99,16 +99,26 @@ def _client():
 
 
 def lost_processes() -> list[int] | None:
-    """The processes of the job the coordination service no longer sees (None: unknown)."""
-    client = _client()
-    if client is None:
+    """The processes of the job the coordination service no longer sees (None: unknown, or not in a
+    job). Safe from any thread at any time: it never initialises JAX's backends."""
+    from jax._src import distributed
+
+    client, count = _client(), distributed.global_state.num_processes
+    if client is None or not count:
         return None
     try:
-        live = client.get_live_nodes(list(range(jax.process_count())))
+        live = client.get_live_nodes(list(range(count)))
     except Exception:
         return None
-    alive = set(live) if not isinstance(live, dict) else set(live)
-    return sorted(set(range(jax.process_count())) - alive)
+    return sorted(set(range(count)) - set(live))
+
+
+def lost_message(lost: list[int] | None, detail: str) -> str:
+    """`lost process 1 of the 2-process job (detail)`: the first words of a lost peer's status."""
+    from jax._src import distributed
+
+    who = f"process {', '.join(map(str, lost))}" if lost else "a process"
+    return f"lost {who} of the {distributed.global_state.num_processes}-process job ({detail})"
 
 
 def describe_failure(err: BaseException) -> str:
@@ -119,13 +129,19 @@ def describe_failure(err: BaseException) -> str:
     if jax.process_count() == 1 or not any(w in first for w in ("Gloo", "Connection reset", "peer", "UNAVAILABLE",
                                                               "DEADLINE", "heartbeat")):
         return text
-    lost = lost_processes()
-    who = f"process {', '.join(map(str, lost))}" if lost else "a process"
-    return f"lost {who} of the {jax.process_count()}-process job ({text})"
+    return lost_message(lost_processes(), text)
 
 
 def is_distributed() -> bool:
     return jax.process_count() > 1
+
+
+_LEAVING = [False]
+
+
+def leaving() -> bool:
+    """Whether this process is leaving the job (`finish`)."""
+    return _LEAVING[0]
 
 
 def finish() -> None:
@@ -134,6 +150,7 @@ def finish() -> None:
     while another still talks to it."""
     if not is_distributed():
         return
+    _LEAVING[0] = True  # peers that go from here on are not lost (`guard`'s check of lost peers)
     multihost_utils.sync_global_devices("jcpl_jax: done")
     client = _client()
     if client is not None:

@@ -87,7 +87,7 @@ def parse(parser: OneLineParser, args) -> tuple[grid.GridSettings, dict[str, Run
 
 def main(argv=None) -> int:
     again = "run the same command again to resume"
-    with guard.RunGuard(resume=lambda folder: PROG + " ... (the same command)") as g:
+    with guard.RunGuard(resume=lambda folder: PROG + " ... (the same command)", prog=PROG) as g:
         parser = _parser()
         args = parser.parse_args(argv)
         cli.launch(args, parser)  # before anything asks JAX for its devices

@@ -61,11 +61,12 @@ def critical():
             _CRITICAL.notify_all()
 
 
-def stop_writes() -> None:
-    """Lets no new critical section start, then waits for those in progress (the process is exiting)."""
+def stop_writes(wait: bool = True) -> None:
+    """Lets no new critical section start, then waits for those in progress (the process is exiting);
+    `wait=False` for one that will never end (a checkpoint waiting for a lost process)."""
     with _CRITICAL:
         _STOPPING[0] = True
-        while _BUSY[0] > 0:
+        while wait and _BUSY[0] > 0:
             _CRITICAL.wait()
 
 

@@ -93,7 +93,7 @@ def config_of(parser: OneLineParser, ns: argparse.Namespace, argv: Sequence[str]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    with guard.RunGuard(resume=resume_command) as g:  # signals are handled from here on
+    with guard.RunGuard(resume=resume_command, prog=PROG) as g:  # signals are handled from here on
         parser = _parser()
         ns = parser.parse_args(argv)
         cli.launch(ns, parser)  # before anything asks JAX for its devices

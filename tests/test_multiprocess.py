@@ -1,5 +1,6 @@
 """Several JAX processes on this machine (CPU devices, gloo collectives, a coordinator on the
-loopback address): `--distributed` train, evaluate and reproduce, a lost process, and bad launches.
+loopback address): `--distributed` train, evaluate and reproduce, a lost process (at a collective and
+inside a checkpoint), and bad launches.
 
 A 2-process x 2-device job gives each run bitwise what a 1-process job on 4 devices gives (every
 device holds the same runs either way); against 1 device the runs agree to float rounding (the
@@ -126,6 +127,58 @@ def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, tmp_path
     assert all(rc == 0 for rc, _ in resumed), resumed[0][1][-2000:] + resumed[1][1][-2000:]
     assert results.get_status(str(out)) == "finished"
     _assert_bitwise(_arrays(out), _arrays(reference))
+
+
+def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(tmp_path):
+    import time
+
+    out = tmp_path / "lost-saving"
+    # process 1 dies while orbax writes the first checkpoint: process 0 waits in one of orbax's
+    # barriers, which would wait 300 s; the guard's heartbeat notices the lost peer instead
+    start = time.monotonic()
+    (rc0, err0), (rc1, _) = _wait(_launch("train", TINY + ["--out", str(out)],
+                                          faults={1: "checkpoint-write:SIGKILL"}))
+    waited = time.monotonic() - start
+    assert rc1 == -signal.SIGKILL and rc0 == 1, err0[-2000:]
+    assert waited < 150, f"process 0 took {waited:.0f} s to stop"
+    assert err0.strip().splitlines()[-1] == ("python -m jcpl_jax.train: error: lost process 1 of the 2-process "
+                                             "job (noticed at warm-up, where this process waited for it)")
+    status = results.read_status(str(out))
+    assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
+    assert status["reason"].endswith(f"resume with: python -m jcpl_jax.train --resume {out}")
+    assert [p.name for p in (out / "checkpoint").iterdir()] == ["0.orbax-checkpoint-tmp"]  # a resume deletes it
+
+
+def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(monkeypatch, tmp_path, capsys):
+    from jcpl_jax import guard, parallel
+
+    clock, exits = [100.0], []
+    monkeypatch.setattr(guard.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(guard.os, "_exit", exits.append)
+    monkeypatch.setattr(results, "stop_writes", lambda wait=True: None)  # process-wide: not in a test
+    monkeypatch.setattr(results, "enable_final_writes", lambda: None)
+    monkeypatch.setattr(parallel, "lost_processes", lambda: [1])
+    monkeypatch.setattr(parallel, "lost_message", lambda lost, detail: f"lost process {lost[0]} ({detail})")
+    g = guard.RunGuard(prog="jcpl")  # not entered: no threads, its checks called by hand
+    g.track(str(tmp_path))
+    monkeypatch.setattr(parallel, "_LEAVING", [True])  # parallel.finish: the peers leave the job
+    g._check_peers()
+    clock[0] += 2 * guard.LOST_GRACE_S
+    g._check_peers()
+    assert exits == [] and results.get_status(str(tmp_path)) == "running"
+    parallel._LEAVING[0] = False
+    g.set_phase("learning")
+    g._check_peers()  # first seen lost
+    clock[0] += guard.LOST_GRACE_S - 1
+    g._check_peers()
+    assert exits == []  # the main thread's own failure still has time to report it
+    clock[0] += 1
+    g._check_peers()
+    assert exits == [1]
+    assert results.read_status(str(tmp_path))["reason"] == (
+        f"lost process 1 (noticed at learning, where this process waited for it); "
+        f"resume with: python -m jcpl_jax.train --resume {tmp_path}")
+    assert capsys.readouterr().err == "jcpl: error: lost process 1 (noticed at learning, where this process waited for it)\n"
 
 
 def test_evaluate_distributed_rewrites_the_same_scores(reference, tmp_path):
