@@ -86,11 +86,14 @@ class Checkpointer:
         folder that `remove_incomplete` deletes."""
         with results.critical():
             try:
-                self._manager.save(step, args=ocp.args.Composite(
-                    state=ocp.args.StandardSave(_encode(state)),
-                    records=ocp.args.StandardSave(_encode(jax.tree.map(np.asarray, metrics))),
-                    meta=ocp.args.JsonSave(meta),
-                ), force=True)
+                # quiet: orbax counts our own wait for the previous save (below) as this save's wait
+                # and warns "consider checkpointing less frequently" about it
+                with _quiet_orbax():
+                    self._manager.save(step, args=ocp.args.Composite(
+                        state=ocp.args.StandardSave(_encode(state)),
+                        records=ocp.args.StandardSave(_encode(jax.tree.map(np.asarray, metrics))),
+                        meta=ocp.args.JsonSave(meta),
+                    ), force=True)
                 faults.point("checkpoint-write")
                 self._manager.wait_until_finished()
             except BaseException:
