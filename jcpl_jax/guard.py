@@ -171,18 +171,27 @@ class RunGuard:
                 self._stop_now(b, phase)
 
     def _stop_now(self, signum: int, phase: str) -> None:
-        results.stop_writes()  # a checkpoint or a file being written finishes first; no new one starts
         err = Interrupted(signum, phase)
+        self._exit(str(err), f"\n{err}", 128 + signum)
+
+    def _exit(self, reason: str, line: str, code: int, wait_for_writes: bool = True) -> None:
+        """Ends the process from a guard thread: the critical section in progress finishes first
+        (unless it never will) and no new one starts, every running folder is marked failed with
+        `reason`, `line` goes to stderr."""
+        results.stop_writes(wait=wait_for_writes)
         results.enable_final_writes()
-        self.mark_interrupted(err)
-        print(f"\n{err}", file=sys.stderr, flush=True)
-        os._exit(128 + signum)
+        self._mark_failed(reason)
+        print(line, file=sys.stderr, flush=True)
+        os._exit(code)
 
     def mark_interrupted(self, err: Interrupted) -> None:
         """Every tracked folder that is still running: `failed: <err>; resume with: ...`."""
+        self._mark_failed(str(err))
+
+    def _mark_failed(self, reason: str) -> None:
         for folder, state in list(self._folders.items()):
             if state == "running":
-                self.finish(folder, "failed", f"{err}; resume with: {self.resume(folder)}")
+                self.finish(folder, "failed", f"{reason}; resume with: {self.resume(folder)}")
 
     def _beat(self) -> None:
         while not self._stop.wait(HEARTBEAT_S):
@@ -203,14 +212,10 @@ class RunGuard:
         self._lost_since = self._lost_since or now
         if now - self._lost_since < LOST_GRACE_S:
             return
-        results.stop_writes(wait=False)  # the write in progress may be the checkpoint that waits for the peer
-        results.enable_final_writes()
         reason = parallel.lost_message(lost, f"noticed at {self.phase}, where this process waited for it")
-        for folder, state in list(self._folders.items()):
-            if state == "running":
-                self.finish(folder, "failed", f"{reason}; resume with: {self.resume(folder)}")
-        print(f"{self.prog}: error: {reason}", file=sys.stderr, flush=True)
-        os._exit(1)  # cli.EXIT_FAILED, as when the main thread notices the loss itself
+        # exit status 1 (cli.EXIT_FAILED), as when the main thread notices the loss itself; no wait
+        # for the write in progress: it may be the checkpoint that waits for the lost peer
+        self._exit(reason, f"{self.prog}: error: {reason}", 1, wait_for_writes=False)
 
     def _heartbeat(self) -> None:
         for folder, state in list(self._folders.items()):
