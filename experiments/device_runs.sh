@@ -18,7 +18,10 @@
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
 #   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs (or in two calls:
 #               ablations-classic, ablations-ant)
-#   seeds100-E  issue 15 item 4: 100 seeds on one classic env E (cartpole, pendulum, mountaincar)
+#   seeds100    issue 15 item 4: 100 seeds on the three classic envs in one process (env k+1 compiles
+#               while env k trains), into runs/ so that a call cut at the limit resumes from its
+#               checkpoints when called again on the warm machine
+#   seeds100-E  the same for one classic env E (cartpole, pendulum, mountaincar), into results/
 #   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
 #               calls on one warm machine: the second resumes from the checkpoints in runs/)
 set -u
@@ -77,6 +80,8 @@ case "$STAGE" in
     grid ablations2 --envs cartpole pendulum mountaincar --ablations encoder-grad predictive-variant explicit-context ;;
   ablations-ant)  # its tgz unpacks beside ablations-classic's (results/ablations2/ant); remeasure.py rewrites summary.md
     grid ablations2 --envs ant --ablations encoder-grad predictive-variant explicit-context ;;
+  seeds100)
+    ROOT=runs grid seeds100 --envs cartpole pendulum mountaincar --seeds 100 ;;
   seeds100-*)
     grid "seeds100/${STAGE#seeds100-}" --envs "${STAGE#seeds100-}" --seeds 100 ;;
   budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
