@@ -22,6 +22,8 @@
 #               while env k trains), into runs/ so that a call cut at the limit resumes from its
 #               checkpoints when called again on the warm machine
 #   seeds100-E  the same for one classic env E (cartpole, pendulum, mountaincar), into results/
+#   budget10x-classic  issue 15 item 5 on the three classic envs in one process (~2 calls on one warm
+#               machine, each resuming the last)
 #   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
 #               calls on one warm machine: the second resumes from the checkpoints in runs/)
 set -u
@@ -84,6 +86,8 @@ case "$STAGE" in
     ROOT=runs grid seeds100 --envs cartpole pendulum mountaincar --seeds 100 ;;
   seeds100-*)
     grid "seeds100/${STAGE#seeds100-}" --envs "${STAGE#seeds100-}" --seeds 100 ;;
+  budget10x-classic)
+    ROOT=runs grid budget10x --envs cartpole pendulum mountaincar --steps 300000 --checkpoint-every 30000 ;;
   budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
                 # called again while the machine is warm resumes from the checkpoints (Ant needs two calls)
     ROOT=runs grid "budget10x/${STAGE#budget10x-}" --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
