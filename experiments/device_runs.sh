@@ -20,7 +20,8 @@
 #               ablations-classic, ablations-ant)
 #   seeds100    issue 15 item 4: 100 seeds on the three classic envs in one process (env k+1 compiles
 #               while env k trains), into runs/ so that a call cut at the limit resumes from its
-#               checkpoints when called again on the warm machine
+#               checkpoints when called again on the warm machine. Needs two calls: on an H200 one
+#               env's 500 runs train in ~200-215 s (2026-12-15), so one 475 s call held two envs
 #   seeds100-E  the same for one classic env E (cartpole, pendulum, mountaincar), into results/
 #   budget10x-classic  issue 15 item 5 on the three classic envs in one process (~2 calls on one warm
 #               machine, each resuming the last)
