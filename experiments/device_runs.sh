@@ -15,6 +15,8 @@
 #   compileopts issue 14: cold compile seconds of Ant's programs under XLA's defaults and with GEMM
 #               autotuning off (--xla_gpu_autotune_level=0), then jcpl's update rate under each: does
 #               autotuning cost compile time that the small matmuls never pay back?
+#   hlo         issue 14: op counts (copies, dynamic-update-slices, fusions) in the GPU-optimised HLO of
+#               the learning loop's body, hidden and jcpl at S = 10, with the modules' text
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
 #   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs (or in two calls:
 #               ablations-classic, ablations-ant)
@@ -73,6 +75,11 @@ case "$STAGE" in
         --updates 200 --chunks 1 --methods jcpl --no-env-ceiling --out "$OUT/bench-$tag.json" >> "$OUT/compile-$tag.log" 2>&1
       grep -v warp "$OUT/compile-$tag.log" | grep -E "^\| (jcpl|hidden|bare)" | head -8
     done ;;
+  hlo)
+    timeout "$(left)" python3 experiments/hlo_ops.py --env pendulum --methods hidden jcpl --seeds 10 \
+      --dump "$OUT/hlo" > "$OUT/hlo.log" 2>&1
+    grep -v warp "$OUT/hlo.log" | head -60
+    tar czf "$OUT/hlo.tgz" -C "$OUT" hlo && rm -rf "$OUT/hlo" ;;
   controls)  # one process: ant-ignore-context compiles while the absolute-mass Ant trains; its physics never
              # reads the mass, so --ant-mass does not change it
     grid ant-controls --envs ant ant-ignore-context --ant-mass absolute ;;

@@ -175,3 +175,27 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
     monkeypatch.setattr(sys, "argv", ["score_run.py", str(grid / "missing"), "--references", str(env)])
     with pytest.raises(SystemExit, match="score_run.py: .*missing"):
         runpy.run_path(os.path.join(HERE, "..", "experiments", "score_run.py"), run_name="__main__")
+
+
+def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
+    import importlib.util
+
+    import jax
+    import jax.numpy as jnp
+
+    spec = importlib.util.spec_from_file_location("hlo_ops", os.path.join(HERE, "..", "experiments", "hlo_ops.py"))
+    hlo_ops = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hlo_ops)
+
+    def chunk(x, n):  # an outer loop of dynamic length holding one branch and one inner loop
+        def body(i, x):
+            x = jax.lax.cond(i % 2 == 0, jnp.sin, jnp.cos, x)
+            return jax.lax.fori_loop(0, n, lambda j, y: y * 1.5 + j, x)
+        return jax.lax.fori_loop(0, n, body, x)
+
+    text = jax.jit(chunk).lower(jnp.ones(3), 4).compile().as_text()
+    counts, copies = hlo_ops.iteration_ops(text)
+    assert counts["conditional"] == 1 and counts["while"] == 1  # the inner loop, counted once
+    assert counts["fusion"] >= 3 and len(copies) == counts["copy"]
+    with pytest.raises(ValueError, match="no loop"):
+        hlo_ops.iteration_ops(jax.jit(jnp.sin).lower(jnp.ones(3)).compile().as_text())
