@@ -179,6 +179,10 @@ def measures(env_dir: str, reps: int, latent_protocol: str, jobs: int = 1) -> tu
 
 def _worker_init() -> None:
     os.environ["JAX_PLATFORMS"] = "cpu"  # a measures worker never touches the accelerator
+    # Below the training process: its GPU loop is launch-bound, so a host core taken by a bootstrap
+    # or a forest slows it (MountainCar trained at 14-18k env steps/s beside the measures of the
+    # envs before it, 38k alone: H100 grid of 2026-12-13). The forests' processes inherit this.
+    os.nice(10)
 
 
 def _measure_workers(workers: int | None) -> int:

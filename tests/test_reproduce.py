@@ -199,3 +199,15 @@ def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
     assert counts["fusion"] >= 3 and len(copies) == counts["copy"]
     with pytest.raises(ValueError, match="no loop"):
         hlo_ops.iteration_ops(jax.jit(jnp.sin).lower(jnp.ones(3)).compile().as_text())
+
+
+def test_measure_workers_run_below_the_training_process():
+    import concurrent.futures
+    import multiprocessing
+
+    from jcpl_jax import grid as grid_lib
+
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=grid_lib._worker_init) as pool:
+        assert pool.submit(os.nice, 0).result() == min(19, os.nice(0) + 10)
+        assert pool.submit(os.getenv, "JAX_PLATFORMS").result() == "cpu"
