@@ -4,6 +4,9 @@
 # a classic env trains 50 runs in ~40 s, measures take ~37 s per env). Logs and results
 # (checkpoints left out: they cannot leave the machine) under $OUT.
 #   bash experiments/device_runs.sh STAGE     (after the device's wheel install line)
+# The working tree and .whl must fit the device's 64 MiB carry: since results/ reached 26 MB
+# (2026-12-15) that needs the wheels nothing imports moved out of .whl first:
+#   mkdir -p ../whl-extra && mv .whl/mujoco_studio* .whl/pyopengl* .whl/flask* .whl/websockets* ../whl-extra/
 # The rejax peer needs more wheels than the project's: gymnax imports gymnasium, absent there:
 #   bash ../shared/device/wheels.sh rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast \
 #     decorator gymnasium==1.2.2 farama-notifications==0.0.4
