@@ -6,8 +6,9 @@ On a GPU a gradient update is launch-bound (PERF_NOTES.md), and the profiler nam
 `memcpy32_post` that no line of our code asks for. This compiles `Trainer.learn_chunk`, specialised
 to each method as the benchmark does, and counts, in the body of the learning loop (one iteration,
 nested loops and branches included once each): copies, dynamic-update-slices, fusions, GEMM calls,
-loops, conditionals. Then it lists every copy with its shape and the source line of its operand,
-the 20 most frequent (on a CPU most are the carries of threefry's rolled loops). `--dump` writes each module's text.
+loops, conditionals. Then it lists the copies by shape and source (the op that made them, or the
+kind of their operand where XLA left no name), the 20 most frequent; on a CPU most are the carries
+of threefry's rolled loops. `--dump` writes each module's text.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def iteration_ops(text: str) -> tuple[collections.Counter, list[str]]:
             op = _OP.search(line.split("=", 1)[-1])
             if op and op.group(1) in OPS:
                 counts[op.group(1)] += 1
-                if op.group(1) in ("fusion", "custom-call") and "cublas" in line:
+                if (op.group(1) == "fusion" and "gemm" in line) or (op.group(1) == "custom-call" and "cublas" in line):
                     counts["gemm"] += 1
                 if op.group(1) == "copy":
                     copies.append(_describe(line))

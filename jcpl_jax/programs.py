@@ -306,19 +306,17 @@ class Trainer:
         per_update = lambda x: x.reshape((u, b) + x.shape[1:])
         data = jax.tree.map(per_update, (batches, blists, bvalid))
 
-        metrics_def = jax.tree.structure(self._zero_update_metrics())
-
         def one_update(agent_state, xs):
             j, key, (batch, lists, valid) = xs
             actor_step = (iteration * u + j) % freq == freq - 1
             agent_state, m = self._update(agent_state, batch, lists, valid, method, key, actor_step)
-            # the update's 8 scalars as one row: the scan then writes one array per update, not 8
-            # (on a GPU each write is a kernel of its own: 8.2 dynamic-update-slices per update)
-            return agent_state, jnp.stack(jax.tree.leaves(m))
+            # the update's 8 scalars as one row, one scan output instead of 8: per iteration 6 copies
+            # and 5 fusions fewer in the CPU's HLO (experiments/hlo_ops.py); on a GPU unmeasured
+            return agent_state, jnp.stack(m)
 
         agent_state, rows = jax.lax.scan(one_update, state.agent,
                                          (jnp.arange(u), jax.random.split(k_update, u), data))
-        m = jax.tree.unflatten(metrics_def, list(rows.T))  # fields (u,)
+        m = agent_lib.UpdateMetrics(*rows.T)  # fields (u,)
         actor_steps = jnp.sum(m.actor_steps)
         per_actor_step = jnp.maximum(jnp.sum(m.actor_steps > 0), 1)
         update = agent_lib.UpdateMetrics(
