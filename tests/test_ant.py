@@ -37,6 +37,10 @@ def _rollout(env, masses, key=0):
 def test_dimensions(ant):
     assert (ant.observation_size, ant.action_size, ant.episode_length) == (27, 8, 1000)
     assert 0.4 < ant.model_torso_mass < 0.6  # the MJX model's own torso, far below every context
+    # the size is computed from the model, not traced: brax's reset (traced) and ours must agree
+    brax_obs = jax.eval_shape(ant._brax.reset, jax.random.PRNGKey(0)).obs
+    ours = jax.eval_shape(ant.reset, jax.random.PRNGKey(0), jnp.float32(10.0)).obs
+    assert brax_obs.shape == ours.shape == (ant.observation_size,)
 
 
 @pytest.mark.parametrize("mode", ["relative", "absolute"])

@@ -155,9 +155,11 @@ class Ant:
     def __init__(self, mass: str = "relative"):
         self.mass = mass  # "relative" or "absolute" (envs.ANT_MASS_MODES)
         self._brax = _brax_ant()
-        # brax's `observation_size` runs a reset op by op (~30 s on a CPU); tracing one is instant
-        obs = jax.eval_shape(self._brax.reset, jax.random.PRNGKey(0)).obs
-        self.observation_size = int(obs.shape[-1])
+        # brax's Ant observes q (less the torso's x, y where brax excludes them) and qd (its
+        # `_get_obs`); brax's own `observation_size` runs a reset op by op, and even tracing one
+        # takes ~1.2 s of host time per process (a test checks this against the traced reset)
+        sys = self._brax.sys
+        self.observation_size = sys.nq - 2 * self._brax._exclude_current_positions_from_observation + sys.nv
         self.action_size = int(self._brax.action_size)
         names = [self._brax.sys.mj_model.body(i).name for i in range(self._brax.sys.mj_model.nbody)]
         self.torso_index = names.index("torso")
