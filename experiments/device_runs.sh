@@ -20,6 +20,8 @@
 #   compileopts issue 14: cold compile seconds of Ant's programs under XLA's defaults and with GEMM
 #               autotuning off (--xla_gpu_autotune_level=0), then jcpl's update rate under each: does
 #               autotuning cost compile time that the small matmuls never pay back?
+#   gemm-backend issue 14: cold compile of the grid's Pendulum programs and jcpl's update rate with GEMMs
+#               as Triton fusions (XLA's default) and as cuBLAS calls (--xla_gpu_enable_triton_gemm=false)
 #   hlo         issue 14: op counts (copies, dynamic-update-slices, fusions) in the GPU-optimised HLO of
 #               the learning loop's body, hidden and jcpl at S = 10, with the modules' text
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
@@ -90,6 +92,18 @@ case "$STAGE" in
       XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
         --updates 200 --chunks 1 --methods jcpl --no-env-ceiling --out "$OUT/bench-$tag.json" >> "$OUT/compile-$tag.log" 2>&1
       grep -v warp "$OUT/compile-$tag.log" | grep -E "^\| (jcpl|hidden|bare)" | head -8
+    done ;;
+  gemm-backend)  # GEMMs as XLA's Triton fusions (the default, autotuned at compile time) or cuBLAS calls:
+                 # cold compile of the grid's Pendulum programs, then jcpl's update rate, under each
+    for flags in "" "--xla_gpu_enable_triton_gemm=false"; do
+      tag=${flags:+cublas}; tag=${tag:-default}
+      echo "== XLA_FLAGS=$flags" | tee "$OUT/gemm-$tag.log"
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 3 ))" python3 experiments/compile_times.py --envs pendulum \
+        --sets traced >> "$OUT/gemm-$tag.log" 2>&1
+      grep -E "methods traced" "$OUT/gemm-$tag.log"
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
+        --updates 200 --chunks 1 --methods jcpl --no-env-ceiling --out "$OUT/gemm-$tag.json" >> "$OUT/gemm-$tag.log" 2>&1
+      grep -v warp "$OUT/gemm-$tag.log" | grep -E "^\| (jcpl|hidden|bare)|ratio|ceiling" | head -8
     done ;;
   hlo)
     timeout "$(left)" python3 experiments/hlo_ops.py --env pendulum --methods hidden jcpl --seeds 10 \
