@@ -285,6 +285,7 @@ class Trainer:
         `iteration` (unbatched int32) counts learning iterations from 0; it fixes which updates
         take actor steps, identically for every run.
         """
+        self.traces["learn_iteration"] += 1
         h = self.config.encoder.context_list_size
         key, k_lists, k_action, k_env, k_updates = jax.random.split(state.key, 5)
         # act on s + l, l from h transitions of each instance's own context (0 if none stored)
@@ -331,8 +332,14 @@ class Trainer:
         H100 that cost hidden 9% and jcpl 8% of their updates/s at 10 runs, for ~1.4 kernels per
         update; most likely the predicate's trip to the host that a GPU conditional waits for.)"""
         self.traces["learn_chunk"] += 1
-        metrics_shape = jax.eval_shape(lambda s: self._learn_iteration(s, start)[1], state)
-        metrics = jax.tree.map(lambda x: jnp.zeros((self.budget.chunk_iters,) + x.shape, x.dtype), metrics_shape)
+        # an iteration's metrics are the warm-up's fields: (N,) episode return, length and end as in
+        # the env state, and the update's scalars (built, not traced for: tracing an iteration for
+        # its shapes made tracing this program take Ant 7.3-8.4 s of host time instead of 4.8-5.2 s
+        # on the 2-core CPU; the lowered program is the same)
+        env = state.env
+        one = IterationMetrics(jnp.zeros_like(env.episode_return), jnp.zeros_like(env.time),
+                               jnp.zeros_like(env.terminated), self._zero_update_metrics())
+        metrics = jax.tree.map(lambda x: jnp.zeros((self.budget.chunk_iters,) + x.shape, x.dtype), one)
 
         def body(i, carry):
             state, metrics = carry
