@@ -22,6 +22,8 @@
 #               autotuning cost compile time that the small matmuls never pay back?
 #   gemm-backend issue 14: cold compile of the grid's Pendulum programs and jcpl's update rate with GEMMs
 #               as Triton fusions (XLA's default) and as cuBLAS calls (--xla_gpu_enable_triton_gemm=false)
+#   compile-parallel issue 14: cold compile seconds of Ant's programs with XLA's LLVM code generation on one
+#               thread (the default) and split over 16
 #   hlo         issue 14: op counts (copies, dynamic-update-slices, fusions) in the GPU-optimised HLO of
 #               the learning loop's body, hidden and jcpl at S = 10, with the modules' text
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
@@ -104,6 +106,15 @@ case "$STAGE" in
       XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
         --updates 200 --chunks 1 --methods jcpl --no-env-ceiling --out "$OUT/gemm-$tag.json" >> "$OUT/gemm-$tag.log" 2>&1
       grep -v warp "$OUT/gemm-$tag.log" | grep -E "^\| (jcpl|hidden|bare)|ratio|ceiling" | head -8
+    done ;;
+  compile-parallel)  # one program's LLVM code generation split over the host's cores (XLA's default: one
+                     # module, one thread): cold compile seconds of Ant's programs under each
+    for flags in "" "--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16"; do
+      tag=${flags:+parallel}; tag=${tag:-default}
+      echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/compile_times.py --envs ant \
+        --methods hidden --seeds 10 --sets specialised >> "$OUT/compile-$tag.log" 2>&1
+      grep -E "hidden alone" "$OUT/compile-$tag.log"
     done ;;
   hlo)
     timeout "$(left)" python3 experiments/hlo_ops.py --env pendulum --methods hidden jcpl --seeds 10 \
