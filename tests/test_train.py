@@ -66,7 +66,8 @@ def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
     _run(config, ["jcpl"], [1])  # a second sweep of the same shape reuses the programs
     assert trainer.budget.learn_iters > 3 * trainer.budget.chunk_iters
     # the iteration is traced once, in the loop (its metrics' buffers are built, not traced for)
-    assert trainer.traces == {"warmup": 1, "learn_chunk": 1, "learn_iteration": 1}
+    # and the env step once, for both programs (`start_compiling` traces it before they do)
+    assert trainer.traces == {"warmup": 1, "learn_chunk": 1, "learn_iteration": 1, "env_step": 1}
     one = jax.eval_shape(jax.vmap(lambda s: trainer._learn_iteration(s, np.int32(0))[1]), result.state)
     _, chunk = jax.eval_shape(trainer.learn_chunk, result.state, np.int32(0), np.int32(1))
     assert jax.tree.map(lambda x: (x.shape[2:], x.dtype), chunk) == jax.tree.map(lambda x: (x.shape[1:], x.dtype), one)
