@@ -15,7 +15,7 @@
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
 #   cmdbuf      issue 14: the same benchmark at S = 10 under XLA's default command buffers, then with
 #               loops (WHILE) inside CUDA graphs: does the launch-bound update get faster?
-#   cmdbuf-cond issue 14: the same benchmark at S = 10 and 50 under XLA's defaults, then with conditionals
+#   cmdbuf-cond issue 14: the same benchmark at S = 10 under XLA's defaults, then with conditionals
 #               (the actor step's lax.cond) as CUDA-graph nodes, without WHILE
 #   compileopts issue 14: cold compile seconds of Ant's programs under XLA's defaults and with GEMM
 #               autotuning off (--xla_gpu_autotune_level=0), then jcpl's update rate under each: does
@@ -79,7 +79,7 @@ case "$STAGE" in
     for flags in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL"; do
       tag=${flags:+cond}; tag=${tag:-default}
       echo "== XLA_FLAGS=$flags" | tee "$OUT/cmdbuf-$tag.log"
-      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 50 \
+      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
         --updates 200 --chunks 1 --methods hidden jcpl --no-env-ceiling --out "$OUT/cmdbuf-$tag.json" \
         >> "$OUT/cmdbuf-$tag.log" 2>&1
       grep -v warp "$OUT/cmdbuf-$tag.log" | grep -E "^\||ratio|ceiling" | head -24
