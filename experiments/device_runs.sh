@@ -14,9 +14,8 @@
 #   bench       issue 14: jcpl and hidden against the bare update at S = 10 and 50 with kernel counts,
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
 #   cmdbuf      issue 14: the same benchmark at S = 10 under XLA's default command buffers, then with
-#               loops (WHILE) inside CUDA graphs: does the launch-bound update get faster?
-#   cmdbuf-cond issue 14: the same benchmark at S = 10 under XLA's defaults, then with conditionals
-#               (the actor step's lax.cond) as CUDA-graph nodes, without WHILE
+#               conditionals (the actor step's lax.cond) as CUDA-graph nodes, then with loops (WHILE)
+#               inside the graphs too: does the launch-bound update get faster?
 #   compileopts issue 14: cold compile seconds of Ant's programs under XLA's defaults and with GEMM
 #               autotuning off (--xla_gpu_autotune_level=0), then jcpl's update rate under each: does
 #               autotuning cost compile time that the small matmuls never pay back?
@@ -64,25 +63,18 @@ case "$STAGE" in
     timeout "$(left)" python3 experiments/benchmark.py --env ant --skip-sac --peer rejax --peer-seeds 1 10 50 \
       --no-env-ceiling --out "$OUT/peer.json" > "$OUT/peer.log" 2>&1
     grep -v warp "$OUT/peer.log" | tail -12 ;;
-  cmdbuf)
-    for flags in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"; do
-      tag=${flags:+while}; tag=${tag:-default}
+  cmdbuf)  # XLA's default command buffers; conditionals (the actor step's lax.cond, whose predicate a GPU
+           # copies to the host once per update) as CUDA-graph nodes; then loops (WHILE) in the graphs too
+    cmd="FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL"
+    k=3
+    for flags in "" "--xla_gpu_enable_command_buffer=$cmd" "--xla_gpu_enable_command_buffer=$cmd,WHILE"; do
+      case "$flags" in "") tag=default ;; *WHILE) tag=while ;; *) tag=cond ;; esac
       echo "== XLA_FLAGS=$flags" | tee "$OUT/cmdbuf-$tag.log"
-      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
+      XLA_FLAGS="$flags" timeout "$(( $(left) / k ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
         --updates 200 --chunks 1 --methods hidden jcpl --profile --no-env-ceiling --out "$OUT/cmdbuf-$tag.json" \
         >> "$OUT/cmdbuf-$tag.log" 2>&1
       grep -v warp "$OUT/cmdbuf-$tag.log" | grep -E "^\||ratio|ceiling" | head -48
-    done ;;
-  cmdbuf-cond)  # the update's actor-step lax.cond as a CUDA-graph conditional node (no WHILE: the loops stay
-                # host-driven): does the predicate's trip to the host, once per update, cost what the
-                # loop's did (PERF_NOTES, fifth session)?
-    for flags in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL"; do
-      tag=${flags:+cond}; tag=${tag:-default}
-      echo "== XLA_FLAGS=$flags" | tee "$OUT/cmdbuf-$tag.log"
-      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/benchmark.py --env pendulum --seeds 10 \
-        --updates 200 --chunks 1 --methods hidden jcpl --no-env-ceiling --out "$OUT/cmdbuf-$tag.json" \
-        >> "$OUT/cmdbuf-$tag.log" 2>&1
-      grep -v warp "$OUT/cmdbuf-$tag.log" | grep -E "^\||ratio|ceiling" | head -24
+      k=$(( k - 1 ))
     done ;;
   compileopts)
     for flags in "" "--xla_gpu_autotune_level=0"; do
@@ -110,7 +102,7 @@ case "$STAGE" in
   compile-parallel)  # one program's LLVM code generation split over the host's cores (XLA's default: one
                      # module, one thread): cold compile seconds of Ant's programs under each
     for flags in "" "--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16"; do
-      tag=${flags:+parallel}; tag=${tag:-default}
+      tag=parallel-default; [ -n "$flags" ] && tag=parallel-split  # apart from compileopts' files
       echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
       XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/compile_times.py --envs ant \
         --methods hidden --seeds 10 --sets specialised >> "$OUT/compile-$tag.log" 2>&1
