@@ -65,9 +65,11 @@ def _brax_ant():
 
             from packaging.requirements import Requirement
 
-            pins = [r.specifier for r in map(Requirement, metadata.requires("jcpl_jax") or []) if r.name == "mujoco"]
+            # a metadata without the pin (not installed by pip) must not hide `err` under an IndexError
+            pin = next((str(r.specifier) for r in map(Requirement, metadata.requires("jcpl_jax") or [])
+                        if r.name == "mujoco"), "")
             raise ImportError(f"mujoco {metadata.version('mujoco')} does not fit mujoco-mjx "
-                              f"{metadata.version('mujoco-mjx')} ({err}); pip install 'mujoco{pins[0]}', "
+                              f"{metadata.version('mujoco-mjx')} ({err}); pip install 'mujoco{pin}', "
                               "the version jcpl_jax pins") from err
 
 
