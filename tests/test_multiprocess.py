@@ -58,11 +58,20 @@ def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = 
 
 
 def _wait(procs) -> list[tuple[int, str]]:
+    """(returncode, stderr) of each process; one that outlives TIMEOUT fails the test with what every
+    process had written to stderr (a hung job is otherwise a bare TimeoutExpired)."""
     out = []
     try:
         for p in procs:
             _, err = p.communicate(timeout=TIMEOUT)
             out.append((p.returncode, err))
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        errs = [err for _, err in out] + [p.communicate()[1] for p in procs[len(out):]]
+        tails = [f"process {i} (exit {p.returncode}): ...{(err or '')[-3000:]}"
+                 for i, (p, err) in enumerate(zip(procs, errs))]
+        pytest.fail(f"the job outlived {TIMEOUT} s:\n" + "\n".join(tails))
     finally:
         for p in procs:
             if p.poll() is None:
