@@ -8,6 +8,7 @@ batched matmuls round differently), which `test_sharding` checks in one process.
 """
 
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -25,10 +26,27 @@ TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "4", "--steps", "120
 TIMEOUT = 300  # seconds a launch may take before the test fails (and kills what is left)
 
 
+_PORTS = random.Random(os.getpid())  # each pytest worker draws its own sequence
+
+
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free port below the kernel's ephemeral range: a `bind(0)` port is closed again before the
+    coordinator binds it, and until then any socket's ephemeral port may take it (even process 1's
+    own source port, a TCP self-connect while process 0 is still starting)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            low = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768  # Linux's default
+    for _ in range(100):
+        port = _PORTS.randrange(max(1024, low - 12000), low)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free port below the ephemeral range")
 
 
 def _env(devices: int, **extra) -> dict:
