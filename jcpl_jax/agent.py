@@ -295,9 +295,11 @@ def make_identify(agent: AgentDef) -> Callable:
 def make_update(agent: AgentDef) -> Callable:
     """`update(state, batch, lists, valid, method, key, actor_step) -> (state, UpdateMetrics)`.
 
-    `actor_step` must be an unbatched bool (it depends only on the update counter) so that the
-    `lax.cond` below stays a real branch under vmap instead of computing both sides. With a
-    specialised method (`methods.specialise`) the steps a method never needs are not traced.
+    `actor_step` depends only on the update counter: a Python bool where that is known when
+    tracing (`programs.Trainer` lays updates out so where it can; then nothing branches at run
+    time), else an unbatched traced bool, so that the `lax.cond` below stays a real branch under
+    vmap instead of computing both sides. With a specialised method (`methods.specialise`) the
+    steps a method never needs are not traced.
     """
     losses = make_losses(agent)
     opts = agent.optimisers()
@@ -355,9 +357,12 @@ def make_update(agent: AgentDef) -> Callable:
                                             params.encoder, g_enc)
             params = params.replace(predictor=predictor, encoder=encoder)
 
-        state, (a_loss, alpha_loss, entropy, n_actor) = jax.lax.cond(
-            actor_step, actor_steps, no_actor_steps,
-            AgentState(params, opt_state), batch, lists, valid, method, k_actor, shared)
+        operands = (AgentState(params, opt_state), batch, lists, valid, method, k_actor, shared)
+        if isinstance(actor_step, bool):
+            state, (a_loss, alpha_loss, entropy, n_actor) = (actor_steps if actor_step else no_actor_steps)(*operands)
+        else:
+            state, (a_loss, alpha_loss, entropy, n_actor) = jax.lax.cond(actor_step, actor_steps, no_actor_steps,
+                                                                         *operands)
 
         params = state.params
         target = optax.incremental_update(params.critic, params.critic_target, agent.sac.tau)

@@ -43,6 +43,11 @@ from jcpl_jax.methods import Method, is_off
 from jcpl_jax.parallel import RunsAxis
 
 
+# Lay each iteration's updates out in static groups where their actor steps allow it
+# (`Trainer._grouped_updates`); False keeps a `lax.cond` per update everywhere, the layout before
+# 2026-12-18: the same results to the bit on the CPU, for tests and A/B measurements.
+GROUPED_UPDATES = True
+
 _COMPILER = concurrent.futures.ThreadPoolExecutor(max_workers=max(2, min(8, os.cpu_count() or 2)),
                                                   thread_name_prefix="jcpl-compile")
 
@@ -324,16 +329,19 @@ class Trainer:
         per_update = lambda x: x.reshape((u, b) + x.shape[1:])
         data = jax.tree.map(per_update, (batches, blists, bvalid))
 
-        def one_update(agent_state, xs):
-            j, key, (batch, lists, valid) = xs
-            actor_step = (iteration * u + j) % freq == freq - 1
-            agent_state, m = self._update(agent_state, batch, lists, valid, method, key, actor_step)
-            # the update's 8 scalars as one row, one scan output instead of 8: per iteration 6 copies
-            # and 5 fusions fewer in the CPU's HLO (experiments/hlo_ops.py); on a GPU unmeasured
-            return agent_state, jnp.stack(m)
+        keys = jax.random.split(k_update, u)
+        if GROUPED_UPDATES and u % freq == 0:  # every iteration's actor steps at the same places
+            agent_state, rows = self._grouped_updates(state.agent, (keys, data), method)
+        else:
+            def one_update(agent_state, xs):
+                j, key, (batch, lists, valid) = xs
+                actor_step = (iteration * u + j) % freq == freq - 1
+                agent_state, m = self._update(agent_state, batch, lists, valid, method, key, actor_step)
+                # the update's 8 scalars as one row, one scan output instead of 8: per iteration 6 copies
+                # and 5 fusions fewer in the CPU's HLO (experiments/hlo_ops.py)
+                return agent_state, jnp.stack(m)
 
-        agent_state, rows = jax.lax.scan(one_update, state.agent,
-                                         (jnp.arange(u), jax.random.split(k_update, u), data))
+            agent_state, rows = jax.lax.scan(one_update, state.agent, (jnp.arange(u), keys, data))
         m = agent_lib.UpdateMetrics(*rows.T)  # fields (u,)
         actor_steps = jnp.sum(m.actor_steps)
         per_actor_step = jnp.maximum(jnp.sum(m.actor_steps > 0), 1)
@@ -342,6 +350,31 @@ class Trainer:
             actor_loss=jnp.sum(m.actor_loss) / per_actor_step, alpha_loss=jnp.sum(m.alpha_loss) / per_actor_step,
             alpha=m.alpha[-1], entropy=jnp.sum(m.entropy) / per_actor_step, actor_steps=actor_steps)
         return state.replace(agent=agent_state), IterationMetrics(*episodes, update)
+
+    def _grouped_updates(self, agent_state, xs, method: Method):
+        """An iteration's u updates when u is a multiple of freq (MountainCar's and Ant's 6 per
+        iteration with freq 2): a scan over u / freq groups of freq updates, unrolled, the last of each
+        taking the actor steps, as CleanRL's `global_step % policy_frequency == 0` (counted from 0)
+        has it. Known when tracing, so no update branches at run time: a `lax.cond` per update costs
+        a GPU the predicate's trip to the host and a copy of every actor leaf it passes through (the
+        learning loop's H100 HLO, MountainCar, S = 10: 63 copies and ~169 kernels per update with
+        it, 4 and ~89 without; experiments/hlo_ops.py --gpu h100). Where u is not a multiple of freq
+        (CartPole's and Pendulum's 5) the pattern changes from iteration to iteration and the
+        updates keep their `lax.cond`: a `lax.switch` over the patterns compiled 2.5x longer.
+        `xs`: (keys, (batches, lists, valid)), each (u, ...) -> (state, (u, 8) metric rows)."""
+        u, freq = self.budget.updates_per_iter, self.config.sac.policy_frequency
+
+        def group(agent_state, xs):
+            rows = []
+            for k in range(freq):
+                key, (batch, lists, valid) = jax.tree.map(lambda x: x[k], xs)
+                agent_state, m = self._update(agent_state, batch, lists, valid, method, key, k == freq - 1)
+                rows.append(jnp.stack(m))  # the update's 8 scalars as one row: one output instead of 8
+            return agent_state, jnp.stack(rows)
+
+        groups = jax.tree.map(lambda x: x.reshape((u // freq, freq) + x.shape[1:]), xs)
+        agent_state, rows = jax.lax.scan(group, agent_state, groups)
+        return agent_state, rows.reshape((u,) + rows.shape[2:])
 
     def _learn_chunk(self, state: RunState, start: jax.Array, n: jax.Array):
         """The first `n` of `chunk_iters` iterations as one loop of dynamic length; the metrics of

@@ -78,6 +78,35 @@ def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
     assert jaxpr.count("cond[") == 1 and jaxpr.count("while[") == 1, jaxpr.count("cond[")
 
 
+def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
+    """MountainCar's 6 updates per iteration (policy frequency 2) take their actor steps at places
+    known when tracing: the learning chunk has no `cond`, and its runs are those of a `lax.cond`
+    per update (the layout CartPole's and Pendulum's 5 updates keep): to the bit at XLA's default
+    optimisation level (2026-12-18, 3000 steps of Pendulum and MountainCar, every curve, score and
+    latent), to the last bits of a metric here (the tests compile at level 1)."""
+    config = RunConfig(**{**TINY.__dict__, "env": "mountaincar", "steps": 600, "log_every": 120})
+
+    def train():
+        method = sweep_lib.specialised(sweep_lib.make_sweep(config, ["jcpl"], [0]))
+        trainer = programs.Trainer(config, static_method=method)
+        sweep = sweep_lib.for_trainer(config, ["jcpl"], [0, 1], trainer)
+        result = sweep_lib.run_sweep(trainer, sweep, progress=False)
+        jaxpr = str(jax.make_jaxpr(trainer.learn_chunk)(result.state, np.int32(0), np.int32(1)))
+        return trainer, result, jaxpr.count("cond[")
+
+    trainer, grouped, conds = train()
+    assert trainer.budget.updates_per_iter == 6 and conds == 0
+    monkeypatch.setattr(programs, "GROUPED_UPDATES", False)
+    _, per_update, conds = train()
+    assert conds == 1
+    # every iteration took 3 updates' actor steps, 2 each (the policy frequency)
+    np.testing.assert_array_equal(grouped.metrics.update.actor_steps[:, trainer.budget.warmup_iters:], 6)
+    for a, b, name in zip(jax.tree.leaves(grouped.metrics), jax.tree.leaves(per_update.metrics),
+                          jax.tree.leaves(jax.tree_util.tree_map_with_path(lambda p, _: jax.tree_util.keystr(p),
+                                                                           grouped.metrics))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
 def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
     """xla_options: the trainer's compile path turns XLA's YNNPACK fusions off on the CPU (measured
     faster), and JCPL_XLA_DEFAULTS=1 gives XLA's defaults back."""
