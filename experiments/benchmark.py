@@ -281,8 +281,12 @@ def main(argv=None) -> int:
     p.add_argument("--peer-steps", type=int, default=30_000, help="env steps per run of the peer comparison")
     p.add_argument("--peer-learning-starts", type=int, default=5000)
     p.add_argument("--skip-sac", action="store_true", help="only the peer comparison")
+    p.add_argument("--per-update-cond", action="store_true",
+                   help="the programs' updates each with a lax.cond around the actor steps (the layout before "
+                        "2026-12-18; only envs whose updates per iteration are a multiple of the policy frequency differ)")
     p.add_argument("--out", default=None, help="JSON file of every number")
     args = p.parse_args(argv)
+    programs.GROUPED_UPDATES = not args.per_update_cond
     config = RunConfig(env=args.env, log_every=args.chunk_steps)
     device = jax.devices()[0]
     info = {"device": getattr(device, "device_kind", str(device)), "backend": jax.default_backend(),

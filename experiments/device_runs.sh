@@ -13,6 +13,10 @@
 # Stages, in the order they are worth running:
 #   bench       issue 14: jcpl and hidden against the bare update at S = 10 and 50 with kernel counts,
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
+#   grouped     issue 14: MountainCar's learning chunk (6 updates per iteration) with the actor steps at
+#               static places (2026-12-18) and with a lax.cond per update as before, hidden and jcpl at
+#               S = 10 and 50, kernels counted: the deviceless H100 HLO predicted ~169 -> ~89 launches
+#               per update for hidden, ~195 -> ~116 for jcpl
 #   cmdbuf      issue 14: the same benchmark at S = 10 under XLA's default command buffers, then with
 #               conditionals (the actor step's lax.cond) as CUDA-graph nodes, then with loops (WHILE)
 #               inside the graphs too: does the launch-bound update get faster?
@@ -40,7 +44,7 @@
 #   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
 #               calls on one warm machine: the second resumes from the checkpoints in runs/)
 set -u
-STAGE=${1:?stage: bench, cmdbuf, compileopts, controls, ablations, seeds100-ENV or budget10x-ENV}
+STAGE=${1:?stage: bench, grouped, cmdbuf, compileopts, controls, ablations, seeds100-ENV or budget10x-ENV}
 LIMIT=${LIMIT:-585}  # seconds the whole script may take
 ROOT=results         # where the grids write (budget10x: runs/)
 export JCPL_COMPILE_CACHE=/tmp/jcpl-xla-cache
@@ -65,6 +69,15 @@ case "$STAGE" in
     timeout "$(left)" python3 experiments/benchmark.py --env ant --skip-sac --peer rejax --peer-seeds 1 10 50 \
       --no-env-ceiling --out "$OUT/peer.json" > "$OUT/peer.log" 2>&1
     grep -v warp "$OUT/peer.log" | tail -12 ;;
+  grouped)
+    for flags in "" "--per-update-cond"; do
+      tag=${flags:+cond}; tag=${tag:-grouped}
+      timeout "$(( $(left) / ${k:-2} ))" python3 experiments/benchmark.py --env mountaincar --seeds 10 50 --updates 200 \
+        --chunks 1 --methods hidden jcpl --profile --no-env-ceiling $flags --out "$OUT/grouped-$tag.json" \
+        > "$OUT/grouped-$tag.log" 2>&1
+      grep -v warp "$OUT/grouped-$tag.log" | grep -E "^\||ratio|ceiling" | head -24
+      k=1
+    done ;;
   cmdbuf)  # XLA's default command buffers; conditionals (the actor step's lax.cond, whose predicate a GPU
            # copies to the host once per update) as CUDA-graph nodes; then loops (WHILE) in the graphs too
     cmd="FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL"

@@ -6,9 +6,21 @@ On a GPU a gradient update is launch-bound (PERF_NOTES.md), and the profiler nam
 `memcpy32_post` that no line of our code asks for. This compiles `Trainer.learn_chunk`, specialised
 to each method as the benchmark does, and counts, in the body of the learning loop (one iteration,
 nested loops and branches included once each): copies, dynamic-update-slices, fusions, GEMM calls,
-loops, conditionals. Then it lists the copies by shape and source (the op that made them, or the
-kind of their operand where XLA left no name), the 20 most frequent; on a CPU most are the carries
-of threefry's rolled loops. `--dump` writes each module's text.
+loops, conditionals. Then an estimate of what one gradient update launches: every op that is not
+bookkeeping (parameters, tuples, bitcasts, constants, control flow), weighted by how often it runs
+(loops by their known trip counts, a conditional's branches by their share of updates, an actor
+step's 1 / policy_frequency), divided by the updates per iteration. Then it lists the copies by
+shape and source (the op that made them, or the kind of their operand where XLA left no name), the
+20 most frequent; on a CPU most are the carries of threefry's rolled loops. `--dump` writes each
+module's text.
+
+`--gpu h100` compiles for that GPU on a machine without one (XLA's deviceless compilation, from
+the target description in `experiments/gpu_targets/`): it needs the CUDA plugin of the installed
+jaxlib (`pip install jax-cuda12-plugin==V jax-cuda12-pjrt==V`, V = jaxlib's version; no CUDA
+libraries or driver). Without a device XLA cannot autotune, so GEMM configurations may differ
+from a real H100's program; copies, loops and fusion boundaries come from passes that do not
+autotune. On 2026-12-18 (JAX 0.10.2, the 2-core CPU) Pendulum's programs compiled this way in
+10-34 s.
 """
 
 from __future__ import annotations
@@ -18,6 +30,7 @@ import collections
 import os
 import re
 import sys
+import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
@@ -95,6 +108,51 @@ def iteration_ops(text: str) -> tuple[collections.Counter, list[str]]:
     return counts, copies
 
 
+_BOOKKEEPING = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant", "while", "conditional",
+                "call", "after-all", "partition-id", "replica-id", "opt-barrier"}
+
+
+def launches_per_iteration(text: str, actor_share: float) -> collections.Counter:
+    """Ops that launch work in one learning iteration, each weighted by how often it runs: a loop's
+    body by its known trip count (1 if XLA left none: counted under "unknown_trip"), a two-way
+    conditional's first branch by `actor_share` (the actor step's) and its second by the rest, an
+    n-way one's branches by 1 / n each."""
+    comps = computations(text)
+    memo: dict[str, collections.Counter] = {}
+
+    def walk(name: str) -> collections.Counter:
+        if name in memo:
+            return memo[name]
+        c = collections.Counter()
+        for line in comps.get(name, "").splitlines():
+            op = _OP.search(line.split("=", 1)[-1])
+            op = op.group(1) if op else None
+            if op == "while":
+                trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
+                n = int(trips.group(1)) if trips else 1
+                c["unknown_trip"] += trips is None
+                c.update({k: n * v for k, v in walk(re.search(r"body=%?([\w.\-]+)", line).group(1)).items()})
+                c.update({k: (n + 1) * v for k, v in walk(re.search(r"condition=%?([\w.\-]+)", line).group(1)).items()})
+            elif op == "conditional":
+                if "branch_computations" in line:
+                    names = [b.strip().lstrip("%") for b in _BRANCHES.search(line).group(1).split(",")]
+                    shares = [1 / len(names)] * len(names)
+                else:
+                    names = [re.search(rf"{side}_computation=%?([\w.\-]+)", line).group(1) for side in ("true", "false")]
+                    shares = [actor_share, 1 - actor_share]
+                for branch, share in zip(names, shares):
+                    c.update({k: share * v for k, v in walk(branch).items()})
+            elif op == "call":
+                c.update(walk(re.search(r"to_apply=%?([\w.\-]+)", line).group(1)))
+            elif op and op not in _BOOKKEEPING:
+                c["launches"] += 1
+                c[op] += 1
+        memo[name] = c
+        return c
+
+    return walk(_outer_loop_body(comps))
+
+
 def _describe(line: str) -> str:
     shape = re.search(r"= (\S+) copy", line)
     source = re.search(r'op_name="([^"]*)"', line)
@@ -103,13 +161,34 @@ def _describe(line: str) -> str:
     return f"{shape.group(1) if shape else '?'} {where}".strip()
 
 
-def compiled_text(config: RunConfig, label: str, seeds: int) -> str:
+def gpu_sharding(name: str) -> jax.sharding.Sharding:
+    """The one device of a described GPU (`experiments/gpu_targets/NAME.txtpb`), for deviceless
+    compilation."""
+    from jax.experimental import topologies
+
+    path = os.path.join(os.path.dirname(__file__), "gpu_targets", f"{name}.txtpb")
+    if not os.path.exists(path):
+        known = sorted(f[:-6] for f in os.listdir(os.path.dirname(path)) if f.endswith(".txtpb"))
+        raise SystemExit(f"--gpu {name}: no target description {path} (known: {', '.join(known)})")
+    try:
+        topology = topologies.get_topology_desc(platform="cuda", target_config=open(path).read(), topology="1x1x1")
+    except Exception as e:  # noqa: BLE001 - the plugin is absent or does not match jaxlib
+        raise SystemExit(f"--gpu {name} needs JAX's CUDA plugin for jaxlib {jax.lib.__version__}: pip install "
+                         f"jax-cuda12-plugin=={jax.lib.__version__} jax-cuda12-pjrt=={jax.lib.__version__} ({e})")
+    return jax.sharding.SingleDeviceSharding(topology.devices[0])
+
+
+def compiled_text(config: RunConfig, label: str, seeds: int, gpu: str | None = None) -> tuple[str, programs.Trainer]:
     method = sweep_lib.specialised(sweep_lib.make_sweep(config, [label], [0]))
     trainer = programs.Trainer(config, static_method=method)
     sweep = sweep_lib.for_trainer(config, [label], list(range(seeds)), trainer)
     state = trainer.abstract_state(sweep_lib.init_inputs(trainer, sweep))
-    n = jnp.int32(trainer.budget.chunk_iters)
-    return xla_options.compile(trainer.learn_chunk, state, jnp.int32(0), n).as_text()
+    args = (state, jnp.int32(0), jnp.int32(trainer.budget.chunk_iters))
+    if gpu is None:
+        return xla_options.compile(trainer.learn_chunk, *args).as_text(), trainer
+    on_gpu = gpu_sharding(gpu)
+    args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x), sharding=on_gpu), args)
+    return trainer.learn_chunk.lower(*args).compile().as_text(), trainer  # a GPU's options: XLA's defaults
 
 
 def main() -> None:
@@ -118,11 +197,21 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", default=["hidden", "jcpl"])
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--dump", default=None, help="folder for each module's optimised HLO text")
+    p.add_argument("--gpu", default=None, help="compile for this GPU without one (experiments/gpu_targets/)")
+    p.add_argument("--per-update-cond", action="store_true",
+                   help="a lax.cond around every update's actor steps (the layout before 2026-12-18)")
     args = p.parse_args()
+    if args.gpu:  # the host runs the programs' tracing; the CUDA plugin only compiles
+        jax.config.update("jax_platforms", "cpu")
+    programs.GROUPED_UPDATES = not args.per_update_cond
     config = RunConfig(env=args.env)
-    rows, listings = [], {}
+    rows, listings, launches = [], {}, {}
     for label in args.methods:
-        text = compiled_text(config, label, args.seeds)
+        t0 = time.perf_counter()
+        text, trainer = compiled_text(config, label, args.seeds, args.gpu)
+        compile_s = time.perf_counter() - t0
+        weighted = launches_per_iteration(text, 1 / config.sac.policy_frequency)
+        launches[label] = (compile_s, collections.Counter({k: v / trainer.budget.updates_per_iter for k, v in weighted.items()}))
         if args.dump:
             os.makedirs(args.dump, exist_ok=True)
             with open(os.path.join(args.dump, f"learn_chunk_{args.env}_{label}.txt"), "w") as f:
@@ -131,11 +220,19 @@ def main() -> None:
         rows.append((label, counts))
         listings[label] = collections.Counter(copies)
     cols = OPS + ("gemm",)
-    print(f"learning loop body, {args.env}, S = {args.seeds}, backend {jax.default_backend()}")
+    backend = f"deviceless {args.gpu}" if args.gpu else jax.default_backend()
+    layout = "a cond per update" if args.per_update_cond else "grouped where u % freq == 0"
+    print(f"learning loop body, {args.env}, S = {args.seeds}, backend {backend}, jax {jax.__version__}, {layout}")
     print("| method | " + " | ".join(cols) + " |")
     print("| --- |" + " ---: |" * len(cols))
     for label, counts in rows:
         print(f"| {label} | " + " | ".join(str(counts[c]) for c in cols) + " |")
+    print("\nper gradient update, weighted by how often each op runs (estimate):")
+    print("| method | compile s | launches | fusion | copy | custom-call | unknown trip counts |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for label, (compile_s, w) in launches.items():
+        print(f"| {label} | {compile_s:.1f} | {w['launches']:.1f} | {w['fusion']:.1f} | {w['copy']:.1f} | "
+              f"{w['custom-call']:.1f} | {w['unknown_trip']:.0f} |")
     for label, copies in listings.items():
         print(f"\ncopies in {label}'s iteration (shape, source):")
         for what, n in copies.most_common(20):
