@@ -199,6 +199,18 @@ def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
     assert counts["fusion"] >= 3 and len(copies) == counts["copy"]
     with pytest.raises(ValueError, match="no loop"):
         hlo_ops.iteration_ops(jax.jit(jnp.sin).lower(jnp.ones(3)).compile().as_text())
+    # launches weighted by how often they run: an inner loop of 5 known trips runs its body 5 times
+    # per outer iteration, so the estimate grows by ~4 bodies' worth from 1 trip to 5 (a branch at share 1/2)
+    def weighted(trips):
+        def chunk(x, n):
+            def body(i, x):
+                x = jax.lax.cond(i % 2 == 0, jnp.sin, jnp.cos, x)
+                return jax.lax.fori_loop(0, trips, lambda j, y: jnp.tanh(y * 1.5 + j), x, unroll=False)
+            return jax.lax.fori_loop(0, n, body, x)
+        text = jax.jit(chunk).lower(jnp.ones(3), 4).compile().as_text()
+        return hlo_ops.launches_per_iteration(text, actor_share=0.5)
+    one, five = weighted(1), weighted(5)
+    assert five["unknown_trip"] == 0 and five["launches"] - one["launches"] >= 4
 
 
 def test_measure_workers_run_below_the_training_process():
