@@ -15,7 +15,7 @@
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
 #   grouped     issue 14: MountainCar's learning chunk (6 updates per iteration) with the actor steps at
 #               static places (2026-12-18) and with a lax.cond per update as before, hidden and jcpl at
-#               S = 10 and 50, kernels counted: the deviceless H100 HLO predicted ~169 -> ~89 launches
+#               S = 10, kernels counted (~170 s): the deviceless H100 HLO predicted ~169 -> ~89 launches
 #               per update for hidden, ~195 -> ~116 for jcpl
 #   cmdbuf      issue 14: the same benchmark at S = 10 under XLA's default command buffers, then with
 #               conditionals (the actor step's lax.cond) as CUDA-graph nodes, then with loops (WHILE)
@@ -72,7 +72,7 @@ case "$STAGE" in
   grouped)
     for flags in "" "--per-update-cond"; do
       tag=${flags:+cond}; tag=${tag:-grouped}
-      timeout "$(( $(left) / ${k:-2} ))" python3 experiments/benchmark.py --env mountaincar --seeds 10 50 --updates 200 \
+      timeout "$(( $(left) / ${k:-2} ))" python3 experiments/benchmark.py --env mountaincar --seeds 10 --updates 200 \
         --chunks 1 --methods hidden jcpl --profile --no-env-ceiling $flags --out "$OUT/grouped-$tag.json" \
         > "$OUT/grouped-$tag.log" 2>&1
       grep -v warp "$OUT/grouped-$tag.log" | grep -E "^\||ratio|ceiling" | head -24
