@@ -155,6 +155,12 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
     update = agent_lib.make_update(agent)
     b, h = config.sac.batch_size, config.encoder.context_list_size
     o, a = env.observation_size, env.action_size
+    freq = config.sac.policy_frequency
+    # the layout the env's programs use (`programs.Trainer`): static groups of freq updates where an
+    # iteration's updates are a multiple of freq (MountainCar, Ant), else a lax.cond per update
+    grouped = programs.GROUPED_UPDATES and programs.make_budget(config, env.contexts).updates_per_iter % freq == 0
+    size = freq if grouped else 1
+    updates = updates // size * size
 
     def one_seed(key):
         state = agent_lib.init(agent, key, method)
@@ -166,17 +172,23 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
         lists = Transition(obs=jnp.zeros((b, h, o)), action=jnp.zeros((b, h, a)), reward=jnp.zeros((b, h)),
                            next_obs=jnp.zeros((b, h, o)), terminated=jnp.zeros((b, h), bool), context=jnp.zeros((b, h)))
 
-        def body(state, i):
-            batch = jax.tree.map(lambda x: x[i % pool], data)
-            actor_step = i % config.sac.policy_frequency == config.sac.policy_frequency - 1
-            state, m = update(state, batch, lists, jnp.ones((b,), bool), static, jax.random.fold_in(key, i), actor_step)
-            return state, m.critic_loss
-        return jnp.sum(jax.lax.scan(body, state, jnp.arange(updates))[1])
+        def body(state, g):  # `size` updates
+            losses = []
+            for k in range(size):
+                i = g * size + k
+                batch = jax.tree.map(lambda x: x[i % pool], data)
+                actor_step = k == freq - 1 if grouped else i % freq == freq - 1
+                state, m = update(state, batch, lists, jnp.ones((b,), bool), static, jax.random.fold_in(key, i),
+                                  actor_step)
+                losses.append(m.critic_loss)
+            return state, jnp.stack(losses)
+        return jnp.sum(jax.lax.scan(body, state, jnp.arange(updates // size))[1])
 
     run = jax.jit(jax.vmap(one_seed))
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     compile_s, run_s = _timed(run, keys)
-    out = {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s}
+    out = {"seeds": seeds, "updates_per_s_sweep": seeds * updates / run_s, "compile_s": compile_s,
+           "layout": "grouped" if grouped else "cond per update"}
     if profile:
         compiled = xla_options.compile(run, keys)
         counts, kernels = kernels_per_call(lambda: compiled(keys))

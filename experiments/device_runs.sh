@@ -69,10 +69,11 @@ case "$STAGE" in
     timeout "$(left)" python3 experiments/benchmark.py --env ant --skip-sac --peer rejax --peer-seeds 1 10 50 \
       --no-env-ceiling --out "$OUT/peer.json" > "$OUT/peer.log" 2>&1
     grep -v warp "$OUT/peer.log" | tail -12 ;;
-  grouped)
+  grouped)  # the bare update beside each follows the same layout (benchmark.update_ceiling)
+    k=2
     for flags in "" "--per-update-cond"; do
       tag=${flags:+cond}; tag=${tag:-grouped}
-      timeout "$(( $(left) / ${k:-2} ))" python3 experiments/benchmark.py --env mountaincar --seeds 10 --updates 200 \
+      timeout "$(( $(left) / k ))" python3 experiments/benchmark.py --env mountaincar --seeds 10 --updates 200 \
         --chunks 1 --methods hidden jcpl --profile --no-env-ceiling $flags --out "$OUT/grouped-$tag.json" \
         > "$OUT/grouped-$tag.log" 2>&1
       grep -v warp "$OUT/grouped-$tag.log" | grep -E "^\||ratio|ceiling" | head -24

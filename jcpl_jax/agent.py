@@ -296,8 +296,8 @@ def make_update(agent: AgentDef) -> Callable:
     """`update(state, batch, lists, valid, method, key, actor_step) -> (state, UpdateMetrics)`.
 
     `actor_step` depends only on the update counter: a Python bool where that is known when
-    tracing (`programs.Trainer` lays updates out so where it can; then nothing branches at run
-    time), else an unbatched traced bool, so that the `lax.cond` below stays a real branch under
+    tracing (`programs.Trainer` lays updates out that way where it can; then nothing branches at
+    run time), else an unbatched traced bool, so that the `lax.cond` below stays a real branch under
     vmap instead of computing both sides. With a specialised method (`methods.specialise`) the
     steps a method never needs are not traced.
     """

@@ -101,10 +101,8 @@ def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
     assert conds == 1
     # every iteration took 3 updates' actor steps, 2 each (the policy frequency)
     np.testing.assert_array_equal(grouped.metrics.update.actor_steps[:, trainer.budget.warmup_iters:], 6)
-    for a, b, name in zip(jax.tree.leaves(grouped.metrics), jax.tree.leaves(per_update.metrics),
-                          jax.tree.leaves(jax.tree_util.tree_map_with_path(lambda p, _: jax.tree_util.keystr(p),
-                                                                           grouped.metrics))):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(grouped.metrics), jax.tree.leaves(per_update.metrics)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path))
 
 
 def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
