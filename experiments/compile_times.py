@@ -4,7 +4,9 @@
 
 Per env: the traced-method trainer of the paper's grid (one program for every method) and, for
 comparison, a trainer specialised to the first method alone; for each, lower + compile seconds of
-`init`, `warmup`, `learn_chunk` and the evaluator. No compilation cache is read or written
+`init`, `warmup`, `learn_chunk` and the evaluator, after the seconds to trace the env step that
+warm-up and learning share (`Trainer._trace_env_step`, which `start_compiling` runs first; before
+2026-12-18 the warm-up's figure held it). No compilation cache is read or written
 (`jax_compilation_cache_dir` is left unset), so every figure is a cold compile. Prints a table.
 
 `--phases` also records each compile in JAX's profiler and prints where XLA spent it: the summed
@@ -12,6 +14,7 @@ seconds of its named trace events (HLO passes such as `priority-fusion`, GEMM au
 emission, `PTX->CUBIN`), nested events inside their parents and per-module code generation summed
 over XLA's threads, so the rows overlap. `--gpu h100` compiles for that GPU without one, as
 `hlo_ops.py --gpu` does (no autotuning then: XLA has no device to time GEMMs on).
+JCPL_THREEFRY_KERNEL=one-shot compiles as the product then does (`xla_options.lowering`).
 """
 
 from __future__ import annotations
@@ -53,7 +56,9 @@ class Compiler:
         self.phases: collections.Counter | None = collections.Counter() if phases else None
         self.sharding = sharding  # a described GPU's device (hlo_ops.gpu_sharding), or None: this backend
 
-    def __call__(self, fn, *args) -> float:
+    def __call__(self, fn, *args, one_shot: bool = False) -> float:
+        """Lower + compile seconds of `fn(*args)`; `one_shot` as `xla_options.lowering` has it
+        (`Trainer`: init and the evaluator)."""
         if self.sharding is not None:
             from hlo_ops import placed  # experiments/ is on sys.path when run as a script
 
@@ -62,7 +67,9 @@ class Compiler:
         with tempfile.TemporaryDirectory() as trace:
             with jax.profiler.trace(trace, profiler_options=_XLA_ONLY) if self.phases is not None else contextlib.nullcontext():
                 t0 = time.perf_counter()  # lower + compile, as the product waits for them
-                fn.lower(*args).compile(compiler_options=options)
+                with xla_options.lowering(one_shot):
+                    lowered = fn.lower(*args)
+                lowered.compile(compiler_options=options)
                 seconds = time.perf_counter() - t0
             if self.phases is not None:
                 self.phases.update(xla_events(trace))
@@ -87,8 +94,10 @@ def program_times(config: RunConfig, labels: list[str], seeds: int, static: bool
     trainer = programs.Trainer(config, static_method=method)
     sweep = sweep_lib.for_trainer(config, labels[:1] if static else labels, list(range(seeds)), trainer)
     inputs = sweep_lib.init_inputs(trainer, sweep)
-    times = {"init": compile_(trainer.init, *inputs)}
-    state = jax.eval_shape(trainer.init, *inputs)
+    state = trainer.abstract_state(inputs)
+    t0 = time.perf_counter()  # as `start_compiling` does first: the env step that warm-up and learning call
+    trainer._trace_env_step(state)  # tracing is the same for every backend
+    times = {"env_step": time.perf_counter() - t0, "init": compile_(trainer.init, *inputs, one_shot=True)}
     times["warmup"] = compile_(trainer.warmup, state)
     times["learn_chunk"] = compile_(trainer.learn_chunk, state, jnp.int32(0), jnp.int32(0))
     evaluator = jax.jit(evaluation.make_evaluator(trainer.env, trainer.agent, config.eval_episodes,
@@ -98,7 +107,7 @@ def program_times(config: RunConfig, labels: list[str], seeds: int, static: bool
     rows = sweep.runs + sweep.padding
     keys = jax.ShapeDtypeStruct((rows, 2), jnp.uint32)
     random = jax.ShapeDtypeStruct((rows,), jnp.bool_)  # rows that act at random (the reference)
-    times["evaluate"] = compile_(evaluator, state.agent.params, state.method, contexts, keys, random)
+    times["evaluate"] = compile_(evaluator, state.agent.params, state.method, contexts, keys, random, one_shot=True)
     return times
 
 
@@ -133,7 +142,8 @@ def main(argv=None) -> int:
         ant.Ant.reset_for_step = ant.Ant.reset
     device = f"deviceless {args.gpu}" if args.gpu else getattr(jax.devices()[0], "device_kind", jax.devices()[0])
     print(f"# {device} ({jax.default_backend()}), jax {jax.__version__}, "
-          f"{time.strftime('%Y-%m-%d')}{', full reset' if args.full_reset else ''}", flush=True)
+          f"{time.strftime('%Y-%m-%d')}{', full reset' if args.full_reset else ''}"
+          f"{', threefry kernel in init and the evaluator' if xla_options.threefry_kernel() else ''}", flush=True)
     rows = []
     for env in args.envs:
         config = RunConfig(env=env)
@@ -145,10 +155,10 @@ def main(argv=None) -> int:
             print(env, what, {k: round(v, 1) for k, v in t.items()}, flush=True)
             if compiler.phases is not None:
                 print_phases(f"{env}, {what}", compiler.phases, sum(t.values()))
-    print("\n| env | program set | init | warmup | learn_chunk | evaluate | total (s) |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    print("\n| env | program set | env step traced | init | warmup | learn_chunk | evaluate | total (s) |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for env, what, t in rows:
-        print(f"| {env} | {what} | " + " | ".join(f"{t[k]:.1f}" for k in ("init", "warmup", "learn_chunk", "evaluate"))
+        print(f"| {env} | {what} | " + " | ".join(f"{t[k]:.1f}" for k in ("env_step", "init", "warmup", "learn_chunk", "evaluate"))
               + f" | {sum(t.values()):.1f} |")
     return 0
 

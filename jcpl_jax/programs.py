@@ -168,9 +168,12 @@ class Trainer:
     # driver can compile the next sweep's programs while the device trains this one.
 
     def _compile(self, key: tuple, jitted, *args) -> concurrent.futures.Future:
+        # init and the evaluator run once and share no traced function with the learning chunk
+        # (xla_options.lowering); the warm-up shares the env step, whose second trace would cost Ant ~3 s
+        one_shot = key[0] in ("init", "evaluate")
         with self._lock:
             if key not in self._compiled:
-                self._compiled[key] = _COMPILER.submit(lambda: xla_options.compile(jitted, *args))
+                self._compiled[key] = _COMPILER.submit(lambda: xla_options.compile(jitted, *args, one_shot=one_shot))
             return self._compiled[key]
 
     def abstract_state(self, init_inputs) -> RunState:

@@ -6,6 +6,12 @@
   machine, with these options 152 s and 157 s (alternating pairs, 2026-12-13; PERF_NOTES.md).
 - GPU: XLA's defaults. Command buffers around the learning loop (`WHILE`) measured slower on an
   H100 (PERF_NOTES, fifth session).
+- GPU, opt-in until measured on a device (JCPL_THREEFRY_KERNEL=one-shot): the programs that run once
+  (`Trainer`: init and the evaluator) lowered with JAX's threefry as one kernel per call
+  (`jax_threefry_gpu_kernel_lowering`), the others as before. Deviceless H100 compiles on the 2-core
+  CPU: Pendulum's init 5.6-6.2 -> 2.1-2.4 s and evaluator 3.6-4.5 -> 1.9-2.0 s; in the learning
+  chunk it would add ~24 launches to each update (PERF_NOTES, 22nd and 23rd sessions). A lowering
+  option, not an XLA one: it changes the program JAX hands XLA, and only for GPUs.
 
 An XLA that does not know an option keeps its defaults (probed once per backend), and
 JCPL_XLA_DEFAULTS=1 turns every option off, for A/B measurements.
@@ -13,6 +19,7 @@ JCPL_XLA_DEFAULTS=1 turns every option off, for A/B measurements.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -38,7 +45,31 @@ def compiler_options() -> dict | None:
     return dict(_OPTIONS[backend])
 
 
-def compile(jitted, *args):
-    """`jitted.lower(*args).compile()` with this backend's options. (Options given to `jax.jit`
-    itself would forbid calling the function inside another trace; these apply to one compile.)"""
-    return jitted.lower(*args).compile(compiler_options=compiler_options())
+def threefry_kernel() -> bool:
+    """Whether one-shot programs lower JAX's threefry as one GPU kernel (JCPL_THREEFRY_KERNEL=one-shot)."""
+    choice = os.environ.get("JCPL_THREEFRY_KERNEL", "")
+    if choice not in ("", "one-shot"):
+        raise ValueError(f"JCPL_THREEFRY_KERNEL must be 'one-shot' or unset, got {choice!r}")
+    return choice == "one-shot" and os.environ.get("JCPL_XLA_DEFAULTS") != "1"
+
+
+def lowering(one_shot: bool = False) -> contextlib.AbstractContextManager:
+    """The context to trace and lower a program in: `one_shot` (a program run once) with
+    threefry_kernel() lowers threefry as one kernel on GPUs (a thread-local JAX setting, so programs
+    lowering in other threads keep theirs). It is in jit's cache key: jitted functions called inside
+    are traced again under it, so programs that share one should agree on `one_shot`."""
+    from jax._src import config as jax_config  # the setting's context manager is not public in JAX 0.10
+
+    state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
+    if one_shot and state is not None and threefry_kernel():
+        return state(True)
+    return contextlib.nullcontext()
+
+
+def compile(jitted, *args, one_shot: bool = False):
+    """`jitted.lower(*args).compile()` with this backend's options and `lowering(one_shot)`. (Options
+    given to `jax.jit` itself would forbid calling the function inside another trace; these apply to
+    one compile.)"""
+    with lowering(one_shot):
+        lowered = jitted.lower(*args)
+    return lowered.compile(compiler_options=compiler_options())

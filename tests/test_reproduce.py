@@ -14,8 +14,9 @@ TINY = ["--seeds", "2", "--steps", "2100", "--learning-starts", "500", "--episod
 FIGURES = ["violins", "iqm", "profiles", "learning_curves", "losses", "latents"]
 
 
-def _reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce", os.path.join(HERE, "..", "experiments", "reproduce.py"))
+def _experiment(name: str):
+    """experiments/<name>.py as a module."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(HERE, "..", "experiments", f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -24,7 +25,7 @@ def _reproduce():
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    assert _reproduce().main(["--envs", "pendulum", "--out", str(out)] + TINY) == 0
+    assert _experiment("reproduce").main(["--envs", "pendulum", "--out", str(out)] + TINY) == 0
     return out
 
 
@@ -71,14 +72,14 @@ def test_figures_are_non_empty_images(grid):
 
 def test_rerun_skips_finished_parts(grid):
     before = os.stat(grid / "pendulum" / "train" / "scores.npz").st_mtime_ns
-    assert _reproduce().main(["--envs", "pendulum", "--out", str(grid)] + TINY) == 0
+    assert _experiment("reproduce").main(["--envs", "pendulum", "--out", str(grid)] + TINY) == 0
     assert os.stat(grid / "pendulum" / "train" / "scores.npz").st_mtime_ns == before
     timings = json.load(open(grid / "timings.json"))
     assert "pendulum: train" not in timings
 
 
 def test_a_different_config_is_not_silently_reused(grid, capsys):
-    code = _reproduce().main(["--envs", "pendulum", "--out", str(grid)] + TINY[:-2] + ["--bootstrap-reps", "200",
+    code = _experiment("reproduce").main(["--envs", "pendulum", "--out", str(grid)] + TINY[:-2] + ["--bootstrap-reps", "200",
                                                                                      "--tau", "0.01"])
     assert code == 2 and "was made with another config (sac)" in capsys.readouterr().err
 
@@ -178,14 +179,10 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
 
 
 def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
-    import importlib.util
-
     import jax
     import jax.numpy as jnp
 
-    spec = importlib.util.spec_from_file_location("hlo_ops", os.path.join(HERE, "..", "experiments", "hlo_ops.py"))
-    hlo_ops = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(hlo_ops)
+    hlo_ops = _experiment("hlo_ops")
 
     def chunk(x, n):  # an outer loop of dynamic length holding one branch and one inner loop
         def body(i, x):
@@ -214,15 +211,10 @@ def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
 
 
 def test_compile_times_phases_are_xla_events_of_the_compile():
-    import importlib.util
-
     import jax
     import jax.numpy as jnp
 
-    spec = importlib.util.spec_from_file_location(
-        "compile_times", os.path.join(HERE, "..", "experiments", "compile_times.py"))
-    compile_times = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compile_times)
+    compile_times = _experiment("compile_times")
     program = jax.jit(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y @ y), x))
     compiler = compile_times.Compiler(phases=True)
     seconds = compiler(program, jnp.ones((8, 8)))
@@ -231,6 +223,25 @@ def test_compile_times_phases_are_xla_events_of_the_compile():
     # the backend's compile is one of the events, and no event outlasts the timed lower + compile
     assert any("Compile" in name for name in phases) and max(phases.values()) <= seconds
     assert compile_times.Compiler()(program, jnp.ones((4, 4))) > 0  # no profile without phases
+
+
+def test_same_bits_finds_a_setting_that_changes_a_run_and_passes_one_that_does_not(monkeypatch, capsys):
+    """experiments/same_bits.py: on the CPU the threefry kernel is no change at all (a GPU lowering);
+    one flipped bit, another shape or a missing array is a difference."""
+    same_bits = _experiment("same_bits")
+    tiny = ["--steps", "400", "--learning-starts", "200", "--seeds", "1", "--eval-episodes", "1"]
+    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")  # the first pass unsets it, the second sets it
+    assert same_bits.main(["JCPL_THREEFRY_KERNEL=one-shot", *tiny]) == 0
+    assert "the same to the bit" in capsys.readouterr().out
+    a = {"x": np.float32([1.0, 2.0]), "n": np.int32([3])}
+    assert same_bits.differences(a, dict(a)) == {}
+    flipped = {**a, "x": np.float32([1.0, np.nextafter(np.float32(2.0), np.float32(3.0))])}
+    assert same_bits.differences(a, flipped) == {"x": pytest.approx(2.4e-7, rel=0.01)}
+    assert same_bits.differences(a, {**a, "n": np.int32([3, 3])}) == {"n": np.inf}
+    with pytest.raises(ValueError, match="different arrays"):
+        same_bits.differences(a, {"x": a["x"]})
+    with pytest.raises(SystemExit):
+        same_bits.main(["JCPL_THREEFRY_KERNEL"])
 
 
 def test_measure_workers_run_below_the_training_process():

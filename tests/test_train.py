@@ -122,6 +122,37 @@ def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
     assert "__ynn_fusion" in xla_options.compile(f, a, a).as_text()
 
 
+def test_threefry_kernel_only_in_init_and_the_evaluator_and_only_when_asked(monkeypatch):
+    """xla_options.lowering: JCPL_THREEFRY_KERNEL=one-shot lowers threefry as one GPU kernel in init
+    and the evaluator, never in the warm-up and learning chunk (which share the env step's trace)."""
+    from jcpl_jax import xla_options
+
+    f = jax.jit(lambda k: jax.random.uniform(k, (8,)))
+
+    def kernel_on_gpu(one_shot: bool) -> bool:  # the StableHLO a GPU gets (JAX lowers for CUDA without one)
+        with xla_options.lowering(one_shot):
+            text = f.trace(jax.random.PRNGKey(0)).lower(lowering_platforms=("cuda",)).as_text()
+        assert "threefry2x32" in text  # XLA's ops (a call of that name) or the kernel
+        return "custom_call @cu_threefry2x32" in text
+    assert not kernel_on_gpu(True)  # off unless asked
+    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "one-shot")
+    assert kernel_on_gpu(True) and not kernel_on_gpu(False)
+    seen = {}
+    real = xla_options.compile
+    monkeypatch.setattr(xla_options, "compile",
+                        lambda jitted, *a, one_shot=False: seen.setdefault(jitted, one_shot) is None or real(
+                            jitted, *a, one_shot=one_shot))
+    trainer = programs.Trainer(TINY, static_method=sweep_lib.specialised(sweep_lib.make_sweep(TINY, ["jcpl"], [0])))
+    sweep = sweep_lib.for_trainer(TINY, ["jcpl"], [0], trainer)
+    [future.result() for future in trainer.start_compiling(sweep_lib.init_inputs(trainer, sweep), 1).values()]
+    assert seen == {trainer.init: True, trainer.warmup: False, trainer.learn_chunk: False,
+                    trainer._evaluators[1]: True}
+    assert trainer.traces["env_step"] == 1  # the warm-up and the learning chunk share one trace
+    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")
+    with pytest.raises(ValueError, match="JCPL_THREEFRY_KERNEL.*'all'"):
+        xla_options.lowering(True)
+
+
 def test_episodes_and_curves_have_the_right_shape():
     trainer, _, result = _run(TINY, ["hidden"], [0])
     b = trainer.budget
