@@ -9,7 +9,7 @@
 - GPU, opt-in until measured on a device (JCPL_THREEFRY_KERNEL=one-shot): the programs that run once
   (`Trainer`: init and the evaluator) lowered with JAX's threefry as one kernel per call
   (`jax_threefry_gpu_kernel_lowering`), the others as before. Deviceless H100 compiles on the 2-core
-  CPU: Pendulum's init 5.6-6.2 -> 2.1-2.4 s and evaluator 3.6-4.5 -> 1.9-2.0 s; in the learning
+  CPU: Pendulum's init 5.1-5.4 -> 2.1-2.3 s and evaluator 3.3 -> 1.8-2.0 s; in the learning
   chunk it would add ~24 launches to each update (PERF_NOTES, 22nd and 23rd sessions). A lowering
   option, not an XLA one: it changes the program JAX hands XLA, and only for GPUs.
 
