@@ -46,8 +46,12 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     launch setting is a one-line parser error."""
     import jax
 
-    from jcpl_jax import parallel, results
+    from jcpl_jax import parallel, results, xla_options
 
+    try:
+        xla_options.threefry_kernel()  # a bad JCPL_THREEFRY_KERNEL, named before anything runs
+    except ValueError as err:
+        parser.error(str(err))
     if args.distributed:
         try:
             parallel.initialize(args.coordinator, args.num_processes, args.process_id)

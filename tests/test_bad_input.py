@@ -89,6 +89,16 @@ def test_train_rejects(capsys, tmp_path, argv, fragment):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("which", ["train", "evaluate", "reproduce"])
+def test_every_cli_rejects_a_bad_threefry_setting(capsys, monkeypatch, tmp_path, finished_run, which):
+    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")
+    argv = {"train": TINY + ["--out", str(tmp_path / "new")], "evaluate": [str(finished_run)],
+            "reproduce": ["--envs", "pendulum", "--out", str(tmp_path / "new")]}[which]
+    _expect_failure(capsys, which, argv, "JCPL_THREEFRY_KERNEL must be 'one-shot' or unset, got 'all'",
+                    untouched=finished_run)
+    assert not (tmp_path / "new").exists()
+
+
 def test_train_resume_of_a_corrupt_config(capsys, finished_run, tmp_path):
     run = _copy(finished_run, tmp_path, "corrupt-config")
     (run / "config.json").write_text("{not json")
