@@ -167,10 +167,10 @@ class Trainer:
     # XLA compiles on the host and releases the GIL: programs compile in parallel threads, and a
     # driver can compile the next sweep's programs while the device trains this one.
 
-    def _compile(self, key: tuple, jitted, *args) -> concurrent.futures.Future:
-        # init and the evaluator run once and share no traced function with the learning chunk
-        # (xla_options.lowering); the warm-up shares the env step, whose second trace would cost Ant ~3 s
-        one_shot = key[0] in ("init", "evaluate")
+    def _compile(self, key: tuple, jitted, *args, one_shot: bool = False) -> concurrent.futures.Future:
+        """`one_shot`: a program run once that shares no traced function with the others
+        (`xla_options.lowering`): init and the evaluator, not the warm-up, which shares the env step
+        with the learning chunk (a second trace of it would cost Ant ~3 s)."""
         with self._lock:
             if key not in self._compiled:
                 self._compiled[key] = _COMPILER.submit(lambda: xla_options.compile(jitted, *args, one_shot=one_shot))
@@ -188,7 +188,7 @@ class Trainer:
         state = self.abstract_state(init_inputs)
         self._trace_env_step(state)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        out = {"init": self._compile(("init", rows), self.init, *init_inputs),
+        out = {"init": self._compile(("init", rows), self.init, *init_inputs, one_shot=True),
                "warmup": self._compile(("warmup", rows), self.warmup, state),
                "learn_chunk": self._compile(("learn_chunk", rows), self.learn_chunk, state, i32, i32)}
         if eval_episodes:
@@ -219,7 +219,7 @@ class Trainer:
                                       jax.ShapeDtypeStruct((rows,), jnp.bool_)))
         contexts = jax.ShapeDtypeStruct((len(self.contexts.eval),), jnp.float32)
         return self._compile(("evaluate", episodes, rows), self._evaluators[episodes],
-                             sharded[0], sharded[1], contexts, sharded[2], sharded[3])
+                             sharded[0], sharded[1], contexts, sharded[2], sharded[3], one_shot=True)
 
     def _example_inputs(self, rows: int):
         method = methods.make_method("hidden", self.contexts)

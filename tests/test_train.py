@@ -137,11 +137,12 @@ def test_threefry_kernel_only_in_init_and_the_evaluator_and_only_when_asked(monk
     assert not kernel_on_gpu(True)  # off unless asked
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "one-shot")
     assert kernel_on_gpu(True) and not kernel_on_gpu(False)
-    seen = {}
-    real = xla_options.compile
-    monkeypatch.setattr(xla_options, "compile",
-                        lambda jitted, *a, one_shot=False: seen.setdefault(jitted, one_shot) is None or real(
-                            jitted, *a, one_shot=one_shot))
+    seen, real = {}, xla_options.compile
+
+    def compile_and_record(jitted, *args, one_shot=False):
+        seen[jitted] = one_shot
+        return real(jitted, *args, one_shot=one_shot)
+    monkeypatch.setattr(xla_options, "compile", compile_and_record)
     trainer = programs.Trainer(TINY, static_method=sweep_lib.specialised(sweep_lib.make_sweep(TINY, ["jcpl"], [0])))
     sweep = sweep_lib.for_trainer(TINY, ["jcpl"], [0], trainer)
     [future.result() for future in trainer.start_compiling(sweep_lib.init_inputs(trainer, sweep), 1).values()]
