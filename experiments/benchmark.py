@@ -305,6 +305,10 @@ def main(argv=None) -> int:
             "jax": jax.__version__, "env": args.env, "host": platform.node(),
             "date": time.strftime("%Y-%m-%d")}
     print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}", flush=True)
+    if args.profile and info["backend"] != "gpu":  # a CPU trace holds host thunks, no device kernels
+        print(f"--profile skipped: it counts GPU kernels per update, and this backend ({info['backend']}) "
+              "launches none", flush=True)
+        args.profile = False
 
     peers = []
     if args.peer == "rejax":
@@ -351,21 +355,20 @@ def main(argv=None) -> int:
         for r in rows:
             print(f"| {r['method']} | {r['seeds']} | {r['kernels_per_update']:.1f} |")
         print_kernel_names(rows, ceilings)
-    print()
-    print("| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
-          "| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
-    print("| --- |" + " ---: |" * 9)
+    if rows:
+        print("\n| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
+              "| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
+        print("| --- |" + " ---: |" * 9)
     for r in rows:
         mem = "n/a" if r["peak_memory_bytes"] is None else f"{r['peak_memory_bytes'] / 2**20:.0f}"
         print(f"| {r['method']} | {r['seeds']} | {r['env_steps_per_s_run']:.0f} | {r['updates_per_s_run']:.0f} | "
               f"{r['env_steps_per_s_sweep']:.0f} | {r['updates_per_s_sweep']:.0f} | "
               f"{ceilings[r['seeds']]['updates_per_s_sweep']:.0f} | {r['ratio_to_update_ceiling']:.2f} | "
               f"{r['compile_s']:.1f} | {mem} |")
-    print()
-    print("| env instances | env-steps/s (env alone) |")
-    print("| ---: | ---: |")
-    for r in ceiling_env:
-        print(f"| {r['instances']} | {r['env_steps_per_s']:.0f} |")
+    if ceiling_env:
+        print("\n| env instances | env-steps/s (env alone) |\n| ---: | ---: |")
+        for r in ceiling_env:
+            print(f"| {r['instances']} | {r['env_steps_per_s']:.0f} |")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"info": info, "env_ceiling": ceiling_env, "update_ceiling": list(ceilings.values()),

@@ -225,6 +225,20 @@ def test_compile_times_phases_are_xla_events_of_the_compile():
     assert compile_times.Compiler()(program, jnp.ones((4, 4))) > 0  # no profile without phases
 
 
+def test_benchmark_on_a_cpu_says_it_skips_the_kernel_count_and_still_times_the_update(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert _experiment("benchmark").main(["--env", "pendulum", "--seeds", "1", "--updates", "4", "--methods", "hidden",
+                                          "--chunk-steps", "10", "--chunks", "1", "--no-env-ceiling", "--profile",
+                                          "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "--profile skipped: it counts GPU kernels per update, and this backend (cpu) launches none" in text
+    assert "kernels per gradient update" not in text and "env instances" not in text  # no empty tables
+    (row,) = [line for line in text.splitlines() if line.startswith("| hidden | 1 |")]
+    ratio = float(row.split("|")[8])
+    (trained,) = json.load(open(out))["training"]
+    assert ratio > 0 and round(trained["ratio_to_update_ceiling"], 2) == ratio and "kernels_per_update" not in trained
+
+
 def test_same_bits_finds_a_setting_that_changes_a_run_and_passes_one_that_does_not(monkeypatch, capsys):
     """experiments/same_bits.py: on the CPU the threefry kernel is no change at all (a GPU lowering);
     one flipped bit, another shape or a missing array is a difference."""
