@@ -359,12 +359,12 @@ def main(argv=None) -> int:
         print("\n| method | S | env-steps/s per run | updates/s per run | env-steps/s sweep | updates/s sweep "
               "| bare-update ceiling (sweep) | ratio | compile (s) | peak memory (MB) |")
         print("| --- |" + " ---: |" * 9)
-    for r in rows:
-        mem = "n/a" if r["peak_memory_bytes"] is None else f"{r['peak_memory_bytes'] / 2**20:.0f}"
-        print(f"| {r['method']} | {r['seeds']} | {r['env_steps_per_s_run']:.0f} | {r['updates_per_s_run']:.0f} | "
-              f"{r['env_steps_per_s_sweep']:.0f} | {r['updates_per_s_sweep']:.0f} | "
-              f"{ceilings[r['seeds']]['updates_per_s_sweep']:.0f} | {r['ratio_to_update_ceiling']:.2f} | "
-              f"{r['compile_s']:.1f} | {mem} |")
+        for r in rows:
+            mem = "n/a" if r["peak_memory_bytes"] is None else f"{r['peak_memory_bytes'] / 2**20:.0f}"
+            print(f"| {r['method']} | {r['seeds']} | {r['env_steps_per_s_run']:.0f} | {r['updates_per_s_run']:.0f} | "
+                  f"{r['env_steps_per_s_sweep']:.0f} | {r['updates_per_s_sweep']:.0f} | "
+                  f"{ceilings[r['seeds']]['updates_per_s_sweep']:.0f} | {r['ratio_to_update_ceiling']:.2f} | "
+                  f"{r['compile_s']:.1f} | {mem} |")
     if ceiling_env:
         print("\n| env instances | env-steps/s (env alone) |\n| ---: | ---: |")
         for r in ceiling_env:
