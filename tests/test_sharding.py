@@ -32,6 +32,7 @@ print(json.dumps({
     "padding": [out["one"]["padding"], out["four"]["padding"]],
     "shards": [out["one"]["shards"], out["four"]["shards"]],
     "critic_diff": float(np.max(np.abs(out["one"]["critic"] - out["four"]["critic"]))),
+    "critic_diff_median_run": float(np.median(np.abs(out["one"]["critic"] - out["four"]["critic"]).max(1))),
     "critic_scale": float(np.max(np.abs(out["one"]["critic"]))),
     "returns_diff": float(np.max(np.abs(out["one"]["returns"] - out["four"]["returns"]))),
     "returns_scale": float(np.max(np.abs(out["one"]["returns"]))),
@@ -52,12 +53,16 @@ def test_four_devices_match_one():
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["padding"] == [0, 2] and r["shards"] == [1, 4]
     assert r["shapes"] == [[6, 10, 2], [6, 100]]  # padded runs dropped
-    assert r["critic_diff"] <= 1e-4 * max(1.0, r["critic_scale"]), r
     # float32 batched matmuls round differently for 6 runs on one device than for 2 per device.
     # Most runs' parameters agree to float rounding (~1e-7); in a run with a latent a rounding
     # difference can flip a ReLU or the twin critics' min for one sample, and the runs then drift
     # apart (measured: 2 of 6 runs by ~1e-3 of the kernels' scale after 300 updates); 200
-    # stochastic evaluation steps carry that into the returns (measured ~8e-3 of their scale)
+    # stochastic evaluation steps carry that into the returns (measured ~8e-3 of their scale).
+    # The drift reaches the critic losses too: on a Zen 5 EPYC (AVX-512) at the tests' XLA level 1
+    # the two runs' losses differ by up to 2.0e-4 of their scale, the other four by <= 3.5e-7
+    # (2026-12-19). A run given another run's data or key differs by the scale itself.
+    assert r["critic_diff_median_run"] <= 1e-5 * max(1.0, r["critic_scale"]), r
+    assert r["critic_diff"] <= 2e-3 * max(1.0, r["critic_scale"]), r
     assert r["kernel_diff_median_run"] <= 1e-5, r
     assert r["kernel_diff"] <= 1e-2 * r["kernel_scale"], r
     assert r["returns_diff"] <= 2e-2 * r["returns_scale"], r
