@@ -1,5 +1,5 @@
 """Scores a `python -m jcpl_jax.train` run folder against the references of a reproduce env folder:
-normalised IQM with the paper's and the seed-level CIs, raw-return IQM, and the last training
+normalised and raw-return IQMs, each with the paper's and the seed-level CI, and the last training
 window's Q estimate, temperature and return (median over seeds).
 
     python experiments/score_run.py results/cpu-ablation/cartpole-jcpl-policy --references results/paper/cartpole
@@ -37,7 +37,8 @@ def main() -> int:
         returns = scores["returns"][labels == label]
         rows = {"normalised, paper CI": metrics.normalise(metrics.score_matrix(returns), rand, default),
                 "normalised, seed-level CI": metrics.normalise(metrics.seed_matrix(returns), rand, default),
-                "raw return, paper CI": metrics.score_matrix(returns)}
+                "raw return, paper CI": metrics.score_matrix(returns),
+                "raw return, seed-level CI": metrics.seed_matrix(returns)}
         for name, matrix in rows.items():
             iqm = metrics.iqm_intervals({label: matrix}, subsets)[label]
             print(f"| {label} | {name} | " + " | ".join(metrics.format_interval(iqm.get(s)) for s in subsets) + " |")

@@ -169,7 +169,8 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
     env = grid / "pendulum"
     out = _run_script("score_run.py", [str(env / "train"), "--references", str(env)], monkeypatch, capsys)
     for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
-        assert out.count(f"| {method} | ") == 3 and f"  {method}: Q estimate" in out
+        assert out.count(f"| {method} | ") == 4 and f"  {method}: Q estimate" in out
+        assert f"| {method} | raw return, seed-level CI |" in out
     import runpy
     import sys
 
