@@ -192,7 +192,7 @@ def test_auto_reset_on_termination():
 
 
 @pytest.mark.parametrize("name", ["cartpole", "pendulum", "mountaincar"])
-def test_finite_under_jit_and_vmap_for_every_eval_context(name):
+def test_finite_and_within_reward_range_for_every_eval_context(name):
     env = envs.make(name)
     n = 64
     ctx = jnp.resize(jnp.asarray(env.contexts.eval, jnp.float32), (n,))  # every C_eval value
@@ -211,3 +211,6 @@ def test_finite_under_jit_and_vmap_for_every_eval_context(name):
 
     _, (obs, rew) = rollout(state, jax.random.PRNGKey(1))
     assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(rew)).all()
+    # the per-step bounds the divergence flags build on (`jcpl_jax.divergence`)
+    r_min, r_max = env.reward_range
+    assert r_min - 1e-4 <= float(np.min(rew)) and float(np.max(rew)) <= r_max + 1e-4, (np.min(rew), np.max(rew))

@@ -215,17 +215,22 @@ def test_table4_of_a_grid_without_latents_says_so():
 def test_divergence_bound_and_first_crossing():
     from jcpl_jax import divergence, envs
 
-    pendulum = envs.make("pendulum")
-    # |r| <= pi^2 + 0.1 * 8^2 + 0.001 * 2^2; with alpha = 0 the bound is that over 1 - gamma
-    assert abs(divergence.q_bound(pendulum, 0.99, 0.0) - 1627.36) < 0.01
-    # the entropy bonus: at most alpha * log 4 per step (uniform torque on [-2, 2])
-    assert abs(divergence.q_bound(pendulum, 0.99, 1.0) - divergence.q_bound(pendulum, 0.99, 0.0)
-               - 100 * np.log(4)) < 1e-6
+    pendulum, cartpole = envs.make("pendulum"), envs.make("cartpole")
+    # -(pi^2 + 0.1 * 8^2 + 0.001 * 2^2) <= r <= 0; with alpha = 0 the bounds are those over 1 - gamma,
+    # the upper one 0: Pendulum's rewards are never positive
+    lower, upper = divergence.q_bounds(pendulum, 0.99, 0.0)
+    assert abs(lower + 1627.36) < 0.01 and upper == 0.0
+    # the entropy bonus: at most alpha * log 4 per step (uniform torque on [-2, 2]), on either side
+    lower1, upper1 = divergence.q_bounds(pendulum, 0.99, 1.0)
+    assert abs(upper1 - 100 * np.log(4)) < 1e-6 and abs(lower - lower1 - 100 * np.log(4)) < 1e-6
+    # CartPole's 1 per step: no true Q above 1 / (1 - gamma) = 100
+    assert abs(divergence.q_bounds(cartpole, 0.99, 0.0)[1] - 100.0) < 1e-9
     q = np.array([[0.0, -2000.0, -1700.0, -10.0], [-100.0, -100.0, -100.0, -100.0],
-                  [5000.0, 0.0, 0.0, 3000.0]])
+                  [5000.0, 0.0, 0.0, 3000.0], [-5.0, -50.0, 20.0, -50.0]])
     alpha = np.zeros_like(q)
+    alpha[3] = 0.1  # Q may reach 0.1 * log 4 / (1 - gamma) = 13.9 above the rewards' 0: 20 does not
     learning = np.array([False, True, True, True])
-    np.testing.assert_array_equal(divergence.first_divergence(q, alpha, learning, pendulum, 0.99), [1, -1, 3])
+    np.testing.assert_array_equal(divergence.first_divergence(q, alpha, learning, pendulum, 0.99), [1, -1, 3, 2])
     rows = divergence.describe(np.array([400, -1, 800]), ["jcpl", "jcpl", "hidden"], [0, 1, 2])
     assert rows == [{"method": "jcpl", "seed": 0, "env_step": 400}, {"method": "hidden", "seed": 2, "env_step": 800}]
 

@@ -160,7 +160,7 @@ class Ant:
     action_scale = 1.0  # brax's ant: ctrl in [-1, 1], the motors' gear does the rest
     # healthy 1 + forward velocity - 0.5 |a|^2 (<= 4): with |v_x| <= 10 m/s, twice the fastest
     # brax Ant policies' speed at any budget, |r| <= 15 (divergence flags, `jcpl_jax.divergence`)
-    max_abs_reward = 15.0
+    reward_range = (-15.0, 15.0)
     contexts: ContextSet = CONTEXT_SETS["ant"]
     physics_uses_context = True
 

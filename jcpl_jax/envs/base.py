@@ -82,7 +82,7 @@ class ContextualEnv(Protocol):
     observation_size: int
     action_size: int
     action_scale: float  # the env's own action space is action_scale * [-1, 1] (log pi's units)
-    max_abs_reward: float  # a bound on |reward| per step (divergence flags)
+    reward_range: tuple[float, float]  # (min, max) of the reward per step (divergence flags)
     episode_length: int
     contexts: ContextSet  # the paper's context sets and the default context
 

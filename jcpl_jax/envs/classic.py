@@ -34,7 +34,7 @@ class CartPole:
     observation_size: int = 4
     action_size: int = 1
     action_scale: float = 1.0  # CARL's continuous cart-pole: action in [-1, 1], force_mag * a
-    max_abs_reward: float = 1.0  # 1 per step
+    reward_range: tuple[float, float] = (1.0, 1.0)  # 1 per step
     episode_length: int = 200
     contexts: ContextSet = CONTEXT_SETS["cartpole"]
     gravity: float = 9.8
@@ -91,7 +91,8 @@ class Pendulum:
     observation_size: int = 3
     action_size: int = 1
     action_scale: float = 2.0  # gymnasium's Box(-max_torque, max_torque): the torque is 2a
-    max_abs_reward: float = math.pi**2 + 0.1 * 8.0**2 + 0.001 * 2.0**2  # theta^2 + 0.1 thdot^2 + 0.001 u^2 at their maxima
+    # -(theta^2 + 0.1 thdot^2 + 0.001 u^2): at worst all three at their maxima, at best 0 (upright, still)
+    reward_range: tuple[float, float] = (-(math.pi**2 + 0.1 * 8.0**2 + 0.001 * 2.0**2), 0.0)
     episode_length: int = 200
     contexts: ContextSet = CONTEXT_SETS["pendulum"]
     g: float = 10.0
@@ -137,7 +138,7 @@ class MountainCar:
     observation_size: int = 2
     action_size: int = 1
     action_scale: float = 1.0  # gymnasium's Box(-1, 1)
-    max_abs_reward: float = 100.1  # the goal's +100 and that step's action cost 0.1 a^2
+    reward_range: tuple[float, float] = (-0.1, 100.0)  # the action cost 0.1 a^2; the goal's +100 less that step's cost
     episode_length: int = 999
     contexts: ContextSet = CONTEXT_SETS["mountaincar"]
     min_position: float = -1.2
