@@ -13,8 +13,8 @@ which is one-sided: Pendulum's rewards are never positive, so a Pendulum Q above
 (1 - gamma) is overestimation however small it looks against the rewards' scale. The bonus has no
 lower bound (a narrow tanh-Gaussian's log pi grows without limit near the box's edges), so below
 Q is held by the same margin mirrored, L(alpha) = -(R + alpha max(H_max, 0)) / (1 - gamma) with
-R = max(|r_min|, |r_max|): a loose flag on that side, kept loose so that it never fires on a
-confident policy.
+R = max(|r_min|, |r_max|): a heuristic on that side, loose so that a confident policy's negative
+bonus has room.
 
 The episode-length bound T R is not used: SAC bootstraps through time-limit truncation, so Q
 estimates an infinite-horizon value that may exceed it (and with T >= 1 / (1 - gamma), as in every
