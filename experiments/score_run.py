@@ -1,5 +1,6 @@
 """Scores a `python -m jcpl_jax.train` run folder against the references of a reproduce env folder:
-normalised and raw-return IQMs, each with the paper's and the seed-level CI, and the last training
+normalised and raw-return IQMs, each with the paper's and the seed-level CI (whole agents
+resampled, as a grid's summary.json has them: `report.iqm_measures`), and the last training
 window's Q estimate, temperature and return (median over seeds).
 
     python experiments/score_run.py results/cpu-ablation/cartpole-jcpl-policy --references results/paper/cartpole
@@ -13,13 +14,14 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import metrics, references  # noqa: E402
+from jcpl_jax import metrics, references, report  # noqa: E402
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", help="a run folder with scores.npz and curves.npz")
     p.add_argument("--references", required=True, help="an env folder of python -m jcpl_jax.reproduce (references/)")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates per interval")
     args = p.parse_args()
     try:
         scores, curves = (np.load(os.path.join(args.run_dir, f)) for f in ("scores.npz", "curves.npz"))
@@ -33,14 +35,13 @@ def main() -> int:
     labels = scores["methods"].astype(str)
     print(f"{env}: {args.run_dir}, references from {args.references}\n")
     print("| method | IQM [95% CI] | " + " | ".join(subsets) + " |\n| --- | --- | --- | --- | --- |")
-    for label in dict.fromkeys(labels):
-        returns = scores["returns"][labels == label]
-        rows = {"normalised, paper CI": metrics.normalise(metrics.score_matrix(returns), rand, default),
-                "normalised, seed-level CI": metrics.normalise(metrics.seed_matrix(returns), rand, default),
-                "raw return, paper CI": metrics.score_matrix(returns),
-                "raw return, seed-level CI": metrics.seed_matrix(returns)}
-        for name, matrix in rows.items():
-            iqm = metrics.iqm_intervals({label: matrix}, subsets)[label]
+    returns = {label: scores["returns"][labels == label] for label in dict.fromkeys(labels)}
+    measures = report.iqm_measures(returns, rand, default, subsets, reps=args.reps)
+    rows = {"iqm": "normalised, paper CI", "iqm_seed": "normalised, seed-level CI",
+            "iqm_raw": "raw return, paper CI", "iqm_raw_seed": "raw return, seed-level CI"}
+    for label in returns:
+        for key, name in rows.items():
+            iqm = measures[key][label]
             print(f"| {label} | {name} | " + " | ".join(metrics.format_interval(iqm.get(s)) for s in subsets) + " |")
     print("\nlast training window, median over seeds:")
     run_labels = curves["methods"].astype(str)

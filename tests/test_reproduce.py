@@ -8,6 +8,8 @@ import matplotlib.image
 import numpy as np
 import pytest
 
+from jcpl_jax import metrics
+
 HERE = os.path.dirname(__file__)
 TINY = ["--seeds", "2", "--steps", "2100", "--learning-starts", "500", "--episodes", "3",
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "250", "--bootstrap-reps", "200"]
@@ -167,10 +169,16 @@ def test_remeasure_recomputes_the_summaries_and_keeps_the_figures(grid, tmp_path
 
 def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypatch, capsys):
     env = grid / "pendulum"
-    out = _run_script("score_run.py", [str(env / "train"), "--references", str(env)], monkeypatch, capsys)
+    out = _run_script("score_run.py", [str(env / "train"), "--references", str(env), "--reps", "200"],
+                      monkeypatch, capsys)
+    summary = json.load(open(env / "summary.json"))  # the grid's own measures, at TINY's 200 replicates
+    rows = {"iqm": "normalised, paper CI", "iqm_seed": "normalised, seed-level CI",
+            "iqm_raw": "raw return, paper CI", "iqm_raw_seed": "raw return, seed-level CI"}
     for method in ("hidden", "explicit", "predictive", "jcpl", "default"):
         assert out.count(f"| {method} | ") == 4 and f"  {method}: Q estimate" in out
-        assert f"| {method} | raw return, seed-level CI |" in out
+        for key, name in rows.items():  # the same intervals as the grid's: whole agents at the seed level
+            cells = [metrics.format_interval(summary[key][method].get(s)) for s in metrics.SUBSETS]
+            assert f"| {method} | {name} | " + " | ".join(cells) + " |" in out, (key, method)
     import runpy
     import sys
 
