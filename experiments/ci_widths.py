@@ -1,8 +1,9 @@
 """How much do more seeds narrow the CIs, and do the verdicts change? From one results root with many
 seeds per method (e.g. `reproduce --seeds 100`), each measure is recomputed on the first k seeds of
 every method, the default reference's included (so k = 10 is what a 10-seed grid of the same sweep
-would have reported): per env and method the seed-level IQM of normalised scores over all eval
-contexts with its 95% CI (whole agents resampled) and the CI's width at each k; then each of the
+would have reported): per env and method the seed-level IQM of normalised scores, then of raw
+returns (MountainCar's normalised scale moves with its default reference's seeds: RESULTS.md), over
+all eval contexts with its 95% CI (whole agents resampled) and the CI's width at each k; then each of the
 paper's claims with its verdict at each k (`paper.claims`: paper CI, seed level, raw returns).
 
     python experiments/ci_widths.py results/seeds100 --seeds 10 100
@@ -36,6 +37,24 @@ def first_seeds(env_dir: str, k: int, reps: int) -> dict:
             "latent_mse": {l: {"per_seed": m["per_seed"][:k]} for l, m in old["latent_mse"].items()}}
 
 
+def width_table(at: dict, done: list[str], ks: list[int], key: str, what: str) -> None:
+    """One markdown table: per env and method the seed-level IQM of `key` (a `report.iqm_measures`
+    measure) over all eval contexts at each k, with its CI's width and the first k's width over the last's."""
+    print(f"Seed-level IQM of {what}, all eval contexts [95% CI, whole agents resampled] (width)\n")
+    print("| env | method | " + " | ".join(f"{k} seeds" for k in ks) + f" | width {ks[0]} / width {ks[-1]} |")
+    print("| --- | --- |" + " --- |" * len(ks) + " ---: |")
+    for env in done:
+        for m in at[ks[0]][env][key]:
+            cis = [at[k][env][key][m].get("all") for k in ks]
+            if any(c is None for c in cis):
+                continue  # every context degenerate
+            widths = [c[2] - c[1] for c in cis]
+            ratio = f"{widths[0] / widths[-1]:.2f}" if widths[-1] > 0 else "-"
+            cells = " | ".join(f"{metrics.format_interval(c)} ({w:.3f})" for c, w in zip(cis, widths))
+            print(f"| {env} | {m} | {cells} | {ratio} |")
+    print()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("root", help="a results root written by python -m jcpl_jax.reproduce")
@@ -52,19 +71,9 @@ def main(argv=None) -> int:
     except ValueError as e:
         sys.exit(str(e))
     ks = args.seeds
-    print("Seed-level IQM of normalised scores, all eval contexts [95% CI, whole agents resampled] (width)\n")
-    print("| env | method | " + " | ".join(f"{k} seeds" for k in ks) + f" | width {ks[0]} / width {ks[-1]} |")
-    print("| --- | --- |" + " --- |" * len(ks) + " ---: |")
-    for env in done:
-        for m in at[ks[0]][env]["iqm_seed"]:
-            cis = [at[k][env]["iqm_seed"][m].get("all") for k in ks]
-            if any(c is None for c in cis):
-                continue  # every context degenerate
-            widths = [c[2] - c[1] for c in cis]
-            ratio = f"{widths[0] / widths[-1]:.2f}" if widths[-1] > 0 else "-"
-            cells = " | ".join(f"{metrics.format_interval(c)} ({w:.3f})" for c, w in zip(cis, widths))
-            print(f"| {env} | {m} | {cells} | {ratio} |")
-    print(f"\n(Independent seeds narrow a CI by sqrt(k1 / k2): {np.sqrt(ks[-1] / ks[0]):.2f} from {ks[0]} to {ks[-1]}.)\n")
+    for key, what in (("iqm_seed", "normalised scores"), ("iqm_raw_seed", "raw returns")):
+        width_table(at, done, ks, key, what)
+    print(f"(Independent seeds narrow a CI by sqrt(k1 / k2): {np.sqrt(ks[-1] / ks[0]):.2f} from {ks[0]} to {ks[-1]}.)\n")
     verdicts = {k: paper.claims(at[k]) for k in ks}
     print("| claim | " + " | ".join(f"verdict at {k} seeds" for k in ks) + " |")
     print("| --- |" + " --- |" * len(ks))

@@ -135,13 +135,15 @@ def test_ci_widths_on_all_seeds_are_the_summarys_and_one_seed_has_none(grid, mon
 
     out = _run_script("ci_widths.py", [str(grid), "--seeds", "1", "2", "--bootstrap-reps", "200"], monkeypatch, capsys)
     summary = json.load(open(grid / "pendulum" / "summary.json"))
-    rows = {line.split(" | ")[1]: line for line in out.splitlines() if line.startswith("| pendulum | ")}
-    assert sorted(rows) == sorted(summary["iqm_seed"])
-    for method, line in rows.items():
-        one, two = line.split(" | ")[2:4]
-        assert one.endswith("(0.000)")  # one agent: every resample is that agent
-        point, lo, hi = summary["iqm_seed"][method]["all"]  # the grid's own measure on its 2 seeds
-        assert two.startswith(f"{point:.3f} [{lo:.3f}, {hi:.3f}]")
+    normalised, raw = out.split("Seed-level IQM of raw returns")  # the two width tables, in this order
+    for key, table in (("iqm_seed", normalised), ("iqm_raw_seed", raw.split("| claim |")[0])):
+        rows = {line.split(" | ")[1]: line for line in table.splitlines() if line.startswith("| pendulum | ")}
+        assert sorted(rows) == sorted(summary[key]), key
+        for method, line in rows.items():
+            one, two = line.split(" | ")[2:4]
+            assert one.endswith("(0.000)")  # one agent: every resample is that agent
+            point, lo, hi = summary[key][method]["all"]  # the grid's own measure on its 2 seeds
+            assert two.startswith(f"{point:.3f} [{lo:.3f}, {hi:.3f}]"), (key, method)
     assert "| jcpl beats predictive identification in IQM on pendulum (all eval contexts) | " in out
     monkeypatch.setattr(sys, "argv", ["ci_widths.py", str(grid), "--seeds", "10"])
     with pytest.raises(SystemExit, match="has 2 seeds per method, fewer than 10"):
