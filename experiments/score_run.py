@@ -1,7 +1,8 @@
 """Scores a `python -m jcpl_jax.train` run folder against the references of a reproduce env folder:
 normalised and raw-return IQMs, each with the paper's and the seed-level CI (whole agents
 resampled, as a grid's summary.json has them: `report.iqm_measures`), and the last training
-window's Q estimate, temperature and return (median over seeds).
+window's Q estimate, temperature and return (median over seeds). Runs that went non-finite in
+training (its summary.json's `nonfinite`, `--nonfinite record`) are named and left out.
 
     python experiments/score_run.py results/cpu-ablation/cartpole-jcpl-policy --references results/paper/cartpole
 """
@@ -14,7 +15,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import metrics, references, report  # noqa: E402
+from jcpl_jax import metrics, nonfinite, references, report  # noqa: E402
 
 
 def main() -> int:
@@ -32,10 +33,14 @@ def main() -> int:
     except (OSError, KeyError, ValueError) as err:
         sys.exit(f"score_run.py: {err}")
     subsets = metrics.subset_masks(interp)
-    labels = scores["methods"].astype(str)
+    dropped = nonfinite.left_out(args.run_dir)
+    keep = nonfinite.kept_rows(scores["methods"], scores["seeds"], dropped)
+    labels = np.where(keep, scores["methods"].astype(str), "")
     print(f"{env}: {args.run_dir}, references from {args.references}\n")
+    for label, seeds in dropped.items():
+        print(f"{label}: seeds {', '.join(map(str, seeds))} went non-finite in training and are left out\n")
     print("| method | IQM [95% CI] | " + " | ".join(subsets) + " |\n| --- | --- | --- | --- | --- |")
-    returns = {label: scores["returns"][labels == label] for label in dict.fromkeys(labels)}
+    returns = {label: scores["returns"][labels == label] for label in dict.fromkeys(labels) if label}
     measures = report.iqm_measures(returns, rand, default, subsets, reps=args.reps)
     rows = {"iqm": "normalised, paper CI", "iqm_seed": "normalised, seed-level CI",
             "iqm_raw": "raw return, paper CI", "iqm_raw_seed": "raw return, seed-level CI"}
@@ -44,8 +49,9 @@ def main() -> int:
             iqm = measures[key][label]
             print(f"| {label} | {name} | " + " | ".join(metrics.format_interval(iqm.get(s)) for s in subsets) + " |")
     print("\nlast training window, median over seeds:")
-    run_labels = curves["methods"].astype(str)
-    for label in dict.fromkeys(run_labels):
+    run_labels = np.where(nonfinite.kept_rows(curves["methods"], curves["seeds"], dropped),
+                          curves["methods"].astype(str), "")
+    for label in (l for l in dict.fromkeys(run_labels) if l):
         last = lambda name: float(np.nanmedian(curves[name][run_labels == label, -1]))
         ret = float(np.nanmedian(curves["episode_return"][run_labels == label, -3:]))
         print(f"  {label}: Q estimate {last('q'):.1f}, alpha {last('alpha'):.3g}, training return {ret:.1f}")

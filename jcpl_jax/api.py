@@ -46,7 +46,7 @@ def make_trainer(config: RunConfig, methods_: Sequence[str], seeds: Sequence[int
 
 def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: Sequence[int] | None = None, *,
                 out: str | None = None, checkpoint_every: int = 0, resume: bool = False, progress: bool = True,
-                stop_on_divergence: bool = False, logger=None) -> SweepResult:
+                stop_on_divergence: bool = False, nonfinite_mode: str = "stop", logger=None) -> SweepResult:
     """Trains `methods` (labels; default: the config's) x `seeds` (default: the config's) and, if
     `config.eval_episodes`, evaluates them zero-shot (`result.evaluation`).
 
@@ -54,9 +54,10 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
     folder without a complete checkpoint starts afresh from its saved config). None keeps
     everything in memory. logger: a sink of per-chunk scalars (`tensorboard.SweepLogger`), or a
     function that makes one, called once the run folder is ready (so a failed resume writes
-    nothing); train_sweep closes it. Raises ValueError for a bad config, `guard.Interrupted`,
-    `sweep.NonFiniteError` or `sweep.DivergedError` when training stops early (the run folder then
-    says so and keeps its last good checkpoint).
+    nothing); train_sweep closes it. nonfinite_mode: `stop` at a NaN/Inf, or `record` the run and
+    train on (`nonfinite`; `result.nonfinite_at`). Raises ValueError for a bad config,
+    `guard.Interrupted`, `sweep.NonFiniteError` or `sweep.DivergedError` when training stops early
+    (the run folder then says so and keeps its last good checkpoint).
     """
     labels = list(methods or [config.method])
     seeds = list(range(config.seed, config.seed + config.seeds) if seeds is None else seeds)
@@ -65,10 +66,11 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
     trainer, sweep = make_trainer(config, labels, seeds)
     with _guard() as g:
         return _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence,
-                      logger)
+                      nonfinite_mode, logger)
 
 
-def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence, logger):
+def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence, nonfinite_mode,
+           logger):
     checkpointer, start = None, None
     if out is not None:
         checkpointer, start = sweep_lib.open_run_folder(trainer, sweep, config, out, resume)
@@ -78,7 +80,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
     try:
         result = sweep_lib.run_sweep(trainer, sweep, progress=progress, checkpointer=checkpointer,
                                      checkpoint_every=checkpoint_every, start=start,
-                                     stop_on_divergence=stop_on_divergence,
+                                     stop_on_divergence=stop_on_divergence, nonfinite_mode=nonfinite_mode,
                                      eval_episodes=config.eval_episodes, logger=logger)
         if out is not None:
             g.set_phase("writing files")
@@ -90,7 +92,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
                 g.set_phase("writing files")
                 evaluation.write_scores(out, config.env, result.evaluation, sweep.labels, sweep.seeds,
                                         config.eval_episodes, config.steps, config.ant_mass)
-                results.add_evaluation(out, result.evaluation)
+                results.add_evaluation(out, result.evaluation, result.nonfinite_at < 0)
     except guard.Interrupted as err:
         if out is not None:
             g.mark_interrupted(err)

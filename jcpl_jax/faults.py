@@ -8,6 +8,10 @@ Points: `compile` (waiting for a compilation), `warmup` (the warm-up program run
 `evaluation` (the evaluation program running), `measures` (host-side measures), and
 `file-write:<name>` (a file written, before its rename: `file-write:scores.npz`). Unset, a point
 costs one dictionary lookup.
+
+One fault names runs instead of a point: `JCPL_FAULT=nonfinite-run:<i>,<j>` makes runs i and j
+of every sweep (`sweep.make_sweep`'s order) train at NaN contexts (physics and context feature),
+so that they go non-finite in their first episodes (`runs`).
 """
 
 from __future__ import annotations
@@ -17,6 +21,12 @@ import os
 import signal
 
 _HITS: dict[str, int] = {}
+
+
+def runs(name: str) -> list[int]:
+    """The run indices of `JCPL_FAULT=<name>:<i>,<j>,...` ([] when it names another fault or none)."""
+    where, _, which = os.environ.get("JCPL_FAULT", "").rpartition(":")
+    return [int(i) for i in which.split(",")] if where == name else []
 
 
 def point(name: str) -> None:

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from jcpl_jax import evaluation, faults, guard, parallel, references, report, results
+from jcpl_jax import evaluation, faults, guard, nonfinite, parallel, references, report, results
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import RunConfig
 from jcpl_jax.programs import Trainer
@@ -48,6 +48,7 @@ class GridSettings:
     checkpoint_every: int = 10_000
     latent_protocol: str = "episode-end"
     stop_on_divergence: bool = False
+    nonfinite_mode: str = "record"  # a run that goes NaN/Inf: recorded, left out of the measures (`nonfinite`)
     workers: int | None = None  # measure processes; None: by the core count (0 on two cores: inline)
 
 
@@ -131,7 +132,8 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     g.track(job.train_dir)
     try:
         result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
-                                     start=start, stop_on_divergence=s.stop_on_divergence)
+                                     start=start, stop_on_divergence=s.stop_on_divergence,
+                                     nonfinite_mode=s.nonfinite_mode)
         g.set_phase("writing files")
         results.write_training(job.train_dir, job.config, sweep, result)
         t = result.timings
@@ -145,7 +147,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         g.set_phase("writing files")
         evaluation.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
                                 job.config.ant_mass)
-        results.add_evaluation(job.train_dir, trained)
+        results.add_evaluation(job.train_dir, trained, result.nonfinite_at < 0)
         rand_dir = os.path.join(job.env_dir, "random")
         if parallel.is_writer():
             os.makedirs(rand_dir, exist_ok=True)
@@ -169,7 +171,11 @@ def measures(env_dir: str, reps: int, latent_protocol: str, jobs: int = 1) -> tu
     faults.point("measures")
     train_dir = os.path.join(env_dir, "train")
     with np.load(os.path.join(train_dir, "scores.npz")) as f:
-        is_default = f["methods"].astype(str) == "default"
+        labels, seeds = f["methods"].astype(str), f["seeds"]
+    is_default = (labels == "default") & nonfinite.kept_rows(labels, seeds, nonfinite.left_out(train_dir))
+    if not is_default.any():
+        raise GridError(f"every default run of {train_dir} went non-finite (its summary.json names them): "
+                        f"no default reference to normalise the scores by")
     references.save(env_dir, "default", os.path.join(train_dir, "scores.npz"), rows=is_default)
     if not os.path.exists(references.path(env_dir, "random")):
         raise GridError(f"{env_dir} has no random reference: run again with --force")

@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from jcpl_jax import analysis, envs, metrics, plots, references, results
+from jcpl_jax import analysis, envs, metrics, nonfinite, plots, references, results
 
 PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
 
@@ -32,7 +32,8 @@ def _nanmean(x) -> float:
 
 
 def load_env(env_dir: str) -> dict:
-    """The sweep's scores, latents and curves, grouped by method label."""
+    """The sweep's scores, latents and curves, grouped by method label; the runs that went
+    non-finite in training (`nonfinite`) left out, and named in `nonfinite` (label -> seeds)."""
     train_dir = os.path.join(env_dir, "train")
     with np.load(os.path.join(train_dir, "scores.npz")) as f:
         scores = {k: f[k] for k in f.files}
@@ -42,8 +43,18 @@ def load_env(env_dir: str) -> dict:
         latent_steps = f["latent_steps"] if "latent_steps" in f.files else None  # older files have none
     with np.load(os.path.join(train_dir, "curves.npz")) as f:
         curves = {k: f[k] for k in f.files}
+    dropped = nonfinite.left_out(train_dir)
+    keep = nonfinite.kept_rows(scores["methods"], scores["seeds"], dropped)
+    every_label = dict.fromkeys(str(l) for l in scores["methods"])
+    scores = {k: v[keep] if k in ("returns", "lengths", "forward_velocity", "methods", "seeds") else v
+              for k, v in scores.items()}
+    latents = latents[keep]
+    latent_steps = None if latent_steps is None else latent_steps[keep]
+    keep_curves = nonfinite.kept_rows(curves["methods"], curves["seeds"], dropped)
+    curves = {k: v if k in ("step", "identification_step") else v[keep_curves] for k, v in curves.items()}
     labels = scores["methods"]
     return dict(
+        nonfinite={l: dropped.get(l, []) for l in every_label},
         env=str(scores["env"]), contexts=scores["contexts"], interpolation=scores["interpolation"],
         ant_mass=ant_mass,
         train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
@@ -134,6 +145,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
         "seeds": {l: int(r.shape[0]) for l, r in d["returns"].items()},
         "episodes": int(next(iter(d["returns"].values())).shape[2]),
         "diverged": {l: sorted(x["seed"] for x in diverged if x["method"] == l) for l in d["returns"]},
+        "nonfinite": d["nonfinite"],  # label -> seeds left out of every measure (`nonfinite`)
         "bootstrap_reps": reps,
     }
     if "forward_velocity" in d:
@@ -201,9 +213,22 @@ def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summ
 
 # ---- the paper's tables, as Markdown -------------------------------------------------------------
 
-def _columns(summaries: list[dict], key: str, preferred=PAPER_METHODS) -> list[str]:
-    seen = dict.fromkeys(l for s in summaries for l in s[key])
+def _columns(summaries: list[dict], key: str, preferred=PAPER_METHODS, keep=lambda label: True) -> list[str]:
+    """The labels of `key` in any summary, and those `keep` accepts whose every seed was lost (`_cell`)."""
+    seen = dict.fromkeys([l for s in summaries for l in s[key]] + [l for s in summaries for l in _lost(s, key) if keep(l)])
     return [m for m in preferred if m in seen] + [m for m in seen if m not in preferred and m != "default"]
+
+
+def _lost(summary: dict, key: str) -> list[str]:
+    """Labels of `summary` absent from its `key` because every seed went non-finite (`nonfinite`)."""
+    return [l for l, seeds in summary.get("nonfinite", {}).items() if seeds and l not in summary[key]]
+
+
+def _cell(summary: dict, key: str, label: str, fmt: str) -> str:
+    """summary[key][label]['mean'] formatted; 'n/a' where every seed was lost, blank where not run."""
+    if label in summary[key]:
+        return format(summary[key][label]["mean"], fmt)
+    return "n/a (non-finite)" if label in _lost(summary, key) else ""
 
 
 def table1(summaries: list[dict]) -> str:
@@ -212,7 +237,7 @@ def table1(summaries: list[dict]) -> str:
     lines = ["**Table 1.** Area under the training curve of episodic return (return x 1000 env steps; "
              "mean over seeds).", "", "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for s in summaries:
-        cells = [f"{s['auc'][c]['mean']:.1f}" if c in s["auc"] else "" for c in cols]
+        cells = [_cell(s, "auc", c, ".1f") for c in cols]
         lines.append(f"| {s['env']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -231,9 +256,13 @@ TABLE2_KINDS = {  # summary key -> title
 
 
 def _method_cell(summary: dict, label: str) -> str:
-    """The method's label, marked where some of its runs' Q diverged (`divergence`)."""
-    bad = summary.get("diverged", {}).get(label, [])
-    return f"{label} (Q diverged: {len(bad)}/{summary['seeds'][label]} seeds)" if bad else label
+    """The method's label, marked where some of its runs' Q diverged (`divergence`) or went
+    non-finite and were left out (`nonfinite`)."""
+    lost = summary.get("nonfinite", {}).get(label, [])
+    total = summary["seeds"].get(label, 0) + len(lost)
+    marks = [f"Q diverged: {len(bad)}/{total} seeds" for bad in [summary.get("diverged", {}).get(label, [])] if bad]
+    marks += [f"non-finite: {len(lost)}/{total} seeds, left out"] if lost else []
+    return f"{label} ({'; '.join(marks)})" if marks else label
 
 
 def table2(summaries: list[dict], seed_level: bool = False, key: str | None = None) -> str:
@@ -249,7 +278,7 @@ def table2(summaries: list[dict], seed_level: bool = False, key: str | None = No
         if key not in s:  # a summary written before this kind existed
             continue
         for m in _columns([s], key, PAPER_METHODS + ("default",)):
-            cells = [metrics.format_interval(s[key][m].get(sub)) for sub in metrics.SUBSETS]
+            cells = [metrics.format_interval(s[key][m].get(sub)) if m in s[key] else "n/a" for sub in metrics.SUBSETS]
             lines.append(f"| {s['env']} | {_method_cell(s, m)} | " + " | ".join(cells) + " |")
         if key == "iqm" and s.get("degenerate_contexts"):
             lines.append(f"| {s['env']} | degenerate contexts (left out) | "
@@ -264,7 +293,7 @@ def tables(summaries: list[dict]) -> str:
 
 def table4(summaries: list[dict]) -> str:
     """Table 4: random-forest MSE of predicting the context from the latent, mean over seeds."""
-    cols = _columns(summaries, "latent_mse", ("predictive", "jcpl"))
+    cols = _columns(summaries, "latent_mse", ("predictive", "jcpl"), keep=lambda l: l in _with_latents({l: 0}))
     protocols = {s.get("latent_protocol", "episode-end") for s in summaries}
     how = {"episode-end": "the latent at the end of each eval episode, 5-fold CV",
            "authors": "20 per-step latents of one episode per context, 5 random 80/20 splits (the authors' script)"}
@@ -274,6 +303,6 @@ def table4(summaries: list[dict]) -> str:
     lines = [f"{title} ({'; '.join(how[p] for p in sorted(protocols))}; mean over seeds; context in its raw unit).",
              "", "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
     for s in summaries:
-        cells = [f"{s['latent_mse'][c]['mean']:.4g}" if c in s["latent_mse"] else "" for c in cols]
+        cells = [_cell(s, "latent_mse", c, ".4g") for c in cols]
         lines.append(f"| {s['env']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

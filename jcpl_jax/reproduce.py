@@ -17,7 +17,7 @@ import os
 import sys
 import time
 
-from jcpl_jax import analysis, cli, envs, grid, guard, methods, parallel, results
+from jcpl_jax import analysis, cli, envs, grid, guard, methods, nonfinite, parallel, results
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.programs import validate
@@ -43,6 +43,10 @@ def _parser() -> OneLineParser:
                         "(20 per-step latents of one episode per context, 5 random 80/20 splits) (default: %(default)s)")
     p.add_argument("--stop-on-divergence", action="store_true",
                    help="stop when a run's Q leaves the bound its rewards allow (default: flag it and go on)")
+    p.add_argument("--nonfinite", default="record", choices=nonfinite.MODES,
+                   help="when a run's losses, returns or parameters go NaN/Inf: record it (named in its env's "
+                        "train/summary.json and tables; the measures leave it out) and train the others on, or "
+                        "stop the grid (default: %(default)s)")
     p.add_argument("--checkpoint-every", type=int, default=10000,
                    help="env steps between checkpoints of each sweep (default: %(default)s)")
     p.add_argument("--workers", type=int, default=None,
@@ -81,6 +85,7 @@ def parse(parser: OneLineParser, args) -> tuple[grid.GridSettings, dict[str, Run
     settings = grid.GridSettings(out=args.out, labels=tuple(labels), seeds=args.seeds, episodes=args.episodes,
                                  reps=args.bootstrap_reps, force=args.force, checkpoint_every=args.checkpoint_every,
                                  latent_protocol=args.latent_protocol, stop_on_divergence=args.stop_on_divergence,
+                                 nonfinite_mode=args.nonfinite,
                                  workers=args.workers)
     return settings, configs
 

@@ -237,6 +237,7 @@ def write_training(out: str, config, sweep, result) -> dict:
     write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.labels),
               seeds=np.array(sweep.seeds), **curves)
     final = metrics.final_return(result.metrics)
+    kept = np.asarray(result.nonfinite_at) < 0  # runs that stayed finite (jcpl_jax.nonfinite)
     t = result.timings
     runs = len(sweep.seeds)
     summary = {
@@ -247,10 +248,13 @@ def write_training(out: str, config, sweep, result) -> dict:
         "gradient_updates_per_run": b.updates,
         "num_envs": b.num_envs,
         "final_return_per_run": final.tolist(),
-        "final_return_mean": float(np.nanmean(final)) if np.isfinite(final).any() else None,
+        "final_return_mean": float(np.nanmean(final[kept])) if np.isfinite(final[kept]).any() else None,
         "auc_per_run": metrics.auc(curves["step"], curves["episode_return"]).tolist(),
         # runs whose Q left the bound its rewards allow (jcpl_jax.divergence), with the first env step
         "diverged": divergence.describe(result.diverged_at, sweep.labels, sweep.seeds),
+        # runs whose losses, returns or parameters went NaN/Inf and trained on (jcpl_jax.nonfinite's
+        # record mode), with the env step by which they did: every measure leaves them out
+        "nonfinite": divergence.describe(result.nonfinite_at, sweep.labels, sweep.seeds),
         "timings_s": t,
         "env_steps_per_s_sweep": b.learn_iters * b.num_envs * runs / max(t["learn"], 1e-9),
         "gradient_updates_per_s_sweep": b.updates * runs / max(t["learn"], 1e-9),
@@ -259,12 +263,14 @@ def write_training(out: str, config, sweep, result) -> dict:
     return summary
 
 
-def add_evaluation(out: str, evaluation) -> dict:
-    """Adds the zero-shot return per run (mean over eval contexts and episodes) to `summary.json`."""
+def add_evaluation(out: str, evaluation, kept=None) -> dict:
+    """Adds the zero-shot return per run (mean over eval contexts and episodes) to `summary.json`,
+    and per context over the runs `kept` ([runs] bool; default all: `SweepResult.nonfinite_at < 0`)."""
     path = os.path.join(out, "summary.json")
     summary = read_json(path)
     returns = np.asarray(evaluation.returns)  # (runs, contexts, episodes)
+    kept = np.ones(len(returns), bool) if kept is None else np.asarray(kept, bool)
     summary["eval_return_per_run"] = returns.mean((1, 2)).tolist()
-    summary["eval_return_per_context"] = returns.mean((0, 2)).tolist()
+    summary["eval_return_per_context"] = returns[kept].mean((0, 2)).tolist() if kept.any() else None
     write_json(path, summary)
     return summary

@@ -2,7 +2,8 @@
 
 `run_sweep` owns everything that is not a pure function: it calls the compiled programs of a
 `train.Trainer` chunk by chunk, records per-iteration metrics on the host, checks losses and
-parameters for NaN/Inf after each chunk, saves orbax checkpoints (after the warm-up, every
+parameters for NaN/Inf after each chunk (stopping, or recording the run and training on:
+`nonfinite`), saves orbax checkpoints (after the warm-up, every
 `checkpoint_every` env steps and at the end), and, inside the command's `guard.RunGuard`, turns
 SIGINT/SIGTERM in the learning phase into a checkpoint at the next chunk boundary. The programs are deterministic, so a run resumed from any checkpoint ends
 bitwise where the uninterrupted run ends.
@@ -24,7 +25,7 @@ import numpy as np
 
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import checkpoint as checkpoint_lib
-from jcpl_jax import divergence, envs, faults, guard, methods, parallel, results
+from jcpl_jax import divergence, envs, faults, guard, methods, nonfinite, parallel, results
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
 from jcpl_jax.methods import Method
@@ -86,7 +87,9 @@ def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], m
     padding = -len(specs) % multiple_of
     specs += specs[-1:] * padding
     ctx += ctx[-1:] * padding
-    return Sweep(names, run_seeds, methods.stack(specs), np.stack(ctx), padding)
+    ctx = np.stack(ctx)
+    ctx[[r for r in faults.runs("nonfinite-run") if r < len(ctx)]] = np.nan  # the reliability tests' NaN
+    return Sweep(names, run_seeds, methods.stack(specs), ctx, padding)
 
 
 def for_trainer(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], trainer: Trainer) -> Sweep:
@@ -116,7 +119,8 @@ class Progress:
         self.rate: float | None = None
         self.tty = sys.stderr.isatty()
 
-    def show(self, steps: int, ret: float, critic_loss: float, final: bool = False, diverged: int = 0) -> None:
+    def show(self, steps: int, ret: float, critic_loss: float, final: bool = False, diverged: int = 0,
+             nonfinite: int = 0) -> None:
         """`steps` per run so far; the rate is that of the steps since the previous line."""
         now = time.perf_counter()
         self.rate = None if self.last_steps is None else \
@@ -128,19 +132,27 @@ class Progress:
         shown = "        -" if np.isnan(ret) else f"{ret:9.2f}"  # nan: no episode has ended yet
         line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
                 f"| {rate} steps/s (sweep) | return {shown} | critic loss {critic_loss:8.3f} "
-                f"| {now - self.start:6.1f} s" + (f" | Q diverged in {diverged}/{self.runs} runs" if diverged else ""))
+                f"| {now - self.start:6.1f} s" + (f" | Q diverged in {diverged}/{self.runs} runs" if diverged else "")
+                + (f" | non-finite in {nonfinite}/{self.runs} runs" if nonfinite else ""))
         end = "\n" if (final or not self.tty) else ""
         print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
 
 
 def _recent_return(metrics: IterationMetrics, upto: int) -> float:
-    """Mean return of the episodes that ended in the latest iteration (before `upto`) where any did."""
+    """Mean return of the episodes that ended in the latest iteration (before `upto`) where any did
+    (finite returns only: a recorded non-finite run does not blank the line)."""
     ended = np.flatnonzero(np.any(metrics.episode_done[:, :upto], (0, 2)))
     if ended.size == 0:
         return float("nan")
     t = ended[-1]
-    done = metrics.episode_done[:, t]
-    return float(np.sum(metrics.episode_return[:, t] * done) / np.sum(done))
+    done = metrics.episode_done[:, t] & np.isfinite(metrics.episode_return[:, t])
+    return float(np.sum(np.where(done, metrics.episode_return[:, t], 0)) / np.sum(done)) if done.any() else float("nan")
+
+
+def _finite_mean(x, n: int) -> float:
+    """Mean of the finite values of x[:, :n] (NaN if none): a recorded non-finite run does not blank it."""
+    x = np.asarray(x)[:, :n]
+    return float(x[np.isfinite(x)].mean()) if np.isfinite(x).any() else float("nan")
 
 
 class Records(NamedTuple):
@@ -175,24 +187,25 @@ def _finite_params(params: agent_lib.AgentParams) -> dict[str, jax.Array]:
     return {f.name: all_finite(getattr(params, f.name)) for f in dataclasses.fields(params)}
 
 
-def check_finite(sweep: Sweep, params_ok: dict, chunk: IterationMetrics, n: int, step: int) -> None:
-    """Raises NonFiniteError naming the step, every affected run and the quantities that went bad.
+def check_finite(sweep: Sweep, params_ok: dict, chunk: IterationMetrics, n: int, step: int,
+                 recorded: set[int] | None = None) -> dict[int, list[str]]:
+    """Raises NonFiniteError naming the step, every run whose values went NaN/Inf and the
+    quantities that did (`nonfinite.bad_quantities`; padded runs left out). With `recorded` (the
+    runs the `record` mode holds already, possibly none) it warns instead and returns the new ones,
+    run -> quantities.
 
     params_ok: `_finite_params` of the state, on the host; chunk: the chunk's metrics, on the host.
     """
-    bad: dict[int, list[str]] = {}
-    for name, value in chunk.update._asdict().items():
-        for run in np.flatnonzero(~np.all(np.isfinite(np.asarray(value)[:, :n]), 1)):
-            bad.setdefault(int(run), []).append(name)
-    for run in np.flatnonzero(~np.all(np.isfinite(np.asarray(chunk.episode_return)[:, :n]), (1, 2))):
-        bad.setdefault(int(run), []).append("episode_return")
-    for name, ok in params_ok.items():
-        for run in np.flatnonzero(~np.asarray(ok)):
-            bad.setdefault(int(run), []).append(f"{name} parameters")
-    bad = {r: q for r, q in bad.items() if r < sweep.runs}  # padded runs copy the last real one
-    if bad:
-        which = "; ".join(f"{sweep.run_name(r)}: {', '.join(q)}" for r, q in sorted(bad.items()))
+    bad = {r: q for r, q in nonfinite.bad_quantities(params_ok, chunk, n).items()
+           if r < sweep.runs and r not in (recorded or ())}  # padded runs copy the last real one
+    which = "; ".join(f"{sweep.run_name(r)}: {', '.join(q)}" for r, q in sorted(bad.items()))
+    if bad and recorded is None:
         raise NonFiniteError(f"non-finite values by env step {step} in {len(bad)} of {sweep.runs} runs: {which}")
+    if bad:
+        print(f"warning: non-finite values by env step {step} in {which}; recorded: "
+              f"{'it trains' if len(bad) == 1 else 'they train'} on, and the measures leave "
+              f"{'it' if len(bad) == 1 else 'them'} out", file=sys.stderr)
+    return bad
 
 
 @dataclasses.dataclass
@@ -201,6 +214,7 @@ class SweepResult:
     metrics: IterationMetrics  # host arrays, [runs, iterations, ...], real runs only
     identification_loss: np.ndarray  # [runs, identification_steps], real runs only
     diverged_at: np.ndarray  # [runs] env step at which Q first left its bound, -1 if never (divergence)
+    nonfinite_at: np.ndarray  # [runs] env step by which a value went NaN/Inf (`nonfinite`), -1 if never
     budget: Budget
     timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
     labels: list[str] = dataclasses.field(default_factory=list)  # method label of each run
@@ -303,14 +317,16 @@ def failure_reason(err: BaseException) -> str:
 
 
 def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointer: Checkpointer | None = None,
-              checkpoint_every: int = 0, start: Resumed | None = None, check: bool = True,
+              checkpoint_every: int = 0, start: Resumed | None = None, nonfinite_mode: str = "stop",
               stop_on_divergence: bool = False, eval_episodes: int = 0, eval_rows: int = 0,
               logger=None) -> SweepResult:
     """Trains every run of `sweep` to the end of its budget.
 
     checkpoint_every: env steps between checkpoints (0: only after the warm-up and at the end);
     start: continue from a checkpoint (`restore_checkpoint`) instead of starting afresh;
-    check: stop with NonFiniteError when a loss or parameter goes NaN/Inf;
+    nonfinite_mode: when a run's loss, return or parameter goes NaN/Inf, `stop` with NonFiniteError
+    (the last checkpoint stays a good one), or `record` it and train on (a warning names it;
+    `SweepResult.nonfinite_at`; see `nonfinite`);
     stop_on_divergence: stop with DivergedError when a run's Q leaves its bound (`divergence`);
     otherwise diverged runs are flagged (progress line, `SweepResult.diverged_at`) and go on;
     eval_episodes, eval_rows: also start compiling the evaluator that will follow (for `eval_rows`
@@ -319,6 +335,8 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
     `tensorboard.SweepLogger`; its creator closes it).
     Every program compiles in a background thread; `timings` counts only the time spent waiting.
     """
+    if nonfinite_mode not in nonfinite.MODES:
+        raise ValueError(f"nonfinite_mode must be one of {', '.join(nonfinite.MODES)}, got {nonfinite_mode!r}")
     b = trainer.budget
     bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs,
                    progress and parallel.is_writer())  # one progress line per job, process 0's
@@ -355,6 +373,9 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
             timings["warmup"] = time.perf_counter() - t0
             done = 0
             save(0, state, records)
+        # runs recorded as non-finite so far (record mode; a resumed sweep finds them in its records)
+        recorded = set(np.flatnonzero(nonfinite.first_nonfinite(
+            records.iterations, b.warmup_iters + done, b.num_envs)[:sweep.runs] >= 0).tolist())
         bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records.iterations, b.warmup_iters + done), 0.0)
 
         t0 = time.perf_counter()
@@ -371,8 +392,9 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
                 at = b.warmup_iters + first
                 _store(records.iterations, m, at, n)
                 steps = (at + n) * b.num_envs
-                if check:  # before saving: the last checkpoint stays a good one
-                    check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n, steps)
+                # before saving: in the stop mode the last checkpoint stays a good one
+                recorded |= set(check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n,
+                                             steps, recorded if nonfinite_mode == "record" else None))
                 flagged = diverged_at(trainer, records.iterations, at + n)[:sweep.runs]
                 if stop_on_divergence and (flagged >= 0).any():
                     which = "; ".join(f"{sweep.run_name(int(r))} at env step {flagged[r]}"
@@ -382,16 +404,18 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
                 finished = first + n == b.learn_iters
                 if finished or g.received or (every and (first + n) // every > first // every):
                     save(first + n, state, records)
-                bar.show(steps, _recent_return(records.iterations, at + n), float(np.mean(np.asarray(m.update.critic_loss)[:, :n])),
-                         final=finished, diverged=int((flagged >= 0).sum()))
+                bar.show(steps, _recent_return(records.iterations, at + n), _finite_mean(m.update.critic_loss, n),
+                         final=finished, diverged=int((flagged >= 0).sum()), nonfinite=len(recorded))
                 if logger is not None:
                     logger.chunk(steps, jax.tree.map(lambda x: x[:sweep.runs], m), n, bar.rate)
                 if g.received and not finished:
                     raise guard.Interrupted(g.received, "learning", steps)
         timings["learn"] = time.perf_counter() - t0
         real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
+        bad_at = nonfinite.first_nonfinite(real.iterations, b.iterations, b.num_envs)
+        bad_at[[r for r in recorded if bad_at[r] < 0]] = b.env_steps  # only the final parameters went bad
         return SweepResult(state, real.iterations, real.identification_loss,
-                           diverged_at(trainer, real.iterations, b.iterations), b, timings,
+                           diverged_at(trainer, real.iterations, b.iterations), bad_at, b, timings,
                            list(sweep.labels), list(sweep.seeds), trainer=trainer, sweep=sweep)
 
     g = guard.active()

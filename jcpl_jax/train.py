@@ -13,7 +13,7 @@ import os
 import sys
 from typing import Sequence
 
-from jcpl_jax import api, cli, guard, parallel, results
+from jcpl_jax import api, cli, guard, nonfinite, parallel, results
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.programs import validate
@@ -47,6 +47,10 @@ def _parser() -> OneLineParser:
                        help="stop (exit status 4, last checkpoint kept) when a run's Q leaves the bound its rewards "
                             "allow; by default diverged runs are flagged in the progress line and summary.json "
                             "and go on")
+    group.add_argument("--nonfinite", default="stop", choices=nonfinite.MODES, dest="nonfinite",
+                       help="when a run's losses, returns or parameters go NaN/Inf: stop (exit status 3, last good "
+                            "checkpoint kept) or record it in summary.json and train the other seeds on "
+                            "(default: %(default)s)")
     return parser
 
 
@@ -115,6 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             api.train_sweep(config, [config.method], seeds, out=out, checkpoint_every=ns.checkpoint_every,
                                      resume=ns.resume is not None, stop_on_divergence=ns.stop_on_divergence,
+                                     nonfinite_mode=ns.nonfinite,
                                      logger=lambda: cli.make_logger(ns, out, [config.method] * len(seeds), seeds,
                                                                     config))
         except (guard.Interrupted, sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
@@ -133,7 +138,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if summary is not None:
         final = summary["final_return_mean"]
         final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"
-        print(f"final return {final} (mean over {config.seeds} seed(s)); results in {out}", file=sys.stderr)
+        bad = summary.get("nonfinite", [])
+        print(f"final return {final} (mean over {config.seeds - len(bad)} seed(s)); results in {out}", file=sys.stderr)
+        if bad:
+            print(f"warning: non-finite values in {len(bad)} of {config.seeds} run(s), left out of the mean: "
+                  + ", ".join(f"seed {d['seed']} by env step {d['env_step']}" for d in bad), file=sys.stderr)
         if summary["diverged"]:
             print(f"warning: Q diverged in {len(summary['diverged'])} of {config.seeds} run(s): "
                   + ", ".join(f"seed {d['seed']} from env step {d['env_step']}" for d in summary["diverged"]),

@@ -117,6 +117,57 @@ def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):
     assert checkpointer.all_steps() == [0]  # the warm-up checkpoint, the last good one
 
 
+def test_a_recorded_non_finite_run_trains_on_without_touching_the_others(tmp_path, capsys):
+    """--nonfinite record: the NaN run is named with its first bad step, the other runs end bitwise
+    where they end beside a finite run 1, and a resume from a checkpoint after the NaN finds the same step."""
+    config = RunConfig(env="pendulum", method="explicit", steps=1200, log_every=100,
+                       sac=SACConfig(batch_size=16, learning_starts=400, hidden_sizes=(16, 16)),
+                       encoder=EncoderConfig(context_list_size=4))
+    trainer = programs.Trainer(config)
+    clean = sweep_lib.make_sweep(config, ["explicit"], [0, 1, 2])
+    sweep = sweep_lib.make_sweep(config, ["explicit"], [0, 1, 2])
+    sweep.methods = sweep.methods.replace(context_scale=sweep.methods.context_scale.at[1].set(jnp.nan))
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    bad = sweep_lib.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer, checkpoint_every=100,
+                              nonfinite_mode="record")
+    err = capsys.readouterr().err
+    assert "warning: non-finite values by env step 500 in run 1 (method explicit, seed 1)" in err
+    assert err.count("warning: non-finite") == 1  # named once, when it goes bad
+    # the first learning iteration (warm-up 400 steps of 5 envs: iteration 80) ends at env step 405
+    np.testing.assert_array_equal(bad.nonfinite_at, [-1, 405, -1])
+    assert not np.isfinite(bad.metrics.update.critic_loss[1, -1])
+    good = sweep_lib.run_sweep(trainer, clean, progress=False, nonfinite_mode="record")
+    np.testing.assert_array_equal(good.nonfinite_at, [-1, -1, -1])
+    for x, y in zip(jax.tree.leaves(good.metrics), jax.tree.leaves(bad.metrics)):
+        np.testing.assert_array_equal(np.asarray(x)[[0, 2]], np.asarray(y)[[0, 2]])
+    for x, y in zip(jax.tree.leaves(good.state.agent.params), jax.tree.leaves(bad.state.agent.params)):
+        np.testing.assert_array_equal(np.asarray(x)[[0, 2]], np.asarray(y)[[0, 2]])
+    middle = min(s for s in checkpointer.all_steps() if s > 0)  # learning iterations done, after the NaN
+    resumed = sweep_lib.run_sweep(trainer, sweep, progress=False, nonfinite_mode="record",
+                                  start=sweep_lib.restore_checkpoint(trainer, sweep, checkpointer, middle))
+    np.testing.assert_array_equal(resumed.nonfinite_at, bad.nonfinite_at)
+    assert "warning: non-finite" not in capsys.readouterr().err  # recorded already, in the checkpoint's records
+    with pytest.raises(ValueError, match="nonfinite_mode must be one of stop, record, got 'skip'"):
+        sweep_lib.run_sweep(trainer, sweep, progress=False, nonfinite_mode="skip")
+
+
+def test_train_records_a_non_finite_seed_only_when_asked(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("JCPL_FAULT", "nonfinite-run:1")  # seed 1's context feature is NaN
+    assert train.main(TINY + ["--method", "explicit", "--out", str(tmp_path / "stop")]) == 3
+    assert (tmp_path / "stop" / "status").read_text().startswith("failed: non-finite values by env step")
+    out = tmp_path / "record"
+    assert train.main(TINY + ["--method", "explicit", "--out", str(out), "--nonfinite", "record"]) == 0
+    err = capsys.readouterr().err
+    summary = results.read_json(str(out / "summary.json"))
+    [bad] = summary["nonfinite"]  # NaN contexts: the warm-up's returns are NaN already
+    assert bad["method"] == "explicit" and bad["seed"] == 1 and 0 < bad["env_step"] <= 400
+    assert "(mean over 1 seed(s))" in err and "warning: non-finite values in 1 of 2 run(s), left out of the mean: " \
+        f"seed 1 by env step {bad['env_step']}" in err
+    assert np.all(np.isfinite(summary["eval_return_per_context"]))  # the finite seed's
+    assert not np.isfinite(summary["eval_return_per_run"][1])
+    assert (out / "status").read_text().startswith("finished")
+
+
 def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
     """MJX's state holds zero-size arrays (Data.act), which orbax cannot store as they are."""
     config = RunConfig(env="ant", method="jcpl", steps=3000, sac=SACConfig(learning_starts=600))

@@ -189,6 +189,68 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
         runpy.run_path(os.path.join(HERE, "..", "experiments", "score_run.py"), run_name="__main__")
 
 
+@pytest.fixture(scope="module")
+def nonfinite_grid(tmp_path_factory):
+    """A grid whose runs 1, 2, 4, 5 train at NaN contexts (hidden seed 1, jcpl seed 0, both explicit
+    seeds), under reproduce's default --nonfinite record."""
+    out = tmp_path_factory.mktemp("nonfinite")
+    os.environ["JCPL_FAULT"] = "nonfinite-run:1,2,4,5"
+    try:
+        code = _experiment("reproduce").main(["--envs", "pendulum", "--out", str(out), "--methods", "hidden", "jcpl",
+                                              "explicit", "default"] + TINY)
+    finally:
+        del os.environ["JCPL_FAULT"]
+    assert code == 0
+    return out / "pendulum"
+
+
+def test_a_grid_leaves_its_non_finite_runs_out_of_every_measure_by_name(nonfinite_grid):
+    from jcpl_jax import references, report
+
+    env = nonfinite_grid
+    assert (env / "train" / "status").read_text().startswith("finished")
+    named = json.load(open(env / "train" / "summary.json"))["nonfinite"]
+    assert sorted((r["method"], r["seed"]) for r in named) == [("explicit", 0), ("explicit", 1), ("hidden", 1),
+                                                                ("jcpl", 0)]
+    summary = json.load(open(env / "summary.json"))
+    assert summary["nonfinite"] == {"hidden": [1], "jcpl": [0], "explicit": [0, 1], "default": []}
+    assert summary["seeds"] == {"hidden": 1, "jcpl": 1, "default": 2}
+    assert "explicit" not in summary["iqm"] and "explicit" not in summary["auc"]
+    assert len(summary["latent_mse"]["jcpl"]["per_seed"]) == 1 and np.isfinite(summary["latent_mse"]["jcpl"]["mean"])
+    # every measure is the one of the finite runs alone: recomputed here from their rows
+    scores = np.load(env / "train" / "scores.npz")
+    labels, seeds = scores["methods"].astype(str), scores["seeds"]
+    assert not np.isfinite(scores["returns"][(labels == "hidden") & (seeds == 1)]).all()
+    kept = {l: scores["returns"][(labels == l) & (seeds == s)] for l, s in (("hidden", 0), ("jcpl", 1))}
+    kept["default"] = scores["returns"][labels == "default"]
+    rand = references.load(str(env), "pendulum", "random", scores["contexts"])
+    default = references.load(str(env), "pendulum", "default", scores["contexts"], int(scores["train_steps"]))
+    np.testing.assert_allclose(default, kept["default"].mean((0, 2)), rtol=1e-6)
+    interp = scores["interpolation"].astype(bool)
+    again = report.iqm_measures(kept, rand, default, metrics.subset_masks(interp), reps=200)
+    for key in ("iqm", "iqm_seed", "iqm_raw", "iqm_raw_seed"):
+        for label in kept:
+            for sub, interval in again[key][label].items():
+                assert summary[key][label][sub] == pytest.approx(list(interval)), (key, label, sub)
+    tables = (env / "tables.md").read_text()
+    assert "| pendulum | explicit (non-finite: 2/2 seeds, left out) | n/a | n/a | n/a |" in tables
+    assert "| pendulum | hidden (non-finite: 1/2 seeds, left out) | " in tables
+    assert "n/a (non-finite)" in tables.split("**Table 2.**")[0]  # Table 1's explicit column
+    assert (env / "figures" / "latents.png").is_file()
+
+
+def test_score_run_leaves_the_non_finite_runs_out_as_the_grid_does(nonfinite_grid, monkeypatch, capsys):
+    env = nonfinite_grid
+    out = _run_script("score_run.py", [str(env / "train"), "--references", str(env), "--reps", "200"],
+                      monkeypatch, capsys)
+    summary = json.load(open(env / "summary.json"))
+    assert "explicit: seeds 0, 1 went non-finite in training and are left out" in out
+    assert "| explicit | " not in out and "  explicit: Q estimate" not in out
+    for method in ("hidden", "jcpl", "default"):
+        cells = [metrics.format_interval(summary["iqm_seed"][method].get(s)) for s in metrics.SUBSETS]
+        assert f"| {method} | normalised, seed-level CI | " + " | ".join(cells) + " |" in out, method
+
+
 def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
     import jax
     import jax.numpy as jnp
