@@ -41,7 +41,8 @@
 #               the learning loop's body, hidden and jcpl at S = 10, with the modules' text
 #   controls    issue 15 item 3: Ant with CARL's literal masses and the Ant that ignores its context
 #   ablations   issue 15 item 2: the variants beside the paper's methods, all four envs (or in two calls:
-#               ablations-classic, ablations-ant)
+#               ablations-classic, ablations-ant; or one env E per call: ablations-E). Runs that go NaN/Inf
+#               are recorded and left out of the measures (reproduce's --nonfinite record)
 #   seeds100    issue 15 item 4: 100 seeds on the three classic envs in one process (env k+1 compiles
 #               while env k trains), into runs/ so that a call cut at the limit resumes from its
 #               checkpoints when called again on the warm machine. Needs two calls: on an H200 one
@@ -174,8 +175,9 @@ case "$STAGE" in
     grid ablations2 --ablations encoder-grad predictive-variant explicit-context ;;
   ablations-classic)
     grid ablations2 --envs cartpole pendulum mountaincar --ablations encoder-grad predictive-variant explicit-context ;;
-  ablations-ant)  # its tgz unpacks beside ablations-classic's (results/ablations2/ant); remeasure.py rewrites summary.md
-    grid ablations2 --envs ant --ablations encoder-grad predictive-variant explicit-context ;;
+  ablations-cartpole | ablations-pendulum | ablations-mountaincar | ablations-ant)  # one env: its tgz unpacks
+    # beside the others' (results/ablations2/ENV); remeasure.py rewrites summary.md
+    grid ablations2 --envs "${STAGE#ablations-}" --ablations encoder-grad predictive-variant explicit-context ;;
   seeds100)
     ROOT=runs grid seeds100 --envs cartpole pendulum mountaincar --seeds 100 ;;
   seeds100-*)
