@@ -1,6 +1,7 @@
 """Scores a `python -m jcpl_jax.train` run folder against the references of a reproduce env folder:
 normalised and raw-return IQMs, each with the paper's and the seed-level CI (whole agents
-resampled, as a grid's summary.json has them: `report.iqm_measures`), and the last training
+resampled, as a grid's summary.json has them: `report.iqm_measures`, with that grid's threshold
+for degenerate contexts), and the last training
 window's Q estimate, temperature and return (median over seeds). Runs that went non-finite in
 training (its summary.json's `nonfinite`, `--nonfinite record`) are named and left out.
 
@@ -8,6 +9,7 @@ training (its summary.json's `nonfinite`, `--nonfinite record`) are named and le
 """
 
 import argparse
+import json
 import os
 import sys
 
@@ -41,7 +43,10 @@ def main() -> int:
         print(f"{label}: seeds {', '.join(map(str, seeds))} went non-finite in training and are left out\n")
     print("| method | IQM [95% CI] | " + " | ".join(subsets) + " |\n| --- | --- | --- | --- | --- |")
     returns = {label: scores["returns"][labels == label] for label in dict.fromkeys(labels) if label}
-    measures = report.iqm_measures(returns, rand, default, subsets, reps=args.reps)
+    grid_summary = os.path.join(args.references, "summary.json")  # its degenerate-context threshold, if measured
+    fraction = (json.load(open(grid_summary)).get("normalisation", {}) if os.path.exists(grid_summary) else {}).get(
+        "min_span_fraction", metrics.MIN_SPAN_FRACTION)
+    measures = report.iqm_measures(returns, rand, default, subsets, reps=args.reps, min_span_fraction=fraction)
     rows = {"iqm": "normalised, paper CI", "iqm_seed": "normalised, seed-level CI",
             "iqm_raw": "raw return, paper CI", "iqm_raw_seed": "raw return, seed-level CI"}
     for label in returns:

@@ -182,7 +182,26 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
             cells = [metrics.format_interval(summary[key][method].get(s)) for s in metrics.SUBSETS]
             assert f"| {method} | {name} | " + " | ".join(cells) + " |" in out, (key, method)
     import runpy
+    import shutil
     import sys
+
+    strict = grid.parent / "strict-references"  # a grid measured with another degenerate-context threshold
+    shutil.copytree(env / "references", strict / "references")
+    (strict / "summary.json").write_text(json.dumps({"normalisation": {"min_span_fraction": 0.5}}))
+    out = _run_script("score_run.py", [str(env / "train"), "--references", str(strict), "--reps", "200"],
+                      monkeypatch, capsys)
+    from jcpl_jax import references, report
+
+    scores = np.load(env / "train" / "scores.npz")
+    labels = scores["methods"].astype(str)
+    returns = {l: scores["returns"][labels == l] for l in dict.fromkeys(labels)}
+    rand = references.load(str(env), "pendulum", "random", scores["contexts"])
+    default = references.load(str(env), "pendulum", "default", scores["contexts"], int(scores["train_steps"]))
+    strict_iqm = report.iqm_measures(returns, rand, default, metrics.subset_masks(scores["interpolation"].astype(bool)),
+                                     reps=200, min_span_fraction=0.5)["iqm"]["jcpl"]
+    assert strict_iqm != {s: tuple(v) for s, v in summary["iqm"]["jcpl"].items()}  # the threshold matters here
+    assert "| jcpl | normalised, paper CI | " + " | ".join(
+        metrics.format_interval(strict_iqm.get(s)) for s in metrics.SUBSETS) + " |" in out
 
     monkeypatch.setattr(sys, "argv", ["score_run.py", str(grid / "missing"), "--references", str(env)])
     with pytest.raises(SystemExit, match="score_run.py: .*missing"):
