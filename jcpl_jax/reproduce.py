@@ -118,6 +118,12 @@ def main(argv=None) -> int:
         tables = grid.write_overview(args.out, summaries, timings, total)
         parallel.finish()
     print("\n" + tables + "\n")
+    for s in summaries:
+        lost = {label: seeds for label, seeds in s.get("nonfinite", {}).items() if seeds}
+        if lost:
+            print(f"warning: {s['env']}: runs that went non-finite in training, left out of every measure: "
+                  + "; ".join(f"{label} seed(s) {', '.join(map(str, seeds))}" for label, seeds in lost.items())
+                  + f" (env steps in {os.path.join(args.out, s['env'], 'train', 'summary.json')})", file=sys.stderr)
     print("stage timings (s):")
     for stage, seconds in timings.items():
         print(f"  {stage:<46s} {seconds:8.1f}")

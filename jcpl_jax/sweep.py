@@ -373,8 +373,9 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
             timings["warmup"] = time.perf_counter() - t0
             done = 0
             save(0, state, records)
-        # runs recorded as non-finite so far (record mode; a resumed sweep finds them in its records)
-        recorded = set(np.flatnonzero(nonfinite.first_nonfinite(
+        # runs recorded as non-finite so far (record mode): a resumed sweep finds them in its records;
+        # a fresh one names them after its first learning chunk (checked as in the stop mode)
+        recorded = set() if start is None else set(np.flatnonzero(nonfinite.first_nonfinite(
             records.iterations, b.warmup_iters + done, b.num_envs)[:sweep.runs] >= 0).tolist())
         bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records.iterations, b.warmup_iters + done), 0.0)
 

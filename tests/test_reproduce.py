@@ -213,13 +213,19 @@ def nonfinite_grid(tmp_path_factory):
     """A grid whose runs 1, 2, 4, 5 train at NaN contexts (hidden seed 1, jcpl seed 0, both explicit
     seeds), under reproduce's default --nonfinite record."""
     out = tmp_path_factory.mktemp("nonfinite")
+    import contextlib
+    import io
+
     os.environ["JCPL_FAULT"] = "nonfinite-run:1,2,4,5"
+    err = io.StringIO()
     try:
-        code = _experiment("reproduce").main(["--envs", "pendulum", "--out", str(out), "--methods", "hidden", "jcpl",
-                                              "explicit", "default"] + TINY)
+        with contextlib.redirect_stderr(err):
+            code = _experiment("reproduce").main(["--envs", "pendulum", "--out", str(out), "--methods", "hidden",
+                                                  "jcpl", "explicit", "default"] + TINY)
     finally:
         del os.environ["JCPL_FAULT"]
     assert code == 0
+    (out / "stderr.txt").write_text(err.getvalue())
     return out / "pendulum"
 
 
@@ -256,6 +262,10 @@ def test_a_grid_leaves_its_non_finite_runs_out_of_every_measure_by_name(nonfinit
     assert "| pendulum | hidden (non-finite: 1/2 seeds, left out) | " in tables
     assert "n/a (non-finite)" in tables.split("**Table 2.**")[0]  # Table 1's explicit column
     assert (env / "figures" / "latents.png").is_file()
+    err = (env.parent / "stderr.txt").read_text()
+    assert "warning: non-finite values by env step" in err and "recorded: they train on" in err
+    assert ("warning: pendulum: runs that went non-finite in training, left out of every measure: hidden seed(s) 1; "
+            "jcpl seed(s) 0; explicit seed(s) 0, 1") in err
 
 
 def test_score_run_leaves_the_non_finite_runs_out_as_the_grid_does(nonfinite_grid, monkeypatch, capsys):
