@@ -7,8 +7,8 @@ one bad seed must not end a grid that a rerun would only resume into the same Na
 is named, with the env step by which it went bad, in train/summary.json (`nonfinite`), and every
 measure leaves it out by name (`kept_rows`); the tables say how many seeds each method lost.
 
-A run counts as non-finite from the first learning iteration whose losses, Q, alpha or episode
-returns hold a NaN/Inf (`first_nonfinite`: the records alone decide, so a sweep resumed from a
+A run counts as non-finite from the first iteration (warm-up included) whose losses, Q, alpha or
+episode returns hold a NaN/Inf (`first_nonfinite`: the records alone decide, so a sweep resumed from a
 checkpoint finds the same step), or at the end of its budget if only its final parameters do.
 """
 
