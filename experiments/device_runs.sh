@@ -7,6 +7,13 @@
 # The working tree and .whl must fit the device's 64 MiB carry: since results/ reached 26 MB
 # (2026-12-15) that needs the wheels nothing imports moved out of .whl first:
 #   mkdir -p ../whl-extra && mv .whl/mujoco_studio* .whl/pyopengl* .whl/flask* .whl/websockets* ../whl-extra/
+# Since 2026-12-20 the tracked tree (34.6 MB) and .whl (32.1 MB) together pass the 64 MiB limit; the
+# wheels unzipped into one folder and xz-compressed are 19.3 MB (not yet tried on the device: no
+# machine came that day):
+#   rm -rf /tmp/sitepack && mkdir /tmp/sitepack && for w in .whl/*.whl; do unzip -q -o "$w" -d /tmp/sitepack; done
+#   mkdir -p .site && tar cJf .site/site.tar.xz -C /tmp sitepack && echo /.site/ >> .git/info/exclude
+# then carry [".site"] instead and start each call with
+#   tar xJf .site/site.tar.xz -C /tmp && export PYTHONPATH=/tmp/sitepack:$PWD || exit;
 # The rejax peer needs more wheels than the project's: gymnax imports gymnasium, absent there:
 #   bash ../shared/device/wheels.sh rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast \
 #     decorator gymnasium==1.2.2 farama-notifications==0.0.4
