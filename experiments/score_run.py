@@ -37,12 +37,12 @@ def main() -> int:
     subsets = metrics.subset_masks(interp)
     dropped = nonfinite.left_out(args.run_dir)
     keep = nonfinite.kept_rows(scores["methods"], scores["seeds"], dropped)
-    labels = np.where(keep, scores["methods"].astype(str), "")
+    labels = scores["methods"].astype(str)
     print(f"{env}: {args.run_dir}, references from {args.references}\n")
     for label, seeds in dropped.items():
         print(f"{label}: seeds {', '.join(map(str, seeds))} went non-finite in training and are left out\n")
     print("| method | IQM [95% CI] | " + " | ".join(subsets) + " |\n| --- | --- | --- | --- | --- |")
-    returns = {label: scores["returns"][labels == label] for label in dict.fromkeys(labels) if label}
+    returns = {label: scores["returns"][(labels == label) & keep] for label in dict.fromkeys(labels[keep])}
     grid_summary = os.path.join(args.references, "summary.json")  # its degenerate-context threshold, if measured
     fraction = (json.load(open(grid_summary)).get("normalisation", {}) if os.path.exists(grid_summary) else {}).get(
         "min_span_fraction", metrics.MIN_SPAN_FRACTION)
@@ -54,11 +54,12 @@ def main() -> int:
             iqm = measures[key][label]
             print(f"| {label} | {name} | " + " | ".join(metrics.format_interval(iqm.get(s)) for s in subsets) + " |")
     print("\nlast training window, median over seeds:")
-    run_labels = np.where(nonfinite.kept_rows(curves["methods"], curves["seeds"], dropped),
-                          curves["methods"].astype(str), "")
-    for label in (l for l in dict.fromkeys(run_labels) if l):
-        last = lambda name: float(np.nanmedian(curves[name][run_labels == label, -1]))
-        ret = float(np.nanmedian(curves["episode_return"][run_labels == label, -3:]))
+    run_labels = curves["methods"].astype(str)
+    kept = nonfinite.kept_rows(run_labels, curves["seeds"], dropped)
+    for label in dict.fromkeys(run_labels[kept]):
+        rows = (run_labels == label) & kept
+        last = lambda name: float(np.nanmedian(curves[name][rows, -1]))
+        ret = float(np.nanmedian(curves["episode_return"][rows, -3:]))
         print(f"  {label}: Q estimate {last('q'):.1f}, alpha {last('alpha'):.3g}, training return {ret:.1f}")
     return 0
 

@@ -26,6 +26,12 @@ import numpy as np
 SUBSETS = ("interpolation", "extrapolation", "all")
 
 
+def finite_mean(x) -> float:
+    """Mean of the finite values of `x` (NaN if there are none)."""
+    x = np.asarray(x, np.float64)
+    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
+
+
 def subset_masks(interpolation: np.ndarray) -> dict[str, np.ndarray]:
     """[C] bool interpolation mask -> the masks of SUBSETS (interpolation, extrapolation, all)."""
     interp = np.asarray(interpolation, bool)

@@ -26,11 +26,6 @@ def group_by_label(array: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarra
     return {l: array[[i for i, x in enumerate(labels) if x == l]] for l in dict.fromkeys(labels)}
 
 
-def _nanmean(x) -> float:
-    x = np.asarray(x, np.float64)
-    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")
-
-
 def load_env(env_dir: str) -> dict:
     """The sweep's scores, latents and curves, grouped by method label; the runs that went
     non-finite in training (`nonfinite`) left out, and named in `nonfinite` (label -> seeds)."""
@@ -46,8 +41,8 @@ def load_env(env_dir: str) -> dict:
     dropped = nonfinite.left_out(train_dir)
     keep = nonfinite.kept_rows(scores["methods"], scores["seeds"], dropped)
     every_label = dict.fromkeys(str(l) for l in scores["methods"])
-    scores = {k: v[keep] if k in ("returns", "lengths", "forward_velocity", "methods", "seeds") else v
-              for k, v in scores.items()}
+    meta = ("env", "contexts", "interpolation", "episodes", "train_steps", "ant_mass")  # evaluation.write_scores
+    scores = {k: v if k in meta else v[keep] for k, v in scores.items()}  # the rest is per run
     latents = latents[keep]
     latent_steps = None if latent_steps is None else latent_steps[keep]
     keep_curves = nonfinite.kept_rows(curves["methods"], curves["seeds"], dropped)
@@ -138,7 +133,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
         "default_mean": default.tolist(),
         **iqm_measures(d["returns"], rand, default, subsets, reps, min_span_fraction),
         "seed_level_resampling": "agents",
-        "auc": {l: {"mean": _nanmean(a), "per_seed": a.tolist()} for l, a in auc.items()},
+        "auc": {l: {"mean": metrics.finite_mean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
         "latent_protocol": latent_protocol,
         "raw_return_mean": {l: r.mean((0, 2)).tolist() for l, r in d["returns"].items()},

@@ -26,6 +26,7 @@ import numpy as np
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import checkpoint as checkpoint_lib
 from jcpl_jax import divergence, envs, faults, guard, methods, nonfinite, parallel, results
+from jcpl_jax import metrics as metrics_lib
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
 from jcpl_jax.methods import Method
@@ -147,12 +148,6 @@ def _recent_return(metrics: IterationMetrics, upto: int) -> float:
     t = ended[-1]
     done = metrics.episode_done[:, t] & np.isfinite(metrics.episode_return[:, t])
     return float(np.sum(np.where(done, metrics.episode_return[:, t], 0)) / np.sum(done)) if done.any() else float("nan")
-
-
-def _finite_mean(x, n: int) -> float:
-    """Mean of the finite values of x[:, :n] (NaN if none): a recorded non-finite run does not blank it."""
-    x = np.asarray(x)[:, :n]
-    return float(x[np.isfinite(x)].mean()) if np.isfinite(x).any() else float("nan")
 
 
 class Records(NamedTuple):
@@ -405,7 +400,7 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
                 finished = first + n == b.learn_iters
                 if finished or g.received or (every and (first + n) // every > first // every):
                     save(first + n, state, records)
-                bar.show(steps, _recent_return(records.iterations, at + n), _finite_mean(m.update.critic_loss, n),
+                bar.show(steps, _recent_return(records.iterations, at + n), metrics_lib.finite_mean(np.asarray(m.update.critic_loss)[:, :n]),
                          final=finished, diverged=int((flagged >= 0).sum()), nonfinite=len(recorded))
                 if logger is not None:
                     logger.chunk(steps, jax.tree.map(lambda x: x[:sweep.runs], m), n, bar.rate)
