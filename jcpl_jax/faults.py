@@ -2,6 +2,8 @@
 process send itself SIGNAL (SIGTERM, SIGINT or SIGKILL) the first time it reaches <point>;
 `JCPL_FAULT=<point>:<ERRNO>` (ENOSPC, EROFS) raises that OSError there instead (a full disk, a
 read-only folder). `<point>#<n>` acts on the n-th time the point is reached (default: the first).
+`<SIGNAL>x2` sends the signal twice back to back, as `timeout` does (to its child, then to the
+child's whole process group): one request to stop, delivered twice.
 
 Points: `compile` (waiting for a compilation), `warmup` (the warm-up program running),
 `checkpoint-write` (orbax writing, before it is waited for), `chunk` (between two learning chunks),
@@ -43,4 +45,6 @@ def point(name: str) -> None:
     if sig.startswith("E"):
         code = getattr(errno, sig)
         raise OSError(code, os.strerror(code))
-    os.kill(os.getpid(), getattr(signal, sig))
+    sig, _, times = sig.partition("x")
+    for _ in range(int(times or 1)):
+        os.kill(os.getpid(), getattr(signal, sig))

@@ -11,7 +11,10 @@ anything is compiled. It owns the `status` file of each run folder it tracks:
   is inside a long C++ call such as an XLA compile (Python runs signal handlers only between
   bytecodes; the watchdog wakes on `signal.set_wakeup_fd` instead): it waits for the critical
   section in progress (a checkpoint or an atomic file write, `results.critical`) to finish,
-  writes the statuses and exits. A second signal does the same in the learning phase too.
+  writes the statuses and exits. A second signal does the same in the learning phase too, unless
+  it comes within `REPEAT_S` of the first: that is one request delivered twice (`timeout` signals
+  its child and then the child's whole process group; a batch system may do the same), which
+  would otherwise end the command before its checkpoint.
   From the Python API (`hard_exit=False`: a notebook must survive an interrupt) the signal is
   raised as `Interrupted` in the main thread instead, at the next bytecode.
 - **Heartbeat.** A thread rewrites each running folder's status every `HEARTBEAT_S` seconds with
@@ -40,6 +43,7 @@ from jcpl_jax import results
 
 HEARTBEAT_S = 10.0
 POLLED_PHASES = ("learning",)  # the driver handles a first signal itself, at a chunk boundary
+REPEAT_S = 0.5  # a signal this soon after the one before is the same request delivered again
 LOST_GRACE_S = 20.0  # seconds a lost peer is left for the main thread's own failure to report it
 
 
@@ -69,7 +73,8 @@ class RunGuard:
         self.phase = "start"
         self.received: int | None = None
         self.signal_phase: str | None = None  # the phase the main thread was in when the signal came
-        self._handled = 0  # signals this handler has seen
+        self._handled = 0  # signals this handler has seen (repeats within REPEAT_S counted once)
+        self._handled_at = -float("inf")  # time.monotonic() of the last one counted
         self._folders: dict[str, str] = {}  # folder -> its state as this guard wrote it
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -148,6 +153,10 @@ class RunGuard:
         if self.received is None:
             self.received = signum
             self.signal_phase = self.phase
+        now = time.monotonic()
+        if now - self._handled_at < REPEAT_S:
+            return
+        self._handled_at = now
         self._handled += 1  # not `received`, which the watchdog may set before this handler runs
         stopping = self.phase not in POLLED_PHASES or self._handled > 1
         if self.hard_exit and stopping:
@@ -159,16 +168,16 @@ class RunGuard:
 
     def _watch(self) -> None:
         """Wakes on every signal byte; acts at once unless the driver is polling (first signal)."""
-        seen = 0
+        seen, seen_at = 0, -float("inf")
         while not self._stop.is_set():
             try:
                 data = os.read(self._wakeup[0], 64)
             except OSError:
                 return
             for b in data:
-                if b not in (signal.SIGINT, signal.SIGTERM):
+                if b not in (signal.SIGINT, signal.SIGTERM) or time.monotonic() - seen_at < REPEAT_S:
                     continue
-                seen += 1
+                seen, seen_at = seen + 1, time.monotonic()
                 self.received = self.received or b
                 phase = self.signal_phase or self.phase  # where the signal found the command
                 if phase in POLLED_PHASES and seen == 1:

@@ -60,7 +60,7 @@ def _interrupt_and_resume(reference, tmp_path, point, sig):
     run = tmp_path / "run"
     proc = _train(TINY + ["--out", str(run)], fault=f"{point}:{sig}")
     status = results.read_status(str(run))
-    if sig == "SIGTERM":
+    if sig.startswith("SIGTERM"):
         assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-2000:]
         assert status["state"] == "failed", status
         assert status["reason"].startswith(f"interrupted by SIGTERM at {PHASES[point]}"), status
@@ -112,6 +112,14 @@ def test_fault_then_resume_in_the_other_phases(reference, tmp_path, point, sig):
     # watchdog lets a write in progress finish), and `_interrupt_and_resume` checks either way
     if point == "compile":
         assert "holds no complete checkpoint yet: starting it afresh" in resumed.stderr
+
+
+def test_one_sigterm_delivered_twice_still_checkpoints_at_the_chunk(reference, tmp_path):
+    """`timeout` sends its signal to the child and then to the child's process group: the driver gets
+    one request twice (on the 2026-12-20 H200, a 10x-budget Ant grid then stopped at once and its
+    resume lost 17 000 steps). The repeat must not count as the second signal that stops at once."""
+    proc, _ = _interrupt_and_resume(reference, tmp_path, "chunk", "SIGTERMx2")
+    assert "interrupted by SIGTERM at learning, env step" in proc.stderr, proc.stderr[-2000:]  # the driver's stop
 
 
 @pytest.mark.parametrize("errno_name", ["ENOSPC", "EROFS"])

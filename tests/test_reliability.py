@@ -186,6 +186,23 @@ def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
     np.testing.assert_array_equal(restored.records.iterations.episode_return, records.iterations.episode_return)
 
 
+def test_a_second_signal_stops_at_once_but_one_delivered_twice_does_not(monkeypatch):
+    """In the polled learning phase a first signal waits for the chunk's checkpoint and a second one
+    stops at once (raised here: the API's mode); the same signal again within REPEAT_S (`timeout`
+    signals its child, then the child's process group) is one request and counts once."""
+    from jcpl_jax import guard
+
+    monkeypatch.setattr(guard, "REPEAT_S", 0.2)
+    g = guard.RunGuard(hard_exit=False)  # not entered: the handler called as the main thread would
+    g.phase = "learning"
+    g._handle(signal.SIGTERM, None)
+    g._handle(signal.SIGTERM, None)  # the repeat: no raise
+    assert g.received == signal.SIGTERM and g._handled == 1
+    time.sleep(0.3)
+    with pytest.raises(guard.Interrupted, match="interrupted by SIGTERM at learning"):
+        g._handle(signal.SIGTERM, None)
+
+
 @pytest.mark.parametrize("phase, stops", [("writing files", True), ("learning", False)])
 def test_a_stopping_signal_lets_no_new_write_start_before_the_watchdog_wakes(monkeypatch, phase, stops):
     """A SIGTERM while scores.npz is written: the main thread must not go on to write the rest and
