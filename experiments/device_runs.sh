@@ -8,12 +8,14 @@
 # (2026-12-15) that needs the wheels nothing imports moved out of .whl first:
 #   mkdir -p ../whl-extra && mv .whl/mujoco_studio* .whl/pyopengl* .whl/flask* .whl/websockets* ../whl-extra/
 # Since 2026-12-20 the tracked tree (34.6 MB) and .whl (32.1 MB) together pass the 64 MiB limit; the
-# wheels unzipped into one folder and xz-compressed are 19.3 MB (not yet tried on the device: no
-# machine came that day):
+# wheels unzipped into one folder and xz-compressed are 19.3 MB (used on the device 2026-12-20; mjx
+# imports trimesh, so its wheel goes beside the archive and is unpacked after it: the device has no unzip):
 #   rm -rf /tmp/sitepack && mkdir /tmp/sitepack && for w in .whl/*.whl; do unzip -q -o "$w" -d /tmp/sitepack; done
 #   mkdir -p .site && tar cJf .site/site.tar.xz -C /tmp sitepack && echo /.site/ >> .git/info/exclude
+#   cp ../whl-extra/trimesh-*.whl .site/
 # then carry [".site"] instead and start each call with
-#   tar xJf .site/site.tar.xz -C /tmp && export PYTHONPATH=/tmp/sitepack:$PWD || exit;
+#   tar xJf .site/site.tar.xz -C /tmp && python3 -m zipfile -e .site/trimesh-5.2.5-py3-none-any.whl /tmp/sitepack \
+#     && export PYTHONPATH=/tmp/sitepack:$PWD || exit;
 # The rejax peer needs more wheels than the project's: gymnax imports gymnasium, absent there:
 #   bash ../shared/device/wheels.sh rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast \
 #     decorator gymnasium==1.2.2 farama-notifications==0.0.4
@@ -193,6 +195,8 @@ case "$STAGE" in
     ROOT=runs grid budget10x --envs cartpole pendulum mountaincar --steps 300000 --checkpoint-every 30000 ;;
   budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
                 # called again while the machine is warm resumes from the checkpoints (Ant needs two calls)
-    ROOT=runs grid "budget10x/${STAGE#budget10x-}" --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
+    # (one out folder for every env, as ablations-E: its tgz unpacks beside the others' in results/budget10x;
+    # until 2026-12-20 each env had its own, budget10x/ENV/ENV)
+    ROOT=runs grid budget10x --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
   *) echo "unknown stage $STAGE" >&2; exit 2 ;;
 esac
