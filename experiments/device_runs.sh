@@ -7,15 +7,15 @@
 # The working tree and .whl must fit the device's 64 MiB carry: since results/ reached 26 MB
 # (2026-12-15) that needs the wheels nothing imports moved out of .whl first:
 #   mkdir -p ../whl-extra && mv .whl/mujoco_studio* .whl/pyopengl* .whl/flask* .whl/websockets* ../whl-extra/
-# Since 2026-12-20 the tracked tree (34.6 MB) and .whl (32.1 MB) together pass the 64 MiB limit; the
-# wheels unzipped into one folder and xz-compressed are 19.3 MB (used on the device 2026-12-20; mjx
-# imports trimesh, so its wheel goes beside the archive and is unpacked after it: the device has no unzip):
-#   rm -rf /tmp/sitepack && mkdir /tmp/sitepack && for w in .whl/*.whl; do unzip -q -o "$w" -d /tmp/sitepack; done
+# Since 2026-12-20 the tracked tree (34.6 MB; 41.8 MB after that day's results) and .whl (32.1 MB)
+# together pass the 64 MiB limit. The wheels unzipped into one folder (trimesh, which mjx imports,
+# included; the device has no unzip, python's zipfile does it) without pandas' and mjx's test data,
+# xz-compressed, are 13.2 MB (19.3 MB with the test data, used on the device 2026-12-20):
+#   rm -rf /tmp/sitepack && for w in .whl/*.whl ../whl-extra/trimesh-*.whl; do python3 -m zipfile -e "$w" /tmp/sitepack; done
+#   rm -rf /tmp/sitepack/pandas/tests /tmp/sitepack/mujoco/mjx/test_data /tmp/sitepack/arch/tests
 #   mkdir -p .site && tar cJf .site/site.tar.xz -C /tmp sitepack && echo /.site/ >> .git/info/exclude
-#   cp ../whl-extra/trimesh-*.whl .site/
 # then carry [".site"] instead and start each call with
-#   tar xJf .site/site.tar.xz -C /tmp && python3 -m zipfile -e .site/trimesh-5.2.5-py3-none-any.whl /tmp/sitepack \
-#     && export PYTHONPATH=/tmp/sitepack:$PWD || exit;
+#   tar xJf .site/site.tar.xz -C /tmp && export PYTHONPATH=/tmp/sitepack:$PWD || exit;
 # The rejax peer needs more wheels than the project's: gymnax imports gymnasium, absent there:
 #   bash ../shared/device/wheels.sh rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast \
 #     decorator gymnasium==1.2.2 farama-notifications==0.0.4
