@@ -1,6 +1,7 @@
 """The paper's figures (matplotlib, saved as PNG and PDF): violins of raw zero-shot returns per
 eval context, IQM bars with CIs, performance profiles, learning and loss curves with seed bands,
-and 2-D latents coloured by context. Every function returns a Figure; `save` writes it.
+2-D latents coloured by context, and a per-context measure with seed bands (Ant's forward
+velocity per mass). Every function returns a Figure; `save` writes it.
 """
 
 from __future__ import annotations
@@ -114,6 +115,23 @@ def _band(ax, x, y, label, j):
         half = 1.96 * np.nanstd(y[:, ok], 0) / np.sqrt(n)
     ax.plot(x[ok], mean, color=colour(label, j), label=label, marker="o" if ok.sum() <= 3 else None)
     ax.fill_between(x[ok], mean - half, mean + half, color=colour(label, j), alpha=0.2)
+
+
+def per_context(values: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndarray, interpolation: np.ndarray,
+                ylabel: str, what: str):
+    """A zero-shot measure [seeds, contexts, episodes] per method: each agent's mean over its
+    episodes, then the mean over agents per eval context with a 95% CI band."""
+    fig, ax = plt.subplots(layout="constrained", figsize=(max(6.5, 0.6 * len(contexts)), 4))
+    for i in np.flatnonzero(interpolation):
+        ax.axvspan(i - 0.5, i + 0.5, color="0.93", zorder=0)
+    for j, label in enumerate(values):
+        _band(ax, np.arange(len(contexts)), np.asarray(values[label], np.float64).mean(2), label, j)
+    ax.set_xticks(np.arange(len(contexts)), _context_ticks(contexts))
+    ax.set_xlabel(f"{cs.label} (grey: interpolation, inside C_train)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{cs.env}: {what} per eval context (mean over seeds, 95% CI)")
+    ax.legend(fontsize="small")
+    return fig
 
 
 def learning_curves(step: np.ndarray, returns: dict[str, np.ndarray], env: str):

@@ -6,7 +6,8 @@ An env folder (as `python -m jcpl_jax.reproduce` writes it):
     <env dir>/references/     random.npz, default.npz (see `references`)
     <env dir>/summary.json    the measures (written by `env_report`)
     <env dir>/tables.md       Tables 1, 2 and 4 of the paper for this env
-    <env dir>/figures/        violins, IQM bars, profiles, learning and loss curves, latents (PNG + PDF)
+    <env dir>/figures/        violins, IQM bars, profiles, learning and loss curves, latents, Ant's
+                              forward velocity per mass (PNG + PDF)
 """
 
 from __future__ import annotations
@@ -190,8 +191,16 @@ def _fig_latents(d, summary, env_dir):
     return plots.latent_scatter(latents, d["contexts"], envs.contexts_of(d["env"])) if latents else None
 
 
+def _fig_velocity(d, summary, env_dir):  # Ant's: do the agents walk, and how fast at each mass?
+    if "forward_velocity" not in d:
+        return None
+    return plots.per_context(d["forward_velocity"], envs.contexts_of(d["env"]), d["contexts"], d["interpolation"],
+                             "forward velocity of the torso (m/s, zero-shot)", "forward velocity")
+
+
 FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,
-           "learning_curves": _fig_learning_curves, "losses": _fig_losses, "latents": _fig_latents}
+           "learning_curves": _fig_learning_curves, "losses": _fig_losses, "latents": _fig_latents,
+           "velocity": _fig_velocity}
 
 
 def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summary: dict | None = None) -> list[str]:

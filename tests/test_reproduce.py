@@ -72,6 +72,25 @@ def test_figures_are_non_empty_images(grid):
         assert pdf.stat().st_size > 5000, name
 
 
+def test_ant_draws_its_forward_velocity_per_mass_and_a_classic_env_does_not():
+    """The velocity figure of the committed H100 grid's Ant: one line per method over the 11
+    masses, each point the mean over agents of their mean forward velocity (`summary.json`'s
+    `forward_velocity_mean`); a classic env has no velocity and draws none (pendulum's figures:
+    `test_figures_are_non_empty_images`)."""
+    from jcpl_jax import report, results
+
+    committed = os.path.join(HERE, "..", "results", "paper")
+    d = report.load_env(os.path.join(committed, "ant"))
+    fig = report.FIGURES["velocity"](d, {}, "")
+    lines = {line.get_label(): line.get_ydata() for line in fig.axes[0].get_lines()}
+    assert list(lines) == ["hidden", "explicit", "predictive", "jcpl", "default"]
+    means = results.read_json(os.path.join(committed, "ant", "summary.json"))["forward_velocity_mean"]
+    for label, y in lines.items():
+        assert len(y) == 11
+        np.testing.assert_allclose(y, means[label], rtol=1e-6, err_msg=label)
+    assert report.FIGURES["velocity"](report.load_env(os.path.join(committed, "pendulum")), {}, "") is None
+
+
 def test_rerun_skips_finished_parts(grid):
     before = os.stat(grid / "pendulum" / "train" / "scores.npz").st_mtime_ns
     assert _experiment("reproduce").main(["--envs", "pendulum", "--out", str(grid)] + TINY) == 0
@@ -95,9 +114,11 @@ def test_each_table_and_figure_script_runs_from_disk(grid, script, monkeypatch, 
     monkeypatch.setattr(sys, "argv", [script, "--results", str(grid), "--envs", "pendulum"])
     monkeypatch.syspath_prepend(os.path.join(HERE, "..", "experiments"))
     runpy.run_path(os.path.join(HERE, "..", "experiments", script), run_name="__main__")
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     if script.startswith("table"):
         assert out.startswith("**Table") and "| pendulum |" in out
+    elif script == "fig_velocity.py":  # Ant's figure: test_ant_draws_its_forward_velocity_per_mass_...
+        assert out == "" and "pendulum: no forward velocity to draw" in err
     else:
         paths = out.split()
         assert paths and all(os.path.getsize(p) > 1000 for p in paths)
