@@ -34,46 +34,47 @@ def _mse(x, y, cv, seed: int, n_estimators: int) -> float:
     return -np.mean(cross_val_score(_forest(seed, n_estimators), x, y, cv=cv, scoring="neg_mean_squared_error"))
 
 
-def _mse_per_seed(xs, ys, make_cv, seed: int, n_estimators: int, jobs: int = 1) -> np.ndarray:
-    """[seeds] mean test MSE of a random forest per seed: features xs[s], targets ys[s], splits make_cv(seed').
+def _fit(tasks: list[tuple], jobs: int = 1) -> np.ndarray:
+    """[tasks] mean test MSE of one random forest per task (`_mse`'s arguments).
 
-    jobs > 1 fits the seeds' forests in that many processes: the same numbers, since each
-    forest is one thread with its own random_state. At 100 seeds an env's 1000 forest fits
-    (2 methods x 5 folds) were ~230 s of the 280 s its measures took on one process of the 2-core
-    CPU (2026-12-15; mostly sklearn's per-tree Python overhead on 200-row forests)."""
-    args = [(x, y, make_cv(seed + s), seed + s, n_estimators) for s, (x, y) in enumerate(zip(xs, ys))]
-    if jobs > 1 and len(args) > 1:
+    jobs > 1 fits them in that many processes: the same numbers, since each forest is one thread
+    with its own random_state. At 100 seeds an env's 1000 forest fits (2 methods x 5 folds) were
+    ~230 s of the 280 s its measures took on one process of the 2-core CPU (2026-12-15; mostly
+    sklearn's per-tree Python overhead on 200-row forests). Every label's seeds go to one pool
+    (`latent_mse_by_label`): a pool per label spawned its processes again each time, and 10 seeds
+    left cores idle on a 16-core host."""
+    if jobs > 1 and len(tasks) > 1:
         import concurrent.futures
         import multiprocessing
 
         # spawn: the caller may hold JAX's threads, which a fork would copy mid-state. A pool of its
         # own, shut down here: joblib's reusable one outlives the call, and a measures worker that
         # used it waited out its 300 s idle timeout before it could exit.
-        with concurrent.futures.ProcessPoolExecutor(min(jobs, len(args)),
+        with concurrent.futures.ProcessPoolExecutor(min(jobs, len(tasks)),
                                                     mp_context=multiprocessing.get_context("spawn")) as pool:
-            return np.array(list(pool.map(_mse, *zip(*args))))
-    return np.array([_mse(*a) for a in args])
+            return np.array(list(pool.map(_mse, *zip(*tasks))))
+    return np.array([_mse(*t) for t in tasks])
 
 
-def latent_mse(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: int = 0,
-               n_estimators: int = 100, jobs: int = 1) -> np.ndarray:
-    """[seeds] cross-validated MSE of RandomForestRegressor(latent) -> context, one per seed
-    (`episode-end`: latents [seeds, contexts, episodes, latent])."""
+def _seed_tasks(xs, ys, make_cv, seed: int, n_estimators: int) -> list[tuple]:
+    """One forest task per seed: features xs[s], targets ys[s], splits make_cv(seed + s)."""
+    return [(x, y, make_cv(seed + s), seed + s, n_estimators) for s, (x, y) in enumerate(zip(xs, ys))]
+
+
+def _episode_end_tasks(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: int = 0,
+                       n_estimators: int = 100) -> list[tuple]:
     from sklearn.model_selection import KFold
 
     latents = np.asarray(latents, np.float64)
     seeds, num_contexts, episodes, size = latents.shape
     y = np.repeat(np.asarray(contexts, np.float64), episodes)
     xs = [latents[s].reshape(num_contexts * episodes, size) for s in range(seeds)]
-    return _mse_per_seed(xs, [y] * seeds, lambda r: KFold(n_splits=folds, shuffle=True, random_state=r),
-                         seed, n_estimators, jobs)
+    return _seed_tasks(xs, [y] * seeds, lambda r: KFold(n_splits=folds, shuffle=True, random_state=r),
+                       seed, n_estimators)
 
 
-def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: int = 5, test_size: float = 0.2,
-                       seed: int = 0, n_estimators: int = 100, jobs: int = 1) -> np.ndarray:
-    """[seeds] the authors' protocol: per seed, the per-step latents [contexts, steps, latent] of one
-    episode per context (NaN rows, after an episode ended, dropped) against the context value, mean
-    test MSE over `splits` random splits of `test_size`."""
+def _authors_tasks(latent_steps: np.ndarray, contexts: np.ndarray, splits: int = 5, test_size: float = 0.2,
+                   seed: int = 0, n_estimators: int = 100) -> list[tuple]:
     from sklearn.model_selection import ShuffleSplit
 
     latent_steps = np.asarray(latent_steps, np.float64)
@@ -81,6 +82,34 @@ def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: i
     y = np.repeat(np.asarray(contexts, np.float64), steps)
     xs = [latent_steps[s].reshape(num_contexts * steps, size) for s in range(seeds)]
     keep = [np.all(np.isfinite(x), 1) for x in xs]
-    return _mse_per_seed([x[k] for x, k in zip(xs, keep)], [y[k] for k in keep],
-                         lambda r: ShuffleSplit(n_splits=splits, test_size=test_size, random_state=r),
-                         seed, n_estimators, jobs)
+    return _seed_tasks([x[k] for x, k in zip(xs, keep)], [y[k] for k in keep],
+                       lambda r: ShuffleSplit(n_splits=splits, test_size=test_size, random_state=r),
+                       seed, n_estimators)
+
+
+def latent_mse(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: int = 0,
+               n_estimators: int = 100, jobs: int = 1) -> np.ndarray:
+    """[seeds] cross-validated MSE of RandomForestRegressor(latent) -> context, one per seed
+    (`episode-end`: latents [seeds, contexts, episodes, latent])."""
+    return _fit(_episode_end_tasks(latents, contexts, folds, seed, n_estimators), jobs)
+
+
+def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: int = 5, test_size: float = 0.2,
+                       seed: int = 0, n_estimators: int = 100, jobs: int = 1) -> np.ndarray:
+    """[seeds] the authors' protocol: per seed, the per-step latents [contexts, steps, latent] of one
+    episode per context (NaN rows, after an episode ended, dropped) against the context value, mean
+    test MSE over `splits` random splits of `test_size`."""
+    return _fit(_authors_tasks(latent_steps, contexts, splits, test_size, seed, n_estimators), jobs)
+
+
+def latent_mse_by_label(latents: dict[str, np.ndarray], contexts: np.ndarray, protocol: str = "episode-end",
+                        jobs: int = 1) -> dict[str, np.ndarray]:
+    """label -> [seeds] MSE under `protocol` (`latent_mse` or `latent_mse_authors` of each label's
+    latents, to the bit), every label's forests fitted in one pool of `jobs` processes."""
+    if protocol not in LATENT_PROTOCOLS:
+        raise ValueError(f"unknown latent protocol {protocol!r}; valid: {', '.join(LATENT_PROTOCOLS)}")
+    make = _episode_end_tasks if protocol == "episode-end" else _authors_tasks
+    tasks = {label: make(z, contexts) for label, z in latents.items()}
+    mses = _fit([t for ts in tasks.values() for t in ts], jobs)
+    bounds = np.cumsum([0] + [len(ts) for ts in tasks.values()])
+    return {label: mses[a:b] for label, a, b in zip(tasks, bounds[:-1], bounds[1:])}

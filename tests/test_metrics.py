@@ -263,6 +263,14 @@ def test_latent_mse_under_both_protocols():
     # forests fitted in two processes: the same numbers, bit for bit, in the seeds' order
     assert np.array_equal(analysis.latent_mse(bad, contexts, jobs=2), analysis.latent_mse(bad, contexts))
     assert np.array_equal(analysis.latent_mse_authors(steps, contexts, jobs=2), mse)
+    # every label's forests in one pool: each label's MSEs to the bit, in its order
+    by_label = analysis.latent_mse_by_label({"b": bad, "g": good}, contexts, jobs=2)
+    assert list(by_label) == ["b", "g"]
+    assert np.array_equal(by_label["b"], analysis.latent_mse(bad, contexts))
+    assert np.array_equal(by_label["g"], analysis.latent_mse(good, contexts))
+    assert np.array_equal(analysis.latent_mse_by_label({"s": steps}, contexts, "authors")["s"], mse)
+    with pytest.raises(ValueError, match="unknown latent protocol 'paper'"):
+        analysis.latent_mse_by_label({"s": steps}, contexts, "paper")
 
 
 def test_forest_jobs_share_the_cores_among_the_envs_measured_at_once(monkeypatch):
