@@ -195,8 +195,9 @@ case "$STAGE" in
     ROOT=runs grid budget10x --envs cartpole pendulum mountaincar --steps 300000 --checkpoint-every 30000 ;;
   budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
                 # called again while the machine is warm resumes from the checkpoints (Ant needs two calls)
-    # (one out folder for every env, as ablations-E: its tgz unpacks beside the others' in results/budget10x;
-    # until 2026-12-20 each env had its own, budget10x/ENV/ENV)
+    # (one out folder for every env, as ablations-E: its tgz's runs/budget10x/ENV unpacks beside the others'
+    # in results/budget10x, then `python experiments/remeasure.py results/budget10x` names the figures
+    # from there and rewrites summary.md; until 2026-12-20 each env had its own, budget10x/ENV/ENV)
     ROOT=runs grid budget10x --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
   *) echo "unknown stage $STAGE" >&2; exit 2 ;;
 esac
