@@ -175,9 +175,10 @@ class RunGuard:
             except OSError:
                 return
             for b in data:
-                if b not in (signal.SIGINT, signal.SIGTERM) or time.monotonic() - seen_at < REPEAT_S:
+                now = time.monotonic()
+                if b not in (signal.SIGINT, signal.SIGTERM) or now - seen_at < REPEAT_S:
                     continue
-                seen, seen_at = seen + 1, time.monotonic()
+                seen, seen_at = seen + 1, now
                 self.received = self.received or b
                 phase = self.signal_phase or self.phase  # where the signal found the command
                 if phase in POLLED_PHASES and seen == 1:

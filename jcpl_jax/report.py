@@ -84,13 +84,11 @@ def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int 
     replaces the eval context values as the forest's targets (the authors' Pendulum mislabel);
     `jobs` processes fit the forests (the same numbers)."""
     y = d["contexts"] if targets is None else np.asarray(targets, np.float64)
-    if protocol not in analysis.LATENT_PROTOCOLS:
-        raise ValueError(f"unknown latent protocol {protocol!r}; valid: {', '.join(analysis.LATENT_PROTOCOLS)}")
     if protocol == "authors" and d["latent_steps"] is None:
         raise ValueError("these results hold no per-step latents (made before the authors' protocol existed): "
                          "re-evaluate with python -m jcpl_jax.evaluate")
-    latents = d["latents"] if protocol == "episode-end" else d["latent_steps"]
-    return analysis.latent_mse_by_label(_with_latents(latents), y, protocol, jobs=jobs)
+    latents = d["latent_steps"] if protocol == "authors" else d["latents"]
+    return analysis.latent_mse_by_label(_with_latents(latents), y, protocol, jobs=jobs)  # it names a bad protocol
 
 
 def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.ndarray, subsets: dict,
