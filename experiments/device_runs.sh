@@ -57,8 +57,8 @@
 #               checkpoints when called again on the warm machine. Needs two calls: on an H200 one
 #               env's 500 runs train in ~200-215 s (2026-12-15), so one 475 s call held two envs
 #   seeds100-E  the same for one classic env E (cartpole, pendulum, mountaincar), into results/
-#   budget10x-classic  issue 15 item 5 on the three classic envs in one process (~2 calls on one warm
-#               machine, each resuming the last)
+#   budget10x-classic  issue 15 item 5 on the three classic envs in one process (~3 calls on one warm
+#               H200 by the 30 000-step grid's train times x 10: 350 + 385 + 545 s; each call resumes the last)
 #   budget10x-E issue 15 item 5: 300 000 steps on env E (one call holds a classic env; Ant needs two
 #               calls on one warm machine: the second resumes from the checkpoints in runs/)
 set -u
@@ -192,12 +192,14 @@ case "$STAGE" in
   seeds100-*)
     grid "seeds100/${STAGE#seeds100-}" --envs "${STAGE#seeds100-}" --seeds 100 ;;
   budget10x-classic)
-    ROOT=runs grid budget10x --envs cartpole pendulum mountaincar --steps 300000 --checkpoint-every 30000 ;;
+    # checkpoints every 100 000 steps: each writes the 300 000-slot replays (~2-12 s), and a call cut at
+    # its limit checkpoints at the end of the chunk anyway (SIGTERM)
+    ROOT=runs grid budget10x --envs cartpole pendulum mountaincar --steps 300000 --checkpoint-every 100000 ;;
   budget10x-*)  # into runs/ (git-ignored, so a warm machine keeps it between calls): the same stage
                 # called again while the machine is warm resumes from the checkpoints (Ant needs two calls)
     # (one out folder for every env, as ablations-E: its tgz's runs/budget10x/ENV unpacks beside the others'
     # in results/budget10x, then `python experiments/remeasure.py results/budget10x` names the figures
     # from there and rewrites summary.md; until 2026-12-20 each env had its own, budget10x/ENV/ENV)
-    ROOT=runs grid budget10x --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 30000 ;;
+    ROOT=runs grid budget10x --envs "${STAGE#budget10x-}" --steps 300000 --checkpoint-every 100000 ;;
   *) echo "unknown stage $STAGE" >&2; exit 2 ;;
 esac
