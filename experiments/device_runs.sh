@@ -39,11 +39,11 @@
 #               XLA's defaults have it and forced over 16 threads, with where each compile went (--phases:
 #               HLO passes, autotuning, LLVM, PTX->CUBIN). Deviceless on the 2-core CPU the defaults
 #               already compiled the learning chunk's 347 modules on a thread pool (2026-12-18)
-#   threefry    issue 14: JAX's threefry lowered to XLA ops (the default) or as one GPU kernel per call, in
-#               the one-shot programs only (JCPL_THREEFRY_KERNEL=one-shot) or everywhere: the same bits
-#               (same_bits.py), cold compile of Pendulum's and Ant's programs each way, jcpl's update
-#               rate. Deviceless on the 2-core CPU the kernel everywhere cut Pendulum's compiles
-#               30.6 -> 18.1 s and added ~24 launches per update (2026-12-18)
+#   threefry    issue 14: JAX's threefry lowered to XLA ops everywhere (JCPL_THREEFRY_KERNEL=off), as one GPU
+#               kernel per call in the one-shot programs only (the default since the H200 measured it on
+#               2026-12-20: same bits, Pendulum's compile 22.1 -> 16.6 s, Ant's 58.5 -> 48.6 s) or everywhere:
+#               the same bits (same_bits.py), cold compile of Pendulum's and Ant's programs each way, jcpl's
+#               update rate (~320 s on an H200)
 #   concurrent  issue 14: the three classic envs' grid sweeps (15 000 steps) trained one after the other,
 #               then side by side from one host thread each: does the launch-bound GPU fill its gaps?
 #   hlo         issue 14: op counts (copies, dynamic-update-slices, fusions) in the GPU-optimised HLO of
@@ -143,16 +143,16 @@ case "$STAGE" in
       grep -E "hidden alone|^\| [A-Za-z]" "$OUT/compile-$tag.log" | head -30
     done ;;
   threefry)  # JAX's threefry as one GPU kernel per call (jax_threefry_gpu_kernel_lowering) instead of XLA ops:
-             # in the one-shot programs only (JCPL_THREEFRY_KERNEL=one-shot: init, evaluator) and in
-             # every program (JAX's own flag): the same bits? cold compile s of Pendulum's and Ant's programs
-             # each way, then jcpl's update rate with XLA's ops and with the kernel (~450 s on an H100)
-    timeout "$(( $(left) / 5 ))" python3 experiments/same_bits.py JCPL_THREEFRY_KERNEL=one-shot --env pendulum \
+             # in the one-shot programs only (the default: init, evaluator), nowhere (JCPL_THREEFRY_KERNEL=off)
+             # and in every program (JAX's own flag): the same bits? cold compile s of Pendulum's and Ant's
+             # programs each way, then jcpl's update rate with XLA's ops and with the kernel
+    timeout "$(( $(left) / 5 ))" python3 experiments/same_bits.py JCPL_THREEFRY_KERNEL=off --env pendulum \
       > "$OUT/threefry-bits.log" 2>&1
     tail -4 "$OUT/threefry-bits.log"
     k=5
-    for v in default one-shot all; do
+    for v in off one-shot all; do
       echo "== threefry kernel: $v" | tee "$OUT/threefry-$v.log"
-      env $( [ $v = one-shot ] && echo JCPL_THREEFRY_KERNEL=one-shot ) \
+      env $( [ $v = off ] && echo JCPL_THREEFRY_KERNEL=off ) \
         $( [ $v = all ] && echo JAX_THREEFRY_GPU_KERNEL_LOWERING=true ) \
         timeout "$(( $(left) / k ))" python3 experiments/compile_times.py --envs pendulum ant --methods jcpl \
         --seeds 10 --sets specialised >> "$OUT/threefry-$v.log" 2>&1

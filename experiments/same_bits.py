@@ -2,7 +2,7 @@
 process, first with an environment variable unset, then set, and every metric, final parameter and
 evaluation array compared to the bit.
 
-    python experiments/same_bits.py JCPL_THREEFRY_KERNEL=one-shot --env pendulum --steps 3000
+    python experiments/same_bits.py JCPL_THREEFRY_KERNEL=off --env pendulum --steps 3000
 
 For the project's own switches, which are read at each compile (`xla_options`: JCPL_XLA_DEFAULTS,
 JCPL_THREEFRY_KERNEL); JAX's and XLA's flags are read once per process and need two processes.

@@ -6,12 +6,13 @@
   machine, with these options 152 s and 157 s (alternating pairs, 2026-12-13; PERF_NOTES.md).
 - GPU: XLA's defaults. Command buffers around the learning loop (`WHILE`) measured slower on an
   H100 (PERF_NOTES, fifth session).
-- GPU, opt-in until measured on a device (JCPL_THREEFRY_KERNEL=one-shot): the programs that run once
-  (`Trainer`: init and the evaluator) lowered with JAX's threefry as one kernel per call
-  (`jax_threefry_gpu_kernel_lowering`), the others as before. Deviceless H100 compiles on the 2-core
-  CPU: Pendulum's init 5.1-5.4 -> 2.1-2.3 s and evaluator 3.3 -> 1.8-2.0 s; in the learning
-  chunk it would add ~24 launches to each update (PERF_NOTES, 22nd and 23rd sessions). A lowering
-  option, not an XLA one: it changes the program JAX hands XLA, and only for GPUs.
+- GPU, by default: the programs that run once (`Trainer`: init and the evaluator) lowered with JAX's
+  threefry as one kernel per call (`jax_threefry_gpu_kernel_lowering`), the others with XLA's ops
+  (in the learning chunk the kernel added ~24 launches to each update and cut jcpl's update rate
+  24 916 -> 19 626/s). Measured on an H200 (2026-12-20, `experiments/device_runs.sh threefry`):
+  every bit the same; cold compile of jcpl's programs Pendulum 22.1 -> 16.6 s (init 4.6 -> 1.0,
+  evaluator 3.4 -> 1.7), Ant 58.5 -> 48.6 s; JCPL_THREEFRY_KERNEL=off keeps XLA's ops everywhere.
+  A lowering option, not an XLA one: it changes the program JAX hands XLA, and only for GPUs.
 
 An XLA that does not know an option keeps its defaults (probed once per backend), and
 JCPL_XLA_DEFAULTS=1 turns every option off, for A/B measurements.
@@ -46,10 +47,11 @@ def compiler_options() -> dict | None:
 
 
 def threefry_kernel() -> bool:
-    """Whether one-shot programs lower JAX's threefry as one GPU kernel (JCPL_THREEFRY_KERNEL=one-shot)."""
-    choice = os.environ.get("JCPL_THREEFRY_KERNEL", "")
-    if choice not in ("", "one-shot"):
-        raise ValueError(f"JCPL_THREEFRY_KERNEL must be 'one-shot' or unset, got {choice!r}")
+    """Whether one-shot programs lower JAX's threefry as one GPU kernel: yes unless
+    JCPL_THREEFRY_KERNEL=off (or JCPL_XLA_DEFAULTS=1)."""
+    choice = os.environ.get("JCPL_THREEFRY_KERNEL", "one-shot") or "one-shot"
+    if choice not in ("one-shot", "off"):
+        raise ValueError(f"JCPL_THREEFRY_KERNEL must be 'one-shot' (the default) or 'off', got {choice!r}")
     return choice == "one-shot" and os.environ.get("JCPL_XLA_DEFAULTS") != "1"
 
 

@@ -94,7 +94,7 @@ def test_every_cli_rejects_a_bad_threefry_setting(capsys, monkeypatch, tmp_path,
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")
     argv = {"train": TINY + ["--out", str(tmp_path / "new")], "evaluate": [str(finished_run)],
             "reproduce": ["--envs", "pendulum", "--out", str(tmp_path / "new")]}[which]
-    _expect_failure(capsys, which, argv, "JCPL_THREEFRY_KERNEL must be 'one-shot' or unset, got 'all'",
+    _expect_failure(capsys, which, argv, "JCPL_THREEFRY_KERNEL must be 'one-shot' (the default) or 'off', got 'all'",
                     untouched=finished_run)
     assert not (tmp_path / "new").exists()
 

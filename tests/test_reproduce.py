@@ -368,7 +368,7 @@ def test_same_bits_finds_a_setting_that_changes_a_run_and_passes_one_that_does_n
     same_bits = _experiment("same_bits")
     tiny = ["--steps", "400", "--learning-starts", "200", "--seeds", "1", "--eval-episodes", "1"]
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")  # the first pass unsets it, the second sets it
-    assert same_bits.main(["JCPL_THREEFRY_KERNEL=one-shot", *tiny]) == 0
+    assert same_bits.main(["JCPL_THREEFRY_KERNEL=off", *tiny]) == 0
     assert "the same to the bit" in capsys.readouterr().out
     a = {"x": np.float32([1.0, 2.0]), "n": np.int32([3])}
     assert same_bits.differences(a, dict(a)) == {}

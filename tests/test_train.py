@@ -122,9 +122,10 @@ def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
     assert "__ynn_fusion" in xla_options.compile(f, a, a).as_text()
 
 
-def test_threefry_kernel_only_in_init_and_the_evaluator_and_only_when_asked(monkeypatch):
-    """xla_options.lowering: JCPL_THREEFRY_KERNEL=one-shot lowers threefry as one GPU kernel in init
-    and the evaluator, never in the warm-up and learning chunk (which share the env step's trace)."""
+def test_threefry_kernel_only_in_init_and_the_evaluator_and_off_when_asked(monkeypatch):
+    """xla_options.lowering: by default threefry is one GPU kernel in init and the evaluator, never in
+    the warm-up and learning chunk (which share the env step's trace); JCPL_THREEFRY_KERNEL=off or
+    JCPL_XLA_DEFAULTS=1 keeps XLA's ops everywhere."""
     from jcpl_jax import xla_options
 
     f = jax.jit(lambda k: jax.random.uniform(k, (8,)))
@@ -134,9 +135,15 @@ def test_threefry_kernel_only_in_init_and_the_evaluator_and_only_when_asked(monk
             text = f.trace(jax.random.PRNGKey(0)).lower(lowering_platforms=("cuda",)).as_text()
         assert "threefry2x32" in text  # XLA's ops (a call of that name) or the kernel
         return "custom_call @cu_threefry2x32" in text
-    assert not kernel_on_gpu(True)  # off unless asked
+    monkeypatch.delenv("JCPL_THREEFRY_KERNEL", raising=False)
+    assert kernel_on_gpu(True) and not kernel_on_gpu(False)  # the default
+    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "off")
+    assert not kernel_on_gpu(True)
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "one-shot")
-    assert kernel_on_gpu(True) and not kernel_on_gpu(False)
+    monkeypatch.setenv("JCPL_XLA_DEFAULTS", "1")
+    assert not kernel_on_gpu(True)
+    monkeypatch.delenv("JCPL_XLA_DEFAULTS")
+    assert kernel_on_gpu(True)
     seen, real = {}, xla_options.compile
 
     def compile_and_record(jitted, *args, one_shot=False):
