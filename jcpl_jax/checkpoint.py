@@ -80,10 +80,18 @@ class Checkpointer:
                                "meta": ocp.JsonCheckpointHandler()},
             )
 
-    def save(self, step: int, state, metrics, meta: dict[str, Any]) -> None:
-        """Saves (and waits: a checkpoint that returns is on disk). A critical section: a signal
-        waits for it (`results.critical`); a process killed mid-write leaves an orbax temporary
-        folder that `remove_incomplete` deletes."""
+    def save(self, step: int, state, metrics, meta: dict[str, Any], wait: bool = True) -> None:
+        """Saves checkpoint `step`. wait=True returns once it is on disk. wait=False returns once
+        the arrays are copied to host memory (the caller may then donate `state` to the next
+        program and go on filling `metrics` in place) and writes them in a background thread,
+        behind the next learning chunk; the next `save` or `wait` waits for it. A sweep over
+        several processes always waits. The call is a critical section: a signal waits
+        for it (`results.critical`); a process killed mid-write leaves an orbax temporary folder
+        that `remove_incomplete` deletes, and the checkpoints before it intact."""
+        # orbax copies device arrays to host and deep-copies host arrays before `save` returns (its
+        # defaults: no device_host_max_bytes, deepcopy_host_arrays); several processes' commit is a
+        # barrier between them, which stays in the driver's thread where a lost process is handled
+        background = not wait and jax.process_count() == 1
         with results.critical():
             try:
                 # quiet: orbax counts our own wait for the previous save (below) as this save's wait
@@ -95,13 +103,19 @@ class Checkpointer:
                         meta=ocp.args.JsonSave(meta),
                     ), force=True)
                 faults.point("checkpoint-write")
-                self._manager.wait_until_finished()
+                if not background:
+                    self.wait()
             except BaseException:
                 # leave no background write behind (it would fail again at interpreter exit); the
                 # half-written step stays a temporary folder, and the previous checkpoint is intact
-                with _quiet_orbax(), contextlib.suppress(Exception):
-                    self._manager.wait_until_finished()
+                with contextlib.suppress(Exception):
+                    self.wait()
                 raise
+
+    def wait(self) -> None:
+        """Returns once every checkpoint saved so far is on disk (raises what a background write raised)."""
+        with _quiet_orbax():
+            self._manager.wait_until_finished()
 
     def latest_step(self) -> int | None:
         with _quiet_orbax():

@@ -338,11 +338,12 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
     timings = {"checkpoint": 0.0}
     every = math.ceil(checkpoint_every / b.num_envs) if checkpoint_every > 0 else 0
 
-    def save(done: int, state, records):
+    def save(done: int, state, records, wait: bool = True):
+        """wait=False: the write goes on behind the next learning chunk (`Checkpointer.save`)."""
         if checkpointer is not None:
             t0 = time.perf_counter()
             checkpointer.save(done, state, records, {"learn_iters_done": done, "labels": sweep.labels,
-                                                     "seeds": sweep.seeds, "padding": sweep.padding})
+                                                     "seeds": sweep.seeds, "padding": sweep.padding}, wait=wait)
             timings["checkpoint"] += time.perf_counter() - t0
 
     def train(g: guard.RunGuard) -> SweepResult:
@@ -399,7 +400,7 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
                                         f"{sweep.runs} runs: {which}")
                 finished = first + n == b.learn_iters
                 if finished or g.received or (every and (first + n) // every > first // every):
-                    save(first + n, state, records)
+                    save(first + n, state, records, wait=finished or bool(g.received))
                 bar.show(steps, _recent_return(records.iterations, at + n), metrics_lib.finite_mean(np.asarray(m.update.critic_loss)[:, :n]),
                          final=finished, diverged=int((flagged >= 0).sum()), nonfinite=len(recorded))
                 if logger is not None:
@@ -416,7 +417,13 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
 
     g = guard.active()
     with contextlib.nullcontext(g) if g is not None else guard.RunGuard(hard_exit=False) as g:
-        return train(g)
+        try:
+            return train(g)
+        except BaseException:
+            if checkpointer is not None:  # the last periodic checkpoint, still being written, is a good one
+                with contextlib.suppress(Exception):
+                    checkpointer.wait()
+            raise
 
 
 def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:

@@ -51,6 +51,32 @@ def test_checkpoints_keep_the_last_two_and_the_run_is_finished(uninterrupted):
     assert results.get_status(str(uninterrupted)) == "finished"
 
 
+def test_a_checkpoint_written_in_the_background_holds_what_it_was_given(tmp_path):
+    """Checkpointer.save(wait=False) returns before the write ends while the driver donates the state
+    to the next program and fills its records in place: what is restored is what was saved."""
+    state = {"w": jnp.arange(4_000_000, dtype=jnp.float32), "k": jnp.arange(6, dtype=jnp.uint32)}
+    records = {"r": np.arange(4_000_000, dtype=np.float32)}
+    saved_state, saved_records = jax.device_get(state), {"r": records["r"].copy()}
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    checkpointer.save(1, state, records, {"step": 1}, wait=False)
+    records["r"][:] = -1.0  # the driver writes the next chunk's metrics into the same arrays at once
+    step = jax.jit(lambda t: jax.tree.map(lambda x: x + 1, t), donate_argnums=0)
+    state = step(state)  # the saved device buffers are donated (deleted where the backend donates)
+    checkpointer.save(2, state, records, {"step": 2}, wait=False)
+    checkpointer.wait()
+    assert checkpointer.all_steps() == [1, 2]
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(
+        jax.local_devices()[0])), saved_state)
+    got_state, got_records, meta = checkpointer.restore(1, abstract, jax.eval_shape(lambda: saved_records))
+    assert meta == {"step": 1}
+    same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y))
+                            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+    assert same(saved_state, got_state) and same(saved_records, got_records)
+    got_state, got_records, _ = checkpointer.restore(2, abstract, jax.eval_shape(lambda: saved_records))
+    assert same(jax.tree.map(lambda x: x + 1, saved_state), got_state)
+    assert (np.asarray(got_records["r"]) == -1.0).all()
+
+
 def test_same_seed_same_numbers(uninterrupted, tmp_path):
     out = tmp_path / "again"
     assert train.main(TINY + ["--out", str(out)]) == 0
