@@ -7,10 +7,11 @@
 # The working tree and .whl must fit the device's 64 MiB carry: since results/ reached 26 MB
 # (2026-12-15) that needs the wheels nothing imports moved out of .whl first:
 #   mkdir -p ../whl-extra && mv .whl/mujoco_studio* .whl/pyopengl* .whl/flask* .whl/websockets* ../whl-extra/
-# Since 2026-12-20 the tracked tree (34.6 MB; 41.8 MB after that day's results) and .whl (32.1 MB)
+# Since 2026-12-20 the tracked tree (34.6 MB; 46.6 MB after that day's results) and .whl (32.1 MB)
 # together pass the 64 MiB limit. The wheels unzipped into one folder (trimesh, which mjx imports,
 # included; the device has no unzip, python's zipfile does it) without pandas' and mjx's test data,
-# xz-compressed, are 13.2 MB (19.3 MB with the test data, used on the device 2026-12-20):
+# xz-compressed, are 13.2 MB (19.3 MB with the test data; both used on the device 2026-12-20; with the
+# 46.6 MB tree that leaves ~7 MB of the 64 MiB for new results):
 #   rm -rf /tmp/sitepack && for w in .whl/*.whl ../whl-extra/trimesh-*.whl; do python3 -m zipfile -e "$w" /tmp/sitepack; done
 #   rm -rf /tmp/sitepack/pandas/tests /tmp/sitepack/mujoco/mjx/test_data /tmp/sitepack/arch/tests
 #   mkdir -p .site && tar cJf .site/site.tar.xz -C /tmp sitepack && echo /.site/ >> .git/info/exclude
