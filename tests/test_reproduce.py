@@ -171,6 +171,26 @@ def test_ci_widths_on_all_seeds_are_the_summarys_and_one_seed_has_none(grid, mon
         runpy.run_path(os.path.join(HERE, "..", "experiments", "ci_widths.py"), run_name="__main__")
 
 
+def test_budget_table_sets_each_methods_two_budgets_side_by_side(grid, tmp_path, monkeypatch, capsys):
+    import runpy
+    import sys
+
+    out = _run_script("budget_table.py", ["--base", str(grid), "--results", str(grid), "--names", "a", "b"],
+                      monkeypatch, capsys)
+    summary = json.load(open(grid / "pendulum" / "summary.json"))
+    rows = {line.split(" | ")[1]: line.split(" | ")[2:] for line in out.splitlines() if line.startswith("| pendulum | ")}
+    assert sorted(rows) == sorted(summary["iqm_seed"]) and "| a: normalised |" in out and "| b: normalised |" in out
+    for method, cells in rows.items():
+        point, lo, hi = summary["iqm_seed"][method]["all"]
+        raw = summary["iqm_raw_seed"][method]["all"]
+        assert cells[0] == cells[3] == f"{point:.3f} [{lo:.3f}, {hi:.3f}]"  # the same grid on both sides
+        assert cells[1] == f"{raw[0]:.1f}" and cells[4] == f"{raw[0]:.1f} [{raw[1]:.1f}, {raw[2]:.1f}]"
+        assert cells[6].rstrip(" |") == f"0/{summary['seeds'][method]}"
+    monkeypatch.setattr(sys, "argv", ["budget_table.py", "--base", str(tmp_path), "--results", str(grid)])
+    with pytest.raises(SystemExit, match="--base names the other budget's root"):
+        runpy.run_path(os.path.join(HERE, "..", "experiments", "budget_table.py"), run_name="__main__")
+
+
 def test_remeasure_recomputes_the_summaries_and_keeps_the_figures(grid, tmp_path, monkeypatch, capsys):
     import shutil
 
