@@ -135,13 +135,19 @@ case "$STAGE" in
       grep -v warp "$OUT/gemm-$tag.log" | grep -E "^\| (jcpl|hidden|bare)|ratio|ceiling" | head -8
     done ;;
   compile-parallel)  # XLA's LLVM code generation as its defaults split it and forced over 16 threads:
-                     # cold compile seconds of Ant's programs and where they went, under each
-    for flags in "" "--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16"; do
-      tag=parallel-default; [ -n "$flags" ] && tag=parallel-split  # apart from compileopts' files
-      echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
-      XLA_FLAGS="$flags" timeout "$(( $(left) / 2 ))" python3 experiments/compile_times.py --envs ant \
-        --methods hidden --seeds 10 --sets specialised --phases >> "$OUT/compile-$tag.log" 2>&1
-      grep -E "hidden alone|^\| [A-Za-z]" "$OUT/compile-$tag.log" | head -30
+                     # cold compile seconds of each env's programs and where they went, under each
+                     # (COMPILE_ENVS="pendulum ant" fits a short call: Pendulum's pair first)
+    k=0; for env in ${COMPILE_ENVS:-ant}; do k=$(( k + 2 )); done
+    for env in ${COMPILE_ENVS:-ant}; do
+      for flags in "" "--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16"; do
+        tag=parallel-default; [ -n "$flags" ] && tag=parallel-split  # apart from compileopts' files
+        tag=$tag-$env
+        echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
+        XLA_FLAGS="$flags" timeout "$(( $(left) / k ))" python3 experiments/compile_times.py --envs "$env" \
+          --methods hidden --seeds 10 --sets specialised --phases >> "$OUT/compile-$tag.log" 2>&1
+        grep -E "hidden alone|^\| [A-Za-z]" "$OUT/compile-$tag.log" | head -30
+        k=$(( k - 1 ))
+      done
     done ;;
   threefry)  # JAX's threefry as one GPU kernel per call (jax_threefry_gpu_kernel_lowering) instead of XLA ops:
              # in the one-shot programs only (the default: init, evaluator), nowhere (JCPL_THREEFRY_KERNEL=off)
