@@ -137,8 +137,9 @@ case "$STAGE" in
   compile-parallel)  # XLA's LLVM code generation as its defaults split it and forced over 16 threads:
                      # cold compile seconds of each env's programs and where they went, under each
                      # (COMPILE_ENVS="pendulum ant" fits a short call: Pendulum's pair first)
-    k=0; for env in ${COMPILE_ENVS:-ant}; do k=$(( k + 2 )); done
-    for env in ${COMPILE_ENVS:-ant}; do
+    compile_envs=(${COMPILE_ENVS:-ant})
+    k=$(( 2 * ${#compile_envs[@]} ))  # calls left: each gets its share of the time left
+    for env in "${compile_envs[@]}"; do
       for flags in "" "--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16"; do
         tag=parallel-default; [ -n "$flags" ] && tag=parallel-split  # apart from compileopts' files
         tag=$tag-$env
