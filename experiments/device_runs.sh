@@ -39,7 +39,8 @@
 #   compile-parallel issue 14: cold compile seconds of Ant's programs with XLA's LLVM code generation as
 #               XLA's defaults have it and forced over 16 threads, with where each compile went (--phases:
 #               HLO passes, autotuning, LLVM, PTX->CUBIN). Deviceless on the 2-core CPU the defaults
-#               already compiled the learning chunk's 347 modules on a thread pool (2026-12-18)
+#               already compiled the learning chunk's 347 modules on a thread pool (2026-12-18); on an
+#               H200 (2026-12-21) forcing 16 threads changed nothing (README "Performance")
 #   threefry    issue 14: JAX's threefry lowered to XLA ops everywhere (JCPL_THREEFRY_KERNEL=off), as one GPU
 #               kernel per call in the one-shot programs only (the default since the H200 measured it on
 #               2026-12-20: same bits, Pendulum's compile 22.1 -> 16.6 s, Ant's 58.5 -> 48.6 s) or everywhere:
@@ -140,7 +141,9 @@ case "$STAGE" in
     compile_envs=(${COMPILE_ENVS:-ant})
     k=$(( 2 * ${#compile_envs[@]} ))  # calls left: each gets its share of the time left
     for env in "${compile_envs[@]}"; do
-      for flags in "" "--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16"; do
+      # (2026-12-21, H200: JAX 0.11.2's XLA rejects --xla_gpu_enable_llvm_module_compilation_parallelism;
+      # forced threads alone compiled as the defaults do: Pendulum 15.3 -> 15.6 s, Ant 56.9 -> 54.6 s)
+      for flags in "" "--xla_gpu_force_compilation_parallelism=16"; do
         tag=parallel-default; [ -n "$flags" ] && tag=parallel-split  # apart from compileopts' files
         tag=$tag-$env
         echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
