@@ -172,7 +172,12 @@ def test_episodes_and_curves_have_the_right_shape():
 
 @pytest.mark.slow
 def test_sac_learns_pendulum_at_the_default_context():
-    config = RunConfig(env="pendulum", method="default", steps=15_000, eval_episodes=0)
+    """15 000 steps (5 000 of them random) of SAC at l = 1 m leave a policy that swings up and holds
+    (random actions score ~-1200). 64x64 networks, not the defaults' 256x256: on the 2-core CPU
+    (2026-12-21, idle) the defaults took 144 s to a final return of -131.5, these 37 s to -132.5,
+    -132.5 and -135.0 for seeds 0, 1, 2; 10 000 steps still gave -98 to -172."""
+    config = RunConfig(env="pendulum", method="default", steps=15_000, eval_episodes=0,
+                       sac=SACConfig(hidden_sizes=(64, 64)))
     _, _, result = _run(config, ["default"], [0])
     final = metrics.final_return(result.metrics)[0]
     assert final > -400, final
