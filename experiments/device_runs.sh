@@ -20,6 +20,14 @@
 # The rejax peer needs more wheels than the project's: gymnax imports gymnasium, absent there:
 #   bash ../shared/device/wheels.sh rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast \
 #     decorator gymnasium==1.2.2 farama-notifications==0.0.4
+# With the site archive, those and six as a second archive, without tfp's numpy substrate and tests
+# (2.8 MB; 64.5 MB with the 48.5 MB tree of 2026-12-21; `import rejax` checked on the CPU):
+#   pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 -d /tmp/rejaxwhl (those) six
+#   for w in /tmp/rejaxwhl/*.whl; do python3 -m zipfile -e "$w" /tmp/rejaxsite/sitepack; done
+#   rm -rf /tmp/rejaxsite/sitepack/tensorflow_probability/substrates/numpy; find /tmp/rejaxsite -name "*_test.py" -delete
+#   tar cJf .site/rejax.tar.xz -C /tmp/rejaxsite sitepack
+# and add `tar xJf .site/rejax.tar.xz -C /tmp &&` to the call's prefix (for `bench`).
 # Stages, in the order they are worth running:
 #   bench       issue 14: jcpl and hidden against the bare update at S = 10 and 50 with kernel counts,
 #               then rejax's SAC on MJX Ant beside our hidden sweep at S = 1, 10, 50
