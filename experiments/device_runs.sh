@@ -23,7 +23,9 @@
 # With the site archive, those and six as a second archive, without tfp's numpy substrate and tests
 # (2.8 MB; 64.5 MB with the 48.5 MB tree of 2026-12-21; `import rejax` checked on the CPU):
 #   pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-#     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 -d /tmp/rejaxwhl (those) six
+#     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 -d /tmp/rejaxwhl \
+#     rejax==0.1.3 gymnax==0.0.9 distrax==0.1.9 tfp-nightly dm-tree gast decorator gymnasium==1.2.2 \
+#     farama-notifications==0.0.4 six
 #   for w in /tmp/rejaxwhl/*.whl; do python3 -m zipfile -e "$w" /tmp/rejaxsite/sitepack; done
 #   rm -rf /tmp/rejaxsite/sitepack/tensorflow_probability/substrates/numpy; find /tmp/rejaxsite -name "*_test.py" -delete
 #   tar cJf .site/rejax.tar.xz -C /tmp/rejaxsite sitepack
@@ -152,7 +154,7 @@ case "$STAGE" in
       # (2026-12-21, H200: JAX 0.11.2's XLA rejects --xla_gpu_enable_llvm_module_compilation_parallelism;
       # forced threads alone compiled as the defaults do: Pendulum 15.3 -> 15.6 s, Ant 56.9 -> 54.6 s)
       for flags in "" "--xla_gpu_force_compilation_parallelism=16"; do
-        tag=parallel-default; [ -n "$flags" ] && tag=parallel-split  # apart from compileopts' files
+        tag=parallel-default; [ -n "$flags" ] && tag=parallel-force16  # apart from compileopts' files
         tag=$tag-$env
         echo "== XLA_FLAGS=$flags" | tee "$OUT/compile-$tag.log"
         XLA_FLAGS="$flags" timeout "$(( $(left) / k ))" python3 experiments/compile_times.py --envs "$env" \
