@@ -4,16 +4,23 @@ One checkpoint step = the number of learning iterations done. A checkpoint holds
 - `state`: the stacked `RunState` of every run (params, optimiser states, replay, env states, keys);
 - `records`: the per-iteration metrics recorded so far (host arrays), so curves survive a resume
   (orbax reserves the item name `metrics` for its own use);
-- `meta`: JSON (iterations done, labels, seeds).
+- `meta`: JSON (iterations done, labels, seeds, and the trees' layout fingerprint).
 Orbax writes each step to a temporary folder and renames it when complete, so a crash mid-save
-leaves the previous checkpoint intact. Orbax cannot store zero-size arrays (MJX's `Data.act` of a
-model without activations is (N, 0)); they are saved as one-element placeholders and rebuilt as
-empty arrays of their abstract shape on restore.
+leaves the previous checkpoint intact.
+
+Each tree is saved packed: its leaves, each flattened to [leading axis, -1], concatenated along
+the second axis per (dtype, leading size), so a sweep's ~120 state leaves are 3-4 arrays of
+[runs, n] with the runs axis's sharding. Orbax's cost is per array (~10 ms each for a tiny state on
+the 2-core CPU, 2026-12-22: a 150-leaf save took 1.3-1.7 s against 0.15 s for one array), and
+packing also drops the zero-size leaves orbax refuses (MJX's `Data.act` of a model without
+activations is (N, 0)). `meta["layout"]` fingerprints the leaves' paths, shapes and dtypes: a
+checkpoint of another layout (an older version's) is refused by name, never unpacked wrongly.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 from typing import Any
@@ -26,22 +33,92 @@ import orbax.checkpoint as ocp
 from jcpl_jax import faults, results
 
 
-def _is_empty(x) -> bool:
-    return int(np.prod(x.shape)) == 0
+LAYOUT_KEY = "layout"
 
 
-def _encode(tree):
-    """Zero-size leaves -> one-element placeholders (orbax refuses empty arrays)."""
-    return jax.tree.map(lambda x: np.zeros((1,), x.dtype) if _is_empty(x) else x, tree)
+def _group(shape, dtype) -> str:
+    """The packed array a leaf goes to: one per (dtype, leading size)."""
+    return f"{np.dtype(dtype).name}x{shape[0] if shape else 1}"
 
 
-def _encode_abstract(tree):
-    one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    return jax.tree.map(lambda s: jax.ShapeDtypeStruct((1,), s.dtype, sharding=one) if _is_empty(s) else s, tree)
+def _groups(leaves) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for i, x in enumerate(leaves):
+        out.setdefault(_group(x.shape, x.dtype), []).append(i)
+    return out
 
 
-def _decode(restored, abstract):
-    return jax.tree.map(lambda r, s: jnp.zeros(s.shape, s.dtype) if _is_empty(s) else r, restored, abstract)
+def layout(*trees) -> str:
+    """Fingerprint of the trees' leaf paths, shapes and dtypes (what unpacking relies on)."""
+    parts = [f"{jax.tree_util.keystr(k)}:{tuple(x.shape)}:{np.dtype(x.dtype).name}"
+             for tree in trees for k, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+
+
+def _pack_leaves(leaves, xp) -> dict[str, Any]:
+    """{group: [lead, n]} concatenations of `leaves` (xp: numpy or jax.numpy); empty groups left out."""
+    packed = {}
+    for key, idx in _groups(leaves).items():
+        parts = [xp.reshape(leaves[i], (leaves[i].shape[0] if leaves[i].ndim else 1, -1)) for i in idx]
+        if sum(p.shape[1] for p in parts):
+            packed[key] = xp.concatenate(parts, axis=1)
+    return packed
+
+
+def _unpack_leaves(packed, abstract_leaves, xp) -> list:
+    """Inverse of `_pack_leaves` given the leaves' shapes (an absent group: its leaves are all empty)."""
+    out = [None] * len(abstract_leaves)
+    for key, idx in _groups(abstract_leaves).items():
+        at = 0
+        for i in idx:
+            s = abstract_leaves[i]
+            n = int(np.prod(s.shape[1:])) if s.shape else 1
+            if key in packed:
+                out[i] = xp.reshape(packed[key][:, at:at + n], s.shape)
+            else:
+                out[i] = xp.zeros(s.shape, s.dtype)
+            at += n
+    return out
+
+
+def _sharding(leaf):
+    return getattr(leaf, "sharding", None)
+
+
+@jax.jit
+def _pack_device(leaves):
+    return _pack_leaves(leaves, jnp)
+
+
+def _pack(tree) -> dict[str, Any]:
+    """The packed arrays of `tree`: on the device (one small program, the runs axis's sharding
+    propagated) for device arrays, on the host for host arrays."""
+    leaves = jax.tree.leaves(tree)
+    if leaves and all(isinstance(x, jax.Array) for x in leaves):
+        return _pack_device(leaves)
+    return _pack_leaves([np.asarray(x) for x in leaves], np)
+
+
+def _abstract_packed(abstract_leaves) -> dict[str, jax.ShapeDtypeStruct]:
+    out = {}
+    for key, idx in _groups(abstract_leaves).items():
+        first = abstract_leaves[idx[0]]
+        n = sum(int(np.prod(abstract_leaves[i].shape[1:])) if abstract_leaves[i].shape else 1 for i in idx)
+        if n:
+            out[key] = jax.ShapeDtypeStruct((first.shape[0] if first.shape else 1, n), first.dtype,
+                                            sharding=_sharding(first))
+    return out
+
+
+def _unpack(packed, abstract):
+    """`abstract`'s tree from its packed arrays: device arrays (each leaf with its abstract sharding,
+    where the abstract tree has them) from device arrays, host arrays from host arrays."""
+    leaves, treedef = jax.tree.flatten(abstract)
+    if packed and all(isinstance(v, jax.Array) for v in packed.values()):
+        shardings = [_sharding(s) for s in leaves]
+        unpack = jax.jit(lambda p: _unpack_leaves(p, leaves, jnp), out_shardings=shardings if all(shardings) else None)
+        return jax.tree.unflatten(treedef, unpack(packed))
+    return jax.tree.unflatten(treedef, _unpack_leaves({k: np.asarray(v) for k, v in packed.items()}, leaves, np))
 
 
 @contextlib.contextmanager
@@ -98,9 +175,9 @@ class Checkpointer:
                 # and warns "consider checkpointing less frequently" about it
                 with _quiet_orbax():
                     self._manager.save(step, args=ocp.args.Composite(
-                        state=ocp.args.StandardSave(_encode(state)),
-                        records=ocp.args.StandardSave(_encode(jax.tree.map(np.asarray, metrics))),
-                        meta=ocp.args.JsonSave(meta),
+                        state=ocp.args.StandardSave(_pack(state)),
+                        records=ocp.args.StandardSave(_pack(metrics)),
+                        meta=ocp.args.JsonSave({**meta, LAYOUT_KEY: layout(state, metrics)}),
                     ), force=True)
                 faults.point("checkpoint-write")
                 if not background:
@@ -126,14 +203,19 @@ class Checkpointer:
             return list(self._manager.all_steps())
 
     def restore(self, step: int, abstract_state, abstract_metrics) -> tuple[Any, Any, dict]:
-        """(state, metrics, meta) of checkpoint `step`; shapes and dtypes follow the abstract trees."""
+        """(state, metrics, meta) of checkpoint `step`; shapes, dtypes and shardings follow the
+        abstract trees. Raises ValueError("Structure mismatch ...") for a checkpoint of another layout."""
         with _quiet_orbax():
+            meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+            saved, expected = meta.pop(LAYOUT_KEY, None), layout(abstract_state, abstract_metrics)
+            if saved != expected:
+                raise ValueError(f"Structure mismatch: checkpoint {step}'s trees have layout {saved}, "
+                                 f"this version's {expected}")
             out = self._manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_encode_abstract(abstract_state)),
-                records=ocp.args.StandardRestore(_encode_abstract(abstract_metrics)),
-                meta=ocp.args.JsonRestore(),
+                state=ocp.args.StandardRestore(_abstract_packed(jax.tree.leaves(abstract_state))),
+                records=ocp.args.StandardRestore(_abstract_packed(jax.tree.leaves(abstract_metrics))),
             ))
-        return _decode(out.state, abstract_state), _decode(out.records, abstract_metrics), out.meta
+        return _unpack(out.state, abstract_state), _unpack(out.records, abstract_metrics), meta
 
     def delete(self, step: int) -> None:
         with _quiet_orbax():

@@ -77,6 +77,26 @@ def test_a_checkpoint_written_in_the_background_holds_what_it_was_given(tmp_path
     assert (np.asarray(got_records["r"]) == -1.0).all()
 
 
+def test_a_sweep_checkpoint_is_a_few_packed_arrays_and_refuses_another_layout(uninterrupted, tmp_path):
+    """Orbax's cost is per array: a sweep's ~120 state leaves are saved as one array per (dtype,
+    leading size); a tree of the same packed sizes but another layout is refused, not unpacked wrongly."""
+    import json
+
+    step = max(Checkpointer(str(uninterrupted / "checkpoint")).all_steps())
+    with open(uninterrupted / "checkpoint" / str(step) / "state" / "_METADATA") as f:
+        arrays = json.load(f)["tree_metadata"]
+    trainer, sweep, _ = sweep_lib.load_run(str(uninterrupted))
+    leaves = jax.tree.leaves(sweep_lib.restore_state(trainer, sweep, str(uninterrupted)))
+    assert len(leaves) > 100 and len(arrays) == len({(x.dtype, x.shape[0]) for x in leaves}) <= 6, sorted(arrays)
+
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    records = {"r": np.zeros((2, 4), np.float32)}
+    checkpointer.save(1, {"a": jnp.ones((2, 3)), "b": jnp.zeros((2, 5))}, records, {"step": 1})
+    swapped = {"a": jax.ShapeDtypeStruct((2, 5), jnp.float32), "b": jax.ShapeDtypeStruct((2, 3), jnp.float32)}
+    with pytest.raises(ValueError, match="Structure mismatch"):
+        checkpointer.restore(1, swapped, jax.eval_shape(lambda: records))
+
+
 def test_same_seed_same_numbers(uninterrupted, tmp_path):
     out = tmp_path / "again"
     assert train.main(TINY + ["--out", str(out)]) == 0
