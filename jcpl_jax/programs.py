@@ -161,6 +161,7 @@ class Trainer:
         self.learn_chunk = jax.jit(self.runs.map(self._learn_chunk, (True, False, False)), donate_argnums=0)
         self._evaluators: dict[int, Callable] = {}  # eval episodes -> jitted evaluator
         self._compiled: dict[tuple, concurrent.futures.Future] = {}
+        self._init_traces: dict[tuple, jax.stages.Traced] = {}
         self._lock = threading.Lock()
 
     # ---- compilation, ahead of time and in the background --------------------------------------
@@ -178,7 +179,19 @@ class Trainer:
 
     def abstract_state(self, init_inputs) -> RunState:
         """Shapes (and shardings) of the sweep's RunState, for `init_inputs` (`sweep.init_inputs`)."""
-        return self.runs.abstract(jax.eval_shape(self.init, *init_inputs))
+        return self.runs.abstract(self._init_trace(init_inputs).out_info)
+
+    def _init_trace(self, init_inputs) -> jax.stages.Traced:
+        """init traced once per input shape, in its lowering context: the state's shapes and init's
+        compile both come from this trace (Pendulum's init: one trace instead of two, ~0.5 s of
+        host time each on the 2-core CPU)."""
+        key = jax.tree.map(lambda x: (x.shape, x.dtype), init_inputs)
+        key = tuple(jax.tree.leaves(key, is_leaf=lambda x: isinstance(x, tuple)))
+        with self._lock:
+            if key not in self._init_traces:
+                with xla_options.lowering(one_shot=True):
+                    self._init_traces[key] = self.init.trace(*init_inputs)
+            return self._init_traces[key]
 
     def start_compiling(self, init_inputs, eval_episodes: int = 0, eval_rows: int = 0) -> dict:
         """Starts compiling every program a sweep with these inputs runs (`init`, `warmup`,
@@ -188,7 +201,7 @@ class Trainer:
         state = self.abstract_state(init_inputs)
         self._trace_env_step(state)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        out = {"init": self._compile(("init", rows), self.init, *init_inputs, one_shot=True),
+        out = {"init": self._compile(("init", rows), self._init_trace(init_inputs), one_shot=True),
                "warmup": self._compile(("warmup", rows), self.warmup, state),
                "learn_chunk": self._compile(("learn_chunk", rows), self.learn_chunk, state, i32, i32)}
         if eval_episodes:
@@ -207,6 +220,10 @@ class Trainer:
     def _evaluator_future(self, episodes: int, rows: int, state: RunState | None = None):
         from jcpl_jax import evaluation
 
+        key = ("evaluate", episodes, rows)
+        with self._lock:
+            if key in self._compiled:  # started before (`start_compiling`): no shapes to trace again
+                return self._compiled[key]
         if episodes not in self._evaluators:
             self._evaluators[episodes] = jax.jit(evaluation.make_evaluator(
                 self.env, self.agent, episodes, self.config.encoder.context_list_size,
@@ -218,7 +235,7 @@ class Trainer:
         sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
                                       jax.ShapeDtypeStruct((rows,), jnp.bool_)))
         contexts = jax.ShapeDtypeStruct((len(self.contexts.eval),), jnp.float32)
-        return self._compile(("evaluate", episodes, rows), self._evaluators[episodes],
+        return self._compile(key, self._evaluators[episodes],
                              sharded[0], sharded[1], contexts, sharded[2], sharded[3], one_shot=True)
 
     def _example_inputs(self, rows: int):

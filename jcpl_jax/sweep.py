@@ -259,7 +259,7 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
         steps = [step]
     if not steps:
         raise ValueError(f"{checkpointer.directory} holds no checkpoint")
-    abstract = trainer.runs.abstract(jax.eval_shape(trainer.init, *init_inputs(trainer, sweep)))
+    abstract = trainer.abstract_state(init_inputs(trainer, sweep))
     errors = []
     for step in steps:
         try:

@@ -69,9 +69,9 @@ def lowering(one_shot: bool = False) -> contextlib.AbstractContextManager:
 
 
 def compile(jitted, *args, one_shot: bool = False):
-    """`jitted.lower(*args).compile()` with this backend's options and `lowering(one_shot)`. (Options
-    given to `jax.jit` itself would forbid calling the function inside another trace; these apply to
-    one compile.)"""
+    """`jitted.lower(*args).compile()` (or a `Traced`'s `.lower().compile()`) with this backend's
+    options and `lowering(one_shot)`. (Options given to `jax.jit` itself would forbid calling the
+    function inside another trace; these apply to one compile.)"""
     with lowering(one_shot):
         lowered = jitted.lower(*args)
     return lowered.compile(compiler_options=compiler_options())

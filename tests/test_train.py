@@ -146,15 +146,14 @@ def test_threefry_kernel_only_in_init_and_the_evaluator_and_off_when_asked(monke
     assert kernel_on_gpu(True)
     seen, real = {}, xla_options.compile
 
-    def compile_and_record(jitted, *args, one_shot=False):
-        seen[jitted] = one_shot
+    def compile_and_record(jitted, *args, one_shot=False):  # jitted: a jit function, or init's trace
+        seen[getattr(jitted, "fun_name", None) or jitted.__name__] = one_shot
         return real(jitted, *args, one_shot=one_shot)
     monkeypatch.setattr(xla_options, "compile", compile_and_record)
     trainer = programs.Trainer(TINY, static_method=sweep_lib.specialised(sweep_lib.make_sweep(TINY, ["jcpl"], [0])))
     sweep = sweep_lib.for_trainer(TINY, ["jcpl"], [0], trainer)
     [future.result() for future in trainer.start_compiling(sweep_lib.init_inputs(trainer, sweep), 1).values()]
-    assert seen == {trainer.init: True, trainer.warmup: False, trainer.learn_chunk: False,
-                    trainer._evaluators[1]: True}
+    assert seen == {"_init": True, "_warmup": False, "_learn_chunk": False, "evaluate": True}
     assert trainer.traces["env_step"] == 1  # the warm-up and the learning chunk share one trace
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")
     with pytest.raises(ValueError, match="JCPL_THREEFRY_KERNEL.*'all'"):
