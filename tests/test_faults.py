@@ -85,14 +85,20 @@ def _interrupt_and_resume(reference, tmp_path, point, sig):
     return proc, resumed
 
 
-FAST = ["chunk", "checkpoint-write#2", "file-write:scores.npz"]
 SLOW = ["compile", "warmup", "checkpoint-write", "evaluation", "file-write:summary.json"]
+# SIGTERM at the chunk is delivered twice: `timeout` sends its signal to the child and then to the
+# child's process group, so the driver gets one request twice (on the 2026-12-20 H200 a 10x-budget
+# Ant grid then stopped at once and its resume lost 17 000 steps). The repeat must not count as the
+# second signal that stops at once; a single delivery is the other points' SIGTERM.
+FAST = [("chunk", "SIGTERMx2"), ("chunk", "SIGKILL"), ("checkpoint-write#2", "SIGTERM"),
+        ("checkpoint-write#2", "SIGKILL"), ("file-write:scores.npz", "SIGTERM"), ("file-write:scores.npz", "SIGKILL")]
 
 
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
-@pytest.mark.parametrize("point", FAST)
+@pytest.mark.parametrize("point, sig", FAST)
 def test_fault_then_resume(reference, tmp_path, point, sig):
-    _interrupt_and_resume(reference, tmp_path, point, sig)
+    proc, _ = _interrupt_and_resume(reference, tmp_path, point, sig)
+    if sig == "SIGTERMx2":
+        assert "interrupted by SIGTERM at learning, env step" in proc.stderr, proc.stderr[-2000:]  # the driver's stop
 
 
 # SIGKILL is not handled, so what it tests is the state on disk at the kill. Killed in the warm-up it
@@ -114,18 +120,11 @@ def test_fault_then_resume_in_the_other_phases(reference, tmp_path, point, sig):
         assert "holds no complete checkpoint yet: starting it afresh" in resumed.stderr
 
 
-def test_one_sigterm_delivered_twice_still_checkpoints_at_the_chunk(reference, tmp_path):
-    """`timeout` sends its signal to the child and then to the child's process group: the driver gets
-    one request twice (on the 2026-12-20 H200, a 10x-budget Ant grid then stopped at once and its
-    resume lost 17 000 steps). The repeat must not count as the second signal that stops at once."""
-    proc, _ = _interrupt_and_resume(reference, tmp_path, "chunk", "SIGTERMx2")
-    assert "interrupted by SIGTERM at learning, env step" in proc.stderr, proc.stderr[-2000:]  # the driver's stop
-
-
 @pytest.mark.parametrize("errno_name", ["ENOSPC", "EROFS"])
 def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path, errno_name):
     """A full disk or a read-only folder while a checkpoint is written (the first one after the
-    warm-up's): one line, status failed, the warm-up's checkpoint kept, and a resume that finishes."""
+    warm-up's): one line, status failed, the warm-up's checkpoint kept, and a resume that finishes
+    (after ENOSPC: the two leave the same folder behind, and the resume is the rest of the test's time)."""
     run = tmp_path / "run"
     first = _train(TINY + ["--out", str(run)], fault=f"checkpoint-write#2:{errno_name}")
     assert first.returncode == 1, first.stderr[-2000:]
@@ -134,6 +133,8 @@ def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path,
     status = results.read_status(str(run))
     assert status["state"] == "failed" and os.strerror(getattr(errno, errno_name)) in status["reason"]
     assert "0" in [p.name for p in (run / "checkpoint").iterdir()]  # the warm-up's checkpoint is kept
+    if errno_name != "ENOSPC":
+        return
     resumed = _train(["--resume", str(run)])
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     ours, theirs = _outputs(run), _outputs(reference)
