@@ -133,10 +133,9 @@ def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
         return np.array(out)
 
     for key in range(3):
-        start, ours = mjx_rollout(jnp.float32(mass), jax.random.PRNGKey(key))
+        start, ours = mjx_rollout(jnp.float32(mass), jax.random.PRNGKey(key))  # start: the reset's physics
         ours = np.asarray(ours)
-        first = ant.reset(jax.random.PRNGKey(key), jnp.float32(mass)).physics
-        qpos, qvel = np.asarray(first.qpos, np.float64), np.asarray(first.qvel, np.float64)
+        qpos, qvel = np.asarray(start.qpos, np.float64), np.asarray(start.qvel, np.float64)
         np.testing.assert_allclose(ours, c_rollout(mass / 10, qpos, qvel), rtol=0, atol=1e-4)
         assert np.abs(ours - c_rollout(1.2 * mass / 10, qpos, qvel)).max() > 1e-3
 
