@@ -46,6 +46,7 @@ def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("faults") / "uninterrupted"
     proc = _train(TINY + ["--out", str(out)])
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (out / "status").is_file() and not (out / "tensorboard").exists()  # --no-tensorboard writes none
     return out
 
 

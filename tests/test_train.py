@@ -321,5 +321,4 @@ def test_tensorboard_has_one_series_per_run_at_every_chunk(tmp_path):
     # the same numbers as curves.npz where a window and a chunk coincide (both 200 env steps)
     np.testing.assert_allclose([v for _, v in scalars["hidden-seed1"]["loss/critic"]],
                                curves["critic_loss"][1, 1:], rtol=1e-5)
-    assert train.main(argv[:-2] + ["--out", str(tmp_path / "quiet"), "--no-tensorboard"]) == 0
-    assert not (tmp_path / "quiet" / "tensorboard").exists()
+    # --no-tensorboard writes none: tests/test_faults.py's runs, which all pass it
