@@ -36,9 +36,19 @@ from jcpl_jax import faults, results
 LAYOUT_KEY = "layout"
 
 
+def _lead(shape) -> int:
+    """A leaf's rows in its packed array (a scalar is one row)."""
+    return shape[0] if shape else 1
+
+
+def _width(shape) -> int:
+    """A leaf's columns in its packed array."""
+    return int(np.prod(shape[1:])) if shape else 1
+
+
 def _group(shape, dtype) -> str:
     """The packed array a leaf goes to: one per (dtype, leading size)."""
-    return f"{np.dtype(dtype).name}x{shape[0] if shape else 1}"
+    return f"{np.dtype(dtype).name}x{_lead(shape)}"
 
 
 def _groups(leaves) -> dict[str, list[int]]:
@@ -59,7 +69,7 @@ def _pack_leaves(leaves, xp) -> dict[str, Any]:
     """{group: [lead, n]} concatenations of `leaves` (xp: numpy or jax.numpy); empty groups left out."""
     packed = {}
     for key, idx in _groups(leaves).items():
-        parts = [xp.reshape(leaves[i], (leaves[i].shape[0] if leaves[i].ndim else 1, -1)) for i in idx]
+        parts = [xp.reshape(leaves[i], (_lead(leaves[i].shape), -1)) for i in idx]
         if sum(p.shape[1] for p in parts):
             packed[key] = xp.concatenate(parts, axis=1)
     return packed
@@ -72,7 +82,7 @@ def _unpack_leaves(packed, abstract_leaves, xp) -> list:
         at = 0
         for i in idx:
             s = abstract_leaves[i]
-            n = int(np.prod(s.shape[1:])) if s.shape else 1
+            n = _width(s.shape)
             if key in packed:
                 out[i] = xp.reshape(packed[key][:, at:at + n], s.shape)
             else:
@@ -103,10 +113,9 @@ def _abstract_packed(abstract_leaves) -> dict[str, jax.ShapeDtypeStruct]:
     out = {}
     for key, idx in _groups(abstract_leaves).items():
         first = abstract_leaves[idx[0]]
-        n = sum(int(np.prod(abstract_leaves[i].shape[1:])) if abstract_leaves[i].shape else 1 for i in idx)
+        n = sum(_width(abstract_leaves[i].shape) for i in idx)
         if n:
-            out[key] = jax.ShapeDtypeStruct((first.shape[0] if first.shape else 1, n), first.dtype,
-                                            sharding=_sharding(first))
+            out[key] = jax.ShapeDtypeStruct((_lead(first.shape), n), first.dtype, sharding=_sharding(first))
     return out
 
 

@@ -185,8 +185,7 @@ class Trainer:
         """init traced once per input shape, in its lowering context: the state's shapes and init's
         compile both come from this trace (Pendulum's init: one trace instead of two, ~0.5 s of
         host time each on the 2-core CPU)."""
-        key = jax.tree.map(lambda x: (x.shape, x.dtype), init_inputs)
-        key = tuple(jax.tree.leaves(key, is_leaf=lambda x: isinstance(x, tuple)))
+        key = tuple((x.shape, x.dtype) for x in jax.tree.leaves(init_inputs))
         with self._lock:
             if key not in self._init_traces:
                 with xla_options.lowering(one_shot=True):
