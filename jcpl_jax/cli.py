@@ -36,9 +36,11 @@ def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--process-id", type=int, default=None, metavar="I",
                        help="with --distributed: this process's index, 0..N-1 (default: $JAX_PROCESS_ID)")
     group.add_argument("--compile-cache", default=default_cache_dir(), metavar="DIR",
-                       help="persistent XLA compilation cache (default: %(default)s)")
+                       help="persistent XLA compilation cache, and in its programs/ folder the compiled "
+                            "programs themselves (a run that builds a program an earlier one built loads it "
+                            "without tracing it) (default: %(default)s)")
     group.add_argument("--no-compile-cache", action="store_true",
-                       help="compile every program afresh (no persistent cache)")
+                       help="trace and compile every program afresh (neither cache)")
 
 
 def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
@@ -46,7 +48,7 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     launch setting is a one-line parser error."""
     import jax
 
-    from jcpl_jax import parallel, results, xla_options
+    from jcpl_jax import parallel, program_cache, results, xla_options
 
     try:
         xla_options.threefry_kernel()  # a bad JCPL_THREEFRY_KERNEL, named before anything runs
@@ -62,6 +64,7 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     if not args.no_compile_cache:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        program_cache.enable(os.path.join(args.compile_cache, program_cache.SUBDIR))
     if not parallel.is_writer():  # process 0 writes every file
         results.disable_writes()
 

@@ -34,7 +34,7 @@ from flax import struct
 
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import buffer as replay
-from jcpl_jax import envs, methods, xla_options
+from jcpl_jax import envs, methods, program_cache, xla_options
 from jcpl_jax.buffer import ReplayBuffer, Transition
 from jcpl_jax.config import RunConfig
 from jcpl_jax.contexts import ContextSet
@@ -162,24 +162,65 @@ class Trainer:
         self._evaluators: dict[int, Callable] = {}  # eval episodes -> jitted evaluator
         self._compiled: dict[tuple, concurrent.futures.Future] = {}
         self._init_traces: dict[tuple, jax.stages.Traced] = {}
+        self._init_infos: dict[tuple, RunState] = {}  # init's result shapes per input shape
         self._lock = threading.Lock()
+        # what the programs are made of besides their arguments' shapes (`program_cache`): not the
+        # run folder, nor the first seed (the seeds' keys are arguments)
+        self._fingerprint = program_cache.fingerprint(dataclasses.replace(config, out="", seed=0), self.static_method,
+                                                      [str(d) for d in self.runs.devices])
 
     # ---- compilation, ahead of time and in the background --------------------------------------
     # XLA compiles on the host and releases the GIL: programs compile in parallel threads, and a
     # driver can compile the next sweep's programs while the device trains this one.
 
-    def _compile(self, key: tuple, jitted, *args, one_shot: bool = False) -> concurrent.futures.Future:
+    def _compile(self, key: tuple, jitted, *args, one_shot: bool = False, trace=None) -> concurrent.futures.Future:
         """`one_shot`: a program run once that shares no traced function with the others
         (`xla_options.lowering`): init and the evaluator, not the warm-up, which shares the env step
-        with the learning chunk (a second trace of it would cost Ant ~3 s)."""
+        with the learning chunk (a second trace of it would cost Ant ~3 s). `trace`: a function
+        giving the program's `Traced` (init's, traced once for its shapes too), compiled instead
+        of `jitted(*args)`."""
         with self._lock:
             if key not in self._compiled:
-                self._compiled[key] = _COMPILER.submit(lambda: xla_options.compile(jitted, *args, one_shot=one_shot))
+                self._compiled[key] = _COMPILER.submit(self._build, key, jitted, args, one_shot, trace)
             return self._compiled[key]
+
+    def _program_key(self, key: tuple, args, one_shot: bool) -> str:
+        return program_cache.key(repr(key), self._fingerprint, args, one_shot, xla_options.compiler_options())
+
+    def _build(self, key: tuple, jitted, args, one_shot: bool, trace=None):
+        """The compiled program, from the program cache if it holds it (no trace, no lowering),
+        else traced, lowered, compiled (and stored there)."""
+        def build():
+            if trace is None:
+                return xla_options.compile(jitted, *args, one_shot=one_shot), None
+            traced = trace()
+            return xla_options.compile(traced, one_shot=one_shot), traced.out_info
+        return program_cache.get(self._program_key(key, args, one_shot), build, self.runs.devices)
 
     def abstract_state(self, init_inputs) -> RunState:
         """Shapes (and shardings) of the sweep's RunState, for `init_inputs` (`sweep.init_inputs`)."""
-        return self.runs.abstract(self._init_trace(init_inputs).out_info)
+        return self.runs.abstract(self._init_info(init_inputs))
+
+    def _init_info(self, init_inputs) -> RunState:
+        """init's result shapes: from its program's cache entry (which then serves the compile:
+        init is neither traced nor lowered), else from its trace."""
+        shapes = tuple((x.shape, x.dtype) for x in jax.tree.leaves(init_inputs))
+        rows = int(jax.tree.leaves(init_inputs)[0].shape[0])
+        with self._lock:
+            if shapes in self._init_infos:
+                return self._init_infos[shapes]
+        hit = None if ("init", rows) in self._compiled else program_cache.load(
+            self._program_key(("init", rows), init_inputs, True), self.runs.devices)
+        if hit is not None and hit[1] is not None:
+            done = concurrent.futures.Future()
+            done.set_result(hit[0])
+            with self._lock:
+                self._compiled.setdefault(("init", rows), done)
+            info = hit[1]
+        else:
+            info = self._init_trace(init_inputs).out_info
+        with self._lock:
+            return self._init_infos.setdefault(shapes, info)
 
     def _init_trace(self, init_inputs) -> jax.stages.Traced:
         """init traced once per input shape, in its lowering context: the state's shapes and init's
@@ -198,9 +239,12 @@ class Trainer:
         thread; returns name -> Future of the compiled program. Compiles each once per shape."""
         rows = int(jax.tree.leaves(init_inputs)[0].shape[0])
         state = self.abstract_state(init_inputs)
-        self._trace_env_step(state)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
-        out = {"init": self._compile(("init", rows), self._init_trace(init_inputs), one_shot=True),
+        if not all(program_cache.exists(self._program_key((name, rows), (state, *extra), False))
+                   for name, extra in (("warmup", ()), ("learn_chunk", (i32, i32)))):
+            self._trace_env_step(state)
+        out = {"init": self._compile(("init", rows), self.init, *init_inputs, one_shot=True,
+                                     trace=lambda: self._init_trace(init_inputs)),
                "warmup": self._compile(("warmup", rows), self.warmup, state),
                "learn_chunk": self._compile(("learn_chunk", rows), self.learn_chunk, state, i32, i32)}
         if eval_episodes:
@@ -229,7 +273,7 @@ class Trainer:
                 static_method=self.static_method, runs_axis=self.runs))
         leaf = lambda x: jax.ShapeDtypeStruct((rows,) + x.shape[1:], x.dtype)
         if state is None:
-            state = jax.eval_shape(self.init, *self._example_inputs(rows))
+            state = self._init_info(self._example_inputs(rows))
         params, method = jax.tree.map(leaf, state.agent.params), jax.tree.map(leaf, state.method)
         sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
                                       jax.ShapeDtypeStruct((rows,), jnp.bool_)))

@@ -1,0 +1,196 @@
+"""Compiled programs kept on disk, so that a process that builds a program an earlier one built
+skips tracing and lowering it as well as compiling it.
+
+JAX's persistent compilation cache skips only XLA's compile: its key is the lowered module, so
+every process still traces and lowers each program first. On the 2-core CPU (2026-12-22) that was
+most of a tiny train's programs' host time: the learning chunk traced in 3.0 s, lowered in 1.2 s
+and loaded from JAX's cache in 0.8 s; its serialized executable loads in 0.5 s. A resume, the
+next seed of a sweep, or a test's subprocess builds the same programs again.
+
+An entry is keyed by everything a program is made from, without tracing it: the program's name,
+its owner's fingerprint (the `Trainer`'s config, specialised method and devices), its arguments'
+shapes, dtypes and shardings, and the process's build: the source of every jcpl_jax module, the
+versions of the packages the programs come from, JAX's settings, XLA_FLAGS and the JCPL_*
+variables, the devices and the host CPU's features. Anything else that changed a program would
+make a stale entry wrong, so the key errs towards misses. Entries are pickles (the executable's
+bytes and its argument/result trees): the cache folder must be as trusted as the code.
+
+Only an executable this process compiled is stored: one that JAX's cache gave back serializes
+without all of its code on the CPU (JAX 0.10, 2026-12-22: its next load failed at dispatch,
+"Function divide_sqrt_fusion.1 not found"), so a program JAX's cache holds is stored the first time
+a process really compiles it.
+
+Off unless `enable`d (the commands do it beside JAX's cache, in <compile cache>/programs, and
+`--no-compile-cache` turns both off), and always off in a job of several processes.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import os
+import pickle
+import platform
+import sys
+import tempfile
+import threading
+
+import jax
+import numpy as np
+
+SUBDIR = "programs"
+_PACKAGES = ("jax", "jaxlib", "flax", "optax", "chex", "brax", "mujoco", "mujoco-mjx", "numpy", "ml_dtypes")
+_STATE = {"dir": None}
+_THREAD = threading.local()  # .jax_cache_hit: JAX's cache served a compile of this thread
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _THREAD.jax_cache_hit = True
+
+
+jax.monitoring.register_event_listener(_on_event)
+
+
+def enable(directory: str) -> None:
+    os.makedirs(directory, exist_ok=True)
+    _STATE["dir"] = directory
+
+
+def disable() -> None:
+    _STATE["dir"] = None
+
+
+def directory() -> str | None:
+    """Where entries go, or None when the cache is off (not enabled, or several processes)."""
+    if _STATE["dir"] is None or jax.process_count() > 1:
+        return None
+    return _STATE["dir"]
+
+
+def _digest(*parts) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part if isinstance(part, bytes) else repr(part).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+@functools.cache
+def _source() -> str:
+    root = os.path.dirname(os.path.abspath(__file__))
+    files = sorted(os.path.relpath(os.path.join(d, f), root) for d, _, fs in os.walk(root) for f in fs
+                   if f.endswith(".py"))
+    return _digest(*[(name, open(os.path.join(root, name), "rb").read()) for name in files])
+
+
+def _cpu_features() -> str:
+    """The host CPU's feature flags (XLA's CPU code uses them)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith(("flags", "Features"))), platform.processor())
+    except OSError:
+        return platform.processor()
+
+
+def _version(name: str) -> str:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return "absent"
+
+
+def build() -> str:
+    """The process's side of every key (computed per call: settings may change between programs)."""
+    settings = {k: v for k, v in jax.config.values.items() if "cache" not in k}
+    variables = {k: v for k, v in os.environ.items()
+                 if k == "XLA_FLAGS" or (k.startswith("JCPL_") and k not in ("JCPL_FAULT", "JCPL_COMPILE_CACHE"))}
+    devices = [(d.platform, d.device_kind, d.id, d.client.platform_version) for d in jax.devices()]
+    return _digest(_source(), sys.version, [(p, _version(p)) for p in _PACKAGES], sorted(settings.items()),
+                   sorted(variables.items()), devices, _cpu_features())
+
+
+def fingerprint(*parts) -> str:
+    """An owner's fingerprint: reprs, and for arrays their shape, dtype and bytes."""
+    def part(x):
+        leaves, treedef = jax.tree.flatten(x)
+        return str(treedef), [(np.shape(l), str(np.asarray(l).dtype), np.asarray(l).tobytes())
+                              if hasattr(l, "shape") else repr(l) for l in leaves]
+    return _digest(*[part(p) for p in parts])
+
+
+def _abstract(tree):
+    leaves, treedef = jax.tree.flatten(tree)
+    return str(treedef), [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)),
+                           str(getattr(x, "sharding", None))) for x in leaves]
+
+
+def key(name: str, owner: str, args, one_shot: bool, options) -> str:
+    return _digest(name, owner, _abstract(args), one_shot, sorted((options or {}).items()), build())
+
+
+def _path(k: str) -> str | None:
+    d = directory()
+    return None if d is None else os.path.join(d, k + ".pkl")
+
+
+def exists(k: str) -> bool:
+    path = _path(k)
+    return path is not None and os.path.isfile(path)
+
+
+def get(k: str, build, devices):
+    """The program of entry `k`: loaded if the cache holds it, else `build()` -> (compiled, info),
+    stored unless JAX's cache served its compile. `devices`: those it runs on, in the order it
+    was compiled for."""
+    hit = load(k, devices)
+    if hit is not None:
+        return hit[0]
+    _THREAD.jax_cache_hit = False
+    compiled, info = build()
+    if not _THREAD.jax_cache_hit:
+        store(k, compiled, info)
+    return compiled
+
+
+def load(k: str, devices):
+    """(compiled, info) of entry `k` for `devices`, or None (no cache, no entry, or one that no
+    longer loads, which is deleted)."""
+    from jax.experimental import serialize_executable
+
+    path = _path(k)
+    if path is None or not os.path.isfile(path):
+        return None
+    try:
+        with open(path, "rb") as f:
+            entry = pickle.load(f)
+        compiled = serialize_executable.deserialize_and_load(*entry["executable"], execution_devices=list(devices))
+        return compiled, entry["info"]
+    except Exception:  # noqa: BLE001 - a truncated or foreign entry: compile afresh
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+        return None
+
+
+def store(k: str, compiled, info=None) -> None:
+    """Writes entry `k` (atomically: a reader sees a whole entry or none); a cache that cannot be
+    written is skipped."""
+    from jax.experimental import serialize_executable
+
+    path = _path(k)
+    if path is None:
+        return
+    try:
+        blob = pickle.dumps({"executable": serialize_executable.serialize(compiled), "info": info})
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-")
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)
+    except Exception:  # noqa: BLE001 - e.g. a full disk or an executable that cannot be serialized
+        try:
+            os.unlink(tmp)
+        except (OSError, UnboundLocalError):
+            pass

@@ -1,0 +1,111 @@
+"""The program cache (`jcpl_jax.program_cache`): a second sweep of the same shape neither traces nor
+lowers its programs and gives the same bits; what a program is made of is in its key; a damaged
+entry is deleted and the program built afresh; an executable JAX's own cache served is never stored."""
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from jcpl_jax import program_cache, programs
+from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+
+
+# sizes no other test uses, so that JAX's persistent cache, shared by the tests, does not hold these
+# programs at first and they are really compiled (only those are stored)
+TINY = RunConfig(env="pendulum", method="jcpl", steps=400, log_every=100, eval_episodes=1,
+                 sac=SACConfig(batch_size=8, learning_starts=150, hidden_sizes=(13, 11)),
+                 encoder=EncoderConfig(context_list_size=3, identification_steps=20))
+
+
+@pytest.fixture
+def cache(tmp_path):
+    program_cache.enable(str(tmp_path / "programs"))
+    yield tmp_path / "programs"
+    program_cache.disable()
+
+
+def _sweep(config, seeds=(0, 1)):
+    sweep = sweep_lib.make_sweep(config, ["jcpl"], list(seeds))
+    trainer = programs.Trainer(config, static_method=sweep_lib.specialised(sweep))  # as `train` builds it
+    sweep = sweep_lib.for_trainer(config, ["jcpl"], list(seeds), trainer)
+    result = sweep_lib.run_sweep(trainer, sweep, progress=False, eval_episodes=config.eval_episodes)
+    scores = trainer.compiled_evaluator(config.eval_episodes, sweep.runs + sweep.padding)
+    return trainer, result, scores
+
+
+def _bits(result):
+    return jax.tree.leaves((result.metrics, result.identification_loss, result.state.agent.params))
+
+
+def test_a_second_sweep_loads_its_programs_untraced_and_a_damaged_entry_is_built_afresh(cache):
+    first, a, _ = _sweep(TINY)
+    assert first.traces["learn_chunk"] == 1 and first.traces["warmup"] == 1
+    entries = sorted(cache.glob("*.pkl"))
+    assert len(entries) == 4  # init, warm-up, learning chunk, evaluator
+    second, b, evaluator = _sweep(TINY)
+    assert second.traces == {}  # nothing traced, not even the env step
+    for x, y in zip(_bits(a), _bits(b)):
+        np.testing.assert_array_equal(x, y)
+    assert isinstance(evaluator, jax.stages.Compiled) and sorted(cache.glob("*.pkl")) == entries  # none new
+    for entry in entries:
+        entry.write_bytes(entry.read_bytes()[:100])  # as a foreign or truncated file would be
+    third, c, _ = _sweep(TINY)
+    assert third.traces["learn_chunk"] == 1  # built again: traced, lowered, compiled (by JAX's cache)
+    for x, y in zip(_bits(a), _bits(c)):
+        np.testing.assert_array_equal(x, y)
+    assert list(cache.glob("*.pkl")) == []  # the damaged entries deleted; JAX's cache's executables not stored
+
+
+def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_are_not(cache, monkeypatch):
+    state = jax.ShapeDtypeStruct((2, 3), np.float32)
+    key = lambda config, one_shot=False: programs.Trainer(config)._program_key(("learn_chunk", 2), (state,), one_shot)
+    base = key(TINY)
+    assert key(dataclasses.replace(TINY, out="elsewhere", seed=7)) == base
+    assert key(dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, actor_lr=1e-4))) != base
+    assert key(dataclasses.replace(TINY, steps=500)) != base
+    assert key(TINY, one_shot=True) != base
+    assert programs.Trainer(TINY)._program_key(("learn_chunk", 2), (jax.ShapeDtypeStruct((2, 4), np.float32),),
+                                               False) != base
+    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "off")
+    assert key(TINY) != base
+    monkeypatch.delenv("JCPL_THREEFRY_KERNEL")
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_fast_math=false")
+    assert key(TINY) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(program_cache, "_source", lambda: "another version of jcpl_jax")
+    assert key(TINY) != base
+
+
+def test_an_executable_jax_s_cache_served_is_not_stored_and_several_processes_store_nothing(cache, monkeypatch):
+    compiled = jax.jit(lambda x: x * 2).lower(np.float32(1)).compile()
+
+    def served_by_jax_cache():
+        jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
+        return compiled, None
+    assert program_cache.get("k1", served_by_jax_cache, jax.devices()[:1]) is compiled
+    assert not program_cache.exists("k1")
+    assert program_cache.get("k2", lambda: (compiled, None), jax.devices()[:1]) is compiled
+    assert program_cache.exists("k2")
+    loaded = program_cache.get("k2", lambda: pytest.fail("compiled again"), jax.devices()[:1])
+    assert float(loaded(np.float32(3))) == 6.0
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    assert program_cache.directory() is None and not program_cache.exists("k2")
+
+
+@pytest.mark.parametrize("flags, on", [([], True), (["--no-compile-cache"], False)])
+def test_the_commands_keep_programs_beside_jax_s_cache_unless_told_not_to(flags, on, tmp_path, monkeypatch):
+    from jcpl_jax import cli, train
+
+    settings = {}
+    monkeypatch.setattr(jax.config, "update", lambda name, value: settings.__setitem__(name, value))
+    parser = train._parser()
+    cli.launch(parser.parse_args(["--compile-cache", str(tmp_path)] + flags), parser)
+    try:
+        assert program_cache.directory() == (str(tmp_path / "programs") if on else None)
+        assert settings.get("jax_compilation_cache_dir") == (str(tmp_path) if on else None)
+    finally:
+        program_cache.disable()
