@@ -6,6 +6,8 @@ build is compiled once."""
 import os
 import tempfile
 
+import pytest
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # XLA's CPU backend at optimisation level 1, not its default 3, here and in every subprocess a test
 # starts (the tests that set XLA_FLAGS for a subprocess add to it): the tests' programs are tiny, so
@@ -37,3 +39,15 @@ _LONGEST_FIRST = ("test_faults.py", "test_multiprocess.py", "test_train.py", "te
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's tests stay in order
+
+
+@pytest.fixture(autouse=True)
+def _program_cache_off_between_tests():
+    """A command run in-process (`reproduce.main`, `train.main`) turns the program cache on for the
+    rest of its process (`cli.launch`); each test starts with it off, as the API has it, so that
+    what a test traces does not depend on which tests its worker ran before."""
+    from jcpl_jax import program_cache
+
+    program_cache.disable()
+    yield
+    program_cache.disable()
