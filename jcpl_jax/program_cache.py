@@ -85,6 +85,7 @@ def _source() -> str:
     return _digest(*[(name, open(os.path.join(root, name), "rb").read()) for name in files])
 
 
+@functools.cache
 def _cpu_features() -> str:
     """The host CPU's feature flags (XLA's CPU code uses them)."""
     try:
@@ -94,6 +95,7 @@ def _cpu_features() -> str:
         return platform.processor()
 
 
+@functools.cache
 def _version(name: str) -> str:
     try:
         return importlib.metadata.version(name)
@@ -101,7 +103,7 @@ def _version(name: str) -> str:
         return "absent"
 
 
-def build() -> str:
+def process_fingerprint() -> str:
     """The process's side of every key (computed per call: settings may change between programs)."""
     settings = {k: v for k, v in jax.config.values.items() if "cache" not in k}
     variables = {k: v for k, v in os.environ.items()
@@ -127,7 +129,7 @@ def _abstract(tree):
 
 
 def key(name: str, owner: str, args, one_shot: bool, options) -> str:
-    return _digest(name, owner, _abstract(args), one_shot, sorted((options or {}).items()), build())
+    return _digest(name, owner, _abstract(args), one_shot, sorted((options or {}).items()), process_fingerprint())
 
 
 def _path(k: str) -> str | None:
@@ -180,7 +182,7 @@ def store(k: str, compiled, info=None) -> None:
     written is skipped."""
     from jax.experimental import serialize_executable
 
-    path = _path(k)
+    path, tmp = _path(k), None
     if path is None:
         return
     try:
@@ -190,7 +192,5 @@ def store(k: str, compiled, info=None) -> None:
             f.write(blob)
         os.replace(tmp, path)
     except Exception:  # noqa: BLE001 - e.g. a full disk or an executable that cannot be serialized
-        try:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
-        except (OSError, UnboundLocalError):
-            pass

@@ -132,6 +132,10 @@ def make_budget(config: RunConfig, contexts: ContextSet) -> Budget:
     return Budget(n, k, warmup, learn, n * config.updates_per_step, capacity, chunk)
 
 
+def _shapes(tree) -> tuple:
+    return tuple((x.shape, x.dtype) for x in jax.tree.leaves(tree))
+
+
 class Trainer:
     """The compiled programs of one env and configuration; runs (methods, seeds) are data.
 
@@ -204,7 +208,7 @@ class Trainer:
     def _init_info(self, init_inputs) -> RunState:
         """init's result shapes: from its program's cache entry (which then serves the compile:
         init is neither traced nor lowered), else from its trace."""
-        shapes = tuple((x.shape, x.dtype) for x in jax.tree.leaves(init_inputs))
+        shapes = _shapes(init_inputs)
         rows = int(jax.tree.leaves(init_inputs)[0].shape[0])
         with self._lock:
             if shapes in self._init_infos:
@@ -226,7 +230,7 @@ class Trainer:
         """init traced once per input shape, in its lowering context: the state's shapes and init's
         compile both come from this trace (Pendulum's init: one trace instead of two, ~0.5 s of
         host time each on the 2-core CPU)."""
-        key = tuple((x.shape, x.dtype) for x in jax.tree.leaves(init_inputs))
+        key = _shapes(init_inputs)
         with self._lock:
             if key not in self._init_traces:
                 with xla_options.lowering(one_shot=True):
@@ -273,7 +277,7 @@ class Trainer:
                 static_method=self.static_method, runs_axis=self.runs))
         leaf = lambda x: jax.ShapeDtypeStruct((rows,) + x.shape[1:], x.dtype)
         if state is None:
-            state = self._init_info(self._example_inputs(rows))
+            state = jax.eval_shape(self.init, *self._example_inputs(rows))  # shapes only: no trace kept
         params, method = jax.tree.map(leaf, state.agent.params), jax.tree.map(leaf, state.method)
         sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
                                       jax.ShapeDtypeStruct((rows,), jnp.bool_)))
