@@ -21,7 +21,10 @@ without all of its code on the CPU (JAX 0.10, 2026-12-22: its next load failed a
 a process really compiles it.
 
 Off unless `enable`d (the commands do it beside JAX's cache, in <compile cache>/programs, and
-`--no-compile-cache` turns both off), and always off in a job of several processes.
+`--no-compile-cache` turns both off). In a job of several processes each process keeps entries of
+its own (its index is in the key): a resume of the job on the same hosts loads them; a process
+whose entry is missing (another host's disk) compiles it, as without the cache, and the others
+wait for it at the first collective.
 """
 
 from __future__ import annotations
@@ -63,9 +66,7 @@ def disable() -> None:
 
 
 def directory() -> str | None:
-    """Where entries go, or None when the cache is off (not enabled, or several processes)."""
-    if _STATE["dir"] is None or jax.process_count() > 1:
-        return None
+    """Where entries go, or None when the cache is off."""
     return _STATE["dir"]
 
 
@@ -108,9 +109,9 @@ def process_fingerprint() -> str:
     settings = {k: v for k, v in jax.config.values.items() if "cache" not in k}
     variables = {k: v for k, v in os.environ.items()
                  if k == "XLA_FLAGS" or (k.startswith("JCPL_") and k not in ("JCPL_FAULT", "JCPL_COMPILE_CACHE"))}
-    devices = [(d.platform, d.device_kind, d.id, d.client.platform_version) for d in jax.devices()]
+    devices = [(d.platform, d.device_kind, d.id, d.process_index, d.client.platform_version) for d in jax.devices()]
     return _digest(_source(), sys.version, [(p, _version(p)) for p in _PACKAGES], sorted(settings.items()),
-                   sorted(variables.items()), devices, _cpu_features())
+                   sorted(variables.items()), devices, jax.process_index(), _cpu_features())
 
 
 def fingerprint(*parts) -> str:

@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,6 +152,8 @@ def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, tmp_path
     assert "Traceback" not in err0 and "Check failure" not in err0
     status = results.read_status(str(out))
     assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
+    # each process of the job kept its programs (`program_cache`): the resume loads them, untraced
+    assert list((Path(os.environ["JCPL_COMPILE_CACHE"]) / "programs").glob("*.pkl"))
     resumed = _wait(_launch("train", ["--resume", str(out)]))
     assert all(rc == 0 for rc, _ in resumed), resumed[0][1][-2000:] + resumed[1][1][-2000:]
     assert results.get_status(str(out)) == "finished"

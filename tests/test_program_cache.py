@@ -80,7 +80,7 @@ def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_ar
     assert key(TINY) != base
 
 
-def test_an_executable_jax_s_cache_served_is_not_stored_and_several_processes_store_nothing(cache, monkeypatch):
+def test_an_executable_jax_s_cache_served_is_not_stored_and_each_process_has_its_own_entries(cache, monkeypatch):
     compiled = jax.jit(lambda x: x * 2).lower(np.float32(1)).compile()
 
     def served_by_jax_cache():
@@ -92,8 +92,13 @@ def test_an_executable_jax_s_cache_served_is_not_stored_and_several_processes_st
     assert program_cache.exists("k2")
     loaded = program_cache.get("k2", lambda: pytest.fail("compiled again"), jax.devices()[:1])
     assert float(loaded(np.float32(3))) == 6.0
+    state = jax.ShapeDtypeStruct((2, 3), np.float32)
+    key = lambda: programs.Trainer(TINY)._program_key(("learn_chunk", 2), (state,), False)
+    first = key()
     monkeypatch.setattr(jax, "process_count", lambda: 2)
-    assert program_cache.directory() is None and not program_cache.exists("k2")
+    assert program_cache.directory() == str(cache) and key() == first
+    monkeypatch.setattr(jax, "process_index", lambda: 1)  # process 1 of a job keeps entries of its own
+    assert key() != first
 
 
 @pytest.mark.parametrize("flags, on", [([], True), (["--no-compile-cache"], False)])
