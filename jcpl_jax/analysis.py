@@ -34,7 +34,7 @@ def _mse(x, y, cv, seed: int, n_estimators: int) -> float:
     return -np.mean(cross_val_score(_forest(seed, n_estimators), x, y, cv=cv, scoring="neg_mean_squared_error"))
 
 
-def _fit(tasks: list[tuple], jobs: int = 1) -> np.ndarray:
+def _fit(tasks: list[tuple], jobs: int = 1, pool=None) -> np.ndarray:
     """[tasks] mean test MSE of one random forest per task (`_mse`'s arguments).
 
     jobs > 1 fits them in that many processes: the same numbers, since each forest is one thread
@@ -42,7 +42,10 @@ def _fit(tasks: list[tuple], jobs: int = 1) -> np.ndarray:
     ~230 s of the 280 s its measures took on one process of the 2-core CPU (2026-12-15; mostly
     sklearn's per-tree Python overhead on 200-row forests). Every label's seeds go to one pool
     (`latent_mse_by_label`): a pool per label spawned its processes again each time, and 10 seeds
-    left cores idle on a 16-core host."""
+    left cores idle on a 16-core host. `pool`: an executor of the caller's to fit them in instead
+    (`report.env_report` shares one with the bootstraps and figures)."""
+    if pool is not None:
+        return np.array(list(pool.map(_mse, *zip(*tasks)))) if tasks else np.zeros(0)
     if jobs > 1 and len(tasks) > 1:
         import concurrent.futures
         import multiprocessing
@@ -103,13 +106,13 @@ def latent_mse_authors(latent_steps: np.ndarray, contexts: np.ndarray, splits: i
 
 
 def latent_mse_by_label(latents: dict[str, np.ndarray], contexts: np.ndarray, protocol: str = "episode-end",
-                        jobs: int = 1) -> dict[str, np.ndarray]:
+                        jobs: int = 1, pool=None) -> dict[str, np.ndarray]:
     """label -> [seeds] MSE under `protocol` (`latent_mse` or `latent_mse_authors` of each label's
-    latents, to the bit), every label's forests fitted in one pool of `jobs` processes."""
+    latents, to the bit), every label's forests fitted in one pool of `jobs` processes (or `pool`)."""
     if protocol not in LATENT_PROTOCOLS:
         raise ValueError(f"unknown latent protocol {protocol!r}; valid: {', '.join(LATENT_PROTOCOLS)}")
     make = _episode_end_tasks if protocol == "episode-end" else _authors_tasks
     tasks = {label: make(z, contexts) for label, z in latents.items()}
-    mses = _fit([t for ts in tasks.values() for t in ts], jobs)
+    mses = _fit([t for ts in tasks.values() for t in ts], jobs, pool)
     bounds = np.cumsum([0] + [len(ts) for ts in tasks.values()])
     return {label: mses[a:b] for label, a, b in zip(tasks, bounds[:-1], bounds[1:])}

@@ -12,6 +12,9 @@ An env folder (as `python -m jcpl_jax.reproduce` writes it):
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
+import multiprocessing
 import os
 
 import numpy as np
@@ -79,46 +82,87 @@ def _normalised(d: dict, env_dir: str, min_span_fraction: float = metrics.MIN_SP
     return normalised, rand, default
 
 
-def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int = 1) -> dict[str, np.ndarray]:
+def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int = 1,
+                pool=None) -> dict[str, np.ndarray]:
     """[seeds] random-forest MSE per label with a latent, under `protocol` (`analysis`); `targets`
     replaces the eval context values as the forest's targets (the authors' Pendulum mislabel);
-    `jobs` processes fit the forests (the same numbers)."""
+    `jobs` processes (or the executor `pool`) fit the forests (the same numbers)."""
     y = d["contexts"] if targets is None else np.asarray(targets, np.float64)
     if protocol == "authors" and d["latent_steps"] is None:
         raise ValueError("these results hold no per-step latents (made before the authors' protocol existed): "
                          "re-evaluate with python -m jcpl_jax.evaluate")
     latents = d["latent_steps"] if protocol == "authors" else d["latents"]
-    return analysis.latent_mse_by_label(_with_latents(latents), y, protocol, jobs=jobs)  # it names a bad protocol
+    return analysis.latent_mse_by_label(_with_latents(latents), y, protocol, jobs=jobs, pool=pool)  # it names a bad protocol
 
 
 def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.ndarray, subsets: dict,
-                 reps: int = 2000, min_span_fraction: float = metrics.MIN_SPAN_FRACTION) -> dict:
+                 reps: int = 2000, min_span_fraction: float = metrics.MIN_SPAN_FRACTION, pool=None) -> dict:
     """A summary's four IQM measures of label -> returns [seeds, contexts, episodes], each
     label -> subset -> (point, low, high): `iqm`, normalised, the paper's protocol (seeds x episodes
     as runs, stratified); `iqm_seed`, normalised per-seed means, whole agents resampled; `iqm_raw` and
-    `iqm_raw_seed`, the same two of raw returns (every context kept: the verdicts without the references)."""
+    `iqm_raw_seed`, the same two of raw returns (every context kept: the verdicts without the references).
+    `pool`: an executor to bootstrap the four in at once (each seeds its own draws: the same numbers)."""
+    return {k: f.result() for k, f in _submit_iqm_measures(pool, returns, rand, default, subsets, reps,
+                                                           min_span_fraction).items()}
+
+
+def _submit_iqm_measures(pool, returns, rand, default, subsets, reps, min_span_fraction) -> dict:
+    """`iqm_measures`' four bootstraps as futures (`pool` None: computed here, as done futures)."""
     norm = lambda m: metrics.normalise(m, rand, default, min_span_fraction)
     runs = {l: metrics.score_matrix(r) for l, r in returns.items()}
     seeds = {l: metrics.seed_matrix(r) for l, r in returns.items()}
-    return {
-        "iqm": metrics.iqm_intervals({l: norm(m) for l, m in runs.items()}, subsets, reps=reps),
-        "iqm_seed": metrics.iqm_intervals({l: norm(m) for l, m in seeds.items()}, subsets, reps=reps, resample="agents"),
-        "iqm_raw": metrics.iqm_intervals(runs, subsets, reps=reps),
-        "iqm_raw_seed": metrics.iqm_intervals(seeds, subsets, reps=reps, resample="agents"),
-    }
+    calls = {"iqm": ({l: norm(m) for l, m in runs.items()}, "runs"),
+             "iqm_seed": ({l: norm(m) for l, m in seeds.items()}, "agents"),
+             "iqm_raw": (runs, "runs"), "iqm_raw_seed": (seeds, "agents")}
+    return {k: _submit(pool, metrics.iqm_intervals, scores, subsets, reps=reps, resample=resample)
+            for k, (scores, resample) in calls.items()}
+
+
+def _submit(pool, fn, *args, **kwargs) -> concurrent.futures.Future:
+    """`pool.submit(fn, ...)`, or without a pool `fn(...)` called here, as a done future."""
+    if pool is not None:
+        return pool.submit(fn, *args, **kwargs)
+    future = concurrent.futures.Future()
+    future.set_result(fn(*args, **kwargs))
+    return future
+
+
+@contextlib.contextmanager
+def _measure_pool(jobs: int):
+    """`jobs` > 1: a pool of that many processes for an env's bootstraps, forests and figures, shut
+    down on leaving (spawn: the caller may hold JAX's threads, which a fork would copy mid-state);
+    else None: everything in this process."""
+    if jobs <= 1:
+        yield None
+        return
+    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)  # an error: the queued work is not waited for
+        raise
+    pool.shutdown()
 
 
 def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
                min_span_fraction: float = metrics.MIN_SPAN_FRACTION, latent_protocol: str = "episode-end",
                jobs: int = 1) -> dict:
-    """Computes every measure of one env, writes summary.json, tables.md and the figures (`jobs`:
-    processes for the random forests, `latent_mses`)."""
+    """Computes every measure of one env, writes summary.json, tables.md and the figures. `jobs` > 1:
+    that many processes share the work (the bootstraps, the random forests, then the figures; the
+    same numbers and files as one process)."""
+    with _measure_pool(jobs) as pool:
+        return _env_report(env_dir, reps, figures, min_span_fraction, latent_protocol, pool)
+
+
+def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float, latent_protocol: str,
+                pool) -> dict:
     d = load_env(env_dir)
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
     rand, default = _references(d, env_dir)
     subsets = metrics.subset_masks(interp)
+    iqm = _submit_iqm_measures(pool, d["returns"], rand, default, subsets, reps, min_span_fraction)  # first: the longest
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
-    mse = latent_mses(d, latent_protocol, jobs=jobs)
+    mse = latent_mses(d, latent_protocol, pool=pool)
     train_summary = results.read_json(os.path.join(env_dir, "train", "summary.json"))
     diverged = train_summary.get("diverged", [])
     summary = {
@@ -129,7 +173,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
         "normalisation": {"return_scale": metrics.return_scale(rand, default), "min_span_fraction": min_span_fraction},
         "random_mean": rand.tolist(),
         "default_mean": default.tolist(),
-        **iqm_measures(d["returns"], rand, default, subsets, reps, min_span_fraction),
+        **{k: f.result() for k, f in iqm.items()},
         "seed_level_resampling": "agents",
         "auc": {l: {"mean": metrics.finite_mean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
@@ -146,7 +190,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
     results.write_json(os.path.join(env_dir, "summary.json"), summary)
     results.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
     if figures:
-        summary["figures"] = make_figures(env_dir, d=d, summary=summary)
+        summary["figures"] = make_figures(env_dir, d=d, summary=summary, pool=pool)
         results.write_json(os.path.join(env_dir, "summary.json"), summary)
     return summary
 
@@ -200,16 +244,22 @@ FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,
            "velocity": _fig_velocity}
 
 
-def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summary: dict | None = None) -> list[str]:
-    """Draws the figures `names` of one env into <env dir>/figures; returns the files written."""
-    d = load_env(env_dir) if d is None else d
+def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summary: dict | None = None,
+                 pool=None) -> list[str]:
+    """Draws the figures `names` of one env into <env dir>/figures; returns the files written
+    (`pool`: an executor to draw them in at once, each process reading the env's files itself)."""
     summary = results.read_json(os.path.join(env_dir, "summary.json")) if summary is None else summary
-    files = []
-    for name in names:
-        fig = FIGURES[name](d, summary, env_dir)
-        if fig is not None:
-            files += plots.save(fig, os.path.join(env_dir, "figures", name))
-    return files
+    if pool is not None:
+        return [f for future in [pool.submit(_draw, env_dir, name, None, summary) for name in names]
+                for f in future.result()]
+    d = load_env(env_dir) if d is None else d
+    return [f for name in names for f in _draw(env_dir, name, d, summary)]
+
+
+def _draw(env_dir: str, name: str, d: dict | None, summary: dict) -> list[str]:
+    """The files of figure `name` (none where the env has no such figure)."""
+    fig = FIGURES[name](load_env(env_dir) if d is None else d, summary, env_dir)
+    return [] if fig is None else plots.save(fig, os.path.join(env_dir, "figures", name))
 
 
 # ---- the paper's tables, as Markdown -------------------------------------------------------------

@@ -210,6 +210,26 @@ def test_remeasure_recomputes_the_summaries_and_keeps_the_figures(grid, tmp_path
     assert "| pendulum |" in (copy / "summary.md").read_text()
 
 
+def test_measures_in_a_pool_of_processes_are_those_of_one_process(grid, tmp_path):
+    """`env_report(jobs=2)` (the bootstraps, forests and figures shared by two processes) writes
+    the summary and figures of the grid's own measures (one process on this 2-core machine)."""
+    import shutil
+
+    from jcpl_jax import report
+
+    env = tmp_path / "pendulum"
+    shutil.copytree(grid / "pendulum", env)
+    shutil.rmtree(env / "figures")
+    summary = json.loads(json.dumps(report.env_report(str(env), reps=200, jobs=2)))  # as on disk
+    before = json.loads((grid / "pendulum" / "summary.json").read_text())
+    assert {k: v for k, v in summary.items() if k != "figures"} == {k: v for k, v in before.items() if k != "figures"}
+    assert [os.path.relpath(f, env) for f in summary["figures"]] == [os.path.relpath(f, grid / "pendulum")
+                                                                     for f in before["figures"]]
+    for name in FIGURES:
+        np.testing.assert_array_equal(matplotlib.image.imread(str(env / "figures" / f"{name}.png")),
+                                      matplotlib.image.imread(str(grid / "pendulum" / "figures" / f"{name}.png")))
+
+
 def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypatch, capsys):
     env = grid / "pendulum"
     out = _run_script("score_run.py", [str(env / "train"), "--references", str(env), "--reps", "200"],
