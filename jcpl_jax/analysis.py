@@ -13,6 +13,10 @@ different scales. The authors' script lists CartPole's tau values as Pendulum's 
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
+import multiprocessing
+
 import numpy as np
 
 LATENT_PROTOCOLS = ("episode-end", "authors")
@@ -34,6 +38,25 @@ def _mse(x, y, cv, seed: int, n_estimators: int) -> float:
     return -np.mean(cross_val_score(_forest(seed, n_estimators), x, y, cv=cv, scoring="neg_mean_squared_error"))
 
 
+@contextlib.contextmanager
+def process_pool(jobs: int):
+    """`jobs` > 1: a pool of that many processes, shut down on leaving, its queued work cancelled
+    on an error; else None (the caller works in its own process). Spawn: the caller may hold JAX's
+    threads, which a fork would copy mid-state. A pool of the caller's, not joblib's reusable one,
+    which outlives the call: a measures worker that used it waited out its 300 s idle timeout
+    before it could exit."""
+    if jobs <= 1:
+        yield None
+        return
+    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
 def _fit(tasks: list[tuple], jobs: int = 1, pool=None) -> np.ndarray:
     """[tasks] mean test MSE of one random forest per task (`_mse`'s arguments).
 
@@ -42,20 +65,13 @@ def _fit(tasks: list[tuple], jobs: int = 1, pool=None) -> np.ndarray:
     ~230 s of the 280 s its measures took on one process of the 2-core CPU (2026-12-15; mostly
     sklearn's per-tree Python overhead on 200-row forests). Every label's seeds go to one pool
     (`latent_mse_by_label`): a pool per label spawned its processes again each time, and 10 seeds
-    left cores idle on a 16-core host. `pool`: an executor of the caller's to fit them in instead
-    (`report.env_report` shares one with the bootstraps and figures)."""
-    if pool is not None:
-        return np.array(list(pool.map(_mse, *zip(*tasks)))) if tasks else np.zeros(0)
-    if jobs > 1 and len(tasks) > 1:
-        import concurrent.futures
-        import multiprocessing
-
-        # spawn: the caller may hold JAX's threads, which a fork would copy mid-state. A pool of its
-        # own, shut down here: joblib's reusable one outlives the call, and a measures worker that
-        # used it waited out its 300 s idle timeout before it could exit.
-        with concurrent.futures.ProcessPoolExecutor(min(jobs, len(tasks)),
-                                                    mp_context=multiprocessing.get_context("spawn")) as pool:
-            return np.array(list(pool.map(_mse, *zip(*tasks))))
+    left cores idle on a 16-core host. `pool`: a `process_pool` of the caller's to fit them in
+    instead (`report.env_report` shares one with the bootstraps and figures)."""
+    if pool is None and jobs > 1 and len(tasks) > 1:
+        with process_pool(min(jobs, len(tasks))) as own:
+            return _fit(tasks, pool=own)
+    if pool is not None and tasks:
+        return np.array(list(pool.map(_mse, *zip(*tasks))))
     return np.array([_mse(*t) for t in tasks])
 
 

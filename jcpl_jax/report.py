@@ -13,8 +13,6 @@ An env folder (as `python -m jcpl_jax.reproduce` writes it):
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
-import multiprocessing
 import os
 
 import numpy as np
@@ -96,18 +94,18 @@ def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int 
 
 
 def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.ndarray, subsets: dict,
-                 reps: int = 2000, min_span_fraction: float = metrics.MIN_SPAN_FRACTION, pool=None) -> dict:
+                 reps: int = 2000, min_span_fraction: float = metrics.MIN_SPAN_FRACTION) -> dict:
     """A summary's four IQM measures of label -> returns [seeds, contexts, episodes], each
     label -> subset -> (point, low, high): `iqm`, normalised, the paper's protocol (seeds x episodes
     as runs, stratified); `iqm_seed`, normalised per-seed means, whole agents resampled; `iqm_raw` and
-    `iqm_raw_seed`, the same two of raw returns (every context kept: the verdicts without the references).
-    `pool`: an executor to bootstrap the four in at once (each seeds its own draws: the same numbers)."""
-    return {k: f.result() for k, f in _submit_iqm_measures(pool, returns, rand, default, subsets, reps,
+    `iqm_raw_seed`, the same two of raw returns (every context kept: the verdicts without the references)."""
+    return {k: f.result() for k, f in _submit_iqm_measures(None, returns, rand, default, subsets, reps,
                                                            min_span_fraction).items()}
 
 
 def _submit_iqm_measures(pool, returns, rand, default, subsets, reps, min_span_fraction) -> dict:
-    """`iqm_measures`' four bootstraps as futures (`pool` None: computed here, as done futures)."""
+    """`iqm_measures`' four bootstraps as futures of `pool` (each seeds its own draws: the same
+    numbers in any process); `pool` None: computed here, as done futures."""
     norm = lambda m: metrics.normalise(m, rand, default, min_span_fraction)
     runs = {l: metrics.score_matrix(r) for l, r in returns.items()}
     seeds = {l: metrics.seed_matrix(r) for l, r in returns.items()}
@@ -127,30 +125,13 @@ def _submit(pool, fn, *args, **kwargs) -> concurrent.futures.Future:
     return future
 
 
-@contextlib.contextmanager
-def _measure_pool(jobs: int):
-    """`jobs` > 1: a pool of that many processes for an env's bootstraps, forests and figures, shut
-    down on leaving (spawn: the caller may hold JAX's threads, which a fork would copy mid-state);
-    else None: everything in this process."""
-    if jobs <= 1:
-        yield None
-        return
-    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
-    try:
-        yield pool
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)  # an error: the queued work is not waited for
-        raise
-    pool.shutdown()
-
-
 def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
                min_span_fraction: float = metrics.MIN_SPAN_FRACTION, latent_protocol: str = "episode-end",
                jobs: int = 1) -> dict:
     """Computes every measure of one env, writes summary.json, tables.md and the figures. `jobs` > 1:
     that many processes share the work (the bootstraps, the random forests, then the figures; the
     same numbers and files as one process)."""
-    with _measure_pool(jobs) as pool:
+    with analysis.process_pool(jobs) as pool:
         return _env_report(env_dir, reps, figures, min_span_fraction, latent_protocol, pool)
 
 

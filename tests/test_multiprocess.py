@@ -59,10 +59,12 @@ def _env(devices: int, **extra) -> dict:
 
 
 def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = False,
-            faults: dict[int, str] | None = None) -> list[subprocess.Popen]:
+            faults: dict[int, str] | None = None, cache: Path | None = None) -> list[subprocess.Popen]:
     """The README's launch: the same command in each process, with its index (flags, or JAX_* variables);
-    `faults` gives process i a JCPL_FAULT (`jcpl_jax.faults`)."""
+    `faults` gives process i a JCPL_FAULT (`jcpl_jax.faults`); `cache`: a compilation cache folder
+    instead of the test worker's."""
     port, procs = _free_port(), []
+    args = args + (["--compile-cache", str(cache)] if cache else [])
     for i in range(processes):
         if env_vars:
             extra, env = [], _env(2, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES=str(processes),
@@ -120,6 +122,12 @@ def _assert_bitwise(a, b):
 
 
 @pytest.fixture(scope="module")
+def job_cache(tmp_path_factory):
+    """The 2-process TINY jobs' own compilation cache (the 1-process reference's programs are others)."""
+    return tmp_path_factory.mktemp("mp-cache")
+
+
+@pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The 1-process job on 4 devices."""
     out = tmp_path_factory.mktemp("mp") / "single"
@@ -128,22 +136,25 @@ def reference(tmp_path_factory):
     return out
 
 
-def test_two_processes_give_each_run_what_one_process_gives(reference, tmp_path):
+def test_two_processes_give_each_run_what_one_process_gives(reference, job_cache, tmp_path):
     out = tmp_path / "two"
-    (rc0, err0), (rc1, err1) = _wait(_launch("train", TINY + ["--out", str(out)]))
+    (rc0, err0), (rc1, err1) = _wait(_launch("train", TINY + ["--out", str(out)], cache=job_cache))
     assert rc0 == 0 and rc1 == 0, err0[-2000:] + err1[-2000:]
+    # each process kept its own init, warm-up, learning chunk and evaluator (`program_cache`): the
+    # later launches of this config (the lost process's job and its resume, below) load them untraced
+    assert len(list((job_cache / "programs").glob("*.pkl"))) == 8
     assert "final return" in err0 and "final return" not in err1  # process 0 alone reports and writes
     assert "[pendulum jcpl]" not in err1  # ... and shows the progress
     assert results.get_status(str(out)) == "finished" and (out / "checkpoint").is_dir()
     _assert_bitwise(_arrays(out), _arrays(reference))  # against 1 device: test_sharding, in one process
 
 
-def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, tmp_path):
+def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, job_cache, tmp_path):
     out = tmp_path / "lost"
     # process 1 kills itself as its 4th learning chunk starts, just after the checkpoint of iteration 60
     # (a kill from outside could land inside one of orbax's barriers, which wait 300 s for a lost peer)
     procs = _launch("train", TINY + ["--out", str(out)], env_vars=True,  # the JAX_* variables' launch
-                    faults={1: "chunk#4:SIGKILL"})
+                    faults={1: "chunk#4:SIGKILL"}, cache=job_cache)
     (rc0, err0), (rc1, _) = _wait(procs)
     assert rc1 == -signal.SIGKILL and rc0 == 1, err0[-2000:]
     assert sorted(p.name for p in (out / "checkpoint").iterdir()) == ["0", "60"]
@@ -152,9 +163,7 @@ def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, tmp_path
     assert "Traceback" not in err0 and "Check failure" not in err0
     status = results.read_status(str(out))
     assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
-    # each process of the job kept its programs (`program_cache`): the resume loads them, untraced
-    assert list((Path(os.environ["JCPL_COMPILE_CACHE"]) / "programs").glob("*.pkl"))
-    resumed = _wait(_launch("train", ["--resume", str(out)]))
+    resumed = _wait(_launch("train", ["--resume", str(out)], cache=job_cache))
     assert all(rc == 0 for rc, _ in resumed), resumed[0][1][-2000:] + resumed[1][1][-2000:]
     assert results.get_status(str(out)) == "finished"
     _assert_bitwise(_arrays(out), _arrays(reference))
