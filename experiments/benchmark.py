@@ -240,6 +240,7 @@ def peer_rejax(seeds: int, steps: int, learning_starts: int) -> dict:
     settings where rejax has them: batch 256, 256-256 networks, gamma 0.99, one env, UTD 1)."""
     from rejax import SAC
 
+    t_start = time.perf_counter()  # the wall time counts rejax's set-up (its env, its networks) as ours does
     algo = SAC.create(env="brax/ant", env_params={"backend": "mjx"}, total_timesteps=steps, eval_freq=steps,
                       skip_initial_evaluation=True, num_envs=1, buffer_size=steps, fill_buffer=learning_starts,
                       batch_size=256, learning_rate=3e-4, gamma=0.99, num_epochs=1,
@@ -254,7 +255,7 @@ def peer_rejax(seeds: int, steps: int, learning_starts: int) -> dict:
     jax.block_until_ready(compiled(keys))
     run_s = time.perf_counter() - t0
     return {"who": "rejax SAC", "seeds": seeds, "compile_s": compile_s, "run_s": run_s,
-            "env_steps_per_s": seeds * steps / run_s, "wall_s": compile_s + run_s}
+            "env_steps_per_s": seeds * steps / run_s, "wall_s": time.perf_counter() - t_start}
 
 
 def ours_hidden(seeds: int, steps: int, learning_starts: int) -> dict:

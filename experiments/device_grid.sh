@@ -7,21 +7,28 @@
 # RUNS picks the runs, in order (default "cold warm"): "cold-nice" is a cold run (the cache emptied
 # first) with the compile threads at nice 10 (JCPL_COMPILE_NICE), against "cold" for the slowdown
 # of a sweep's training beside the next env's compiles (MountainCar 51.0 s cold, 32.9 s warm, H100
-# 2026-12-22); "warm" runs with the cache the run before it left.
+# 2026-12-22); "warm" runs with the cache the run before it left. A run may name its envs after a
+# colon, comma-separated: "warm:mountaincar" trains MountainCar alone, "warm:mountaincar,ant" with
+# Ant's programs loading beside it, "warm:pendulum,mountaincar" with Pendulum's measures in the
+# workers beside it (the A/B of why MountainCar trains in 23 s alone and 29 s in the warm grid on an
+# H200, 2026-12-22: RUNS="cold warm:mountaincar warm:mountaincar,ant warm:pendulum,mountaincar").
 set -u
 LIMIT=${LIMIT:-575}  # seconds the whole script may take
 export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-grid
-rm -rf /tmp/cold /tmp/warm /tmp/cold-nice
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/device.txt"
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" | tee -a "$OUT/device.txt"
-for run in ${RUNS:-cold warm}; do
+for spec in ${RUNS:-cold warm}; do
+  run=${spec%%:*}
+  envs=(); [ "$spec" != "$run" ] && envs=(--envs ${spec#*:}) && envs=(${envs[@]//,/ })
+  tag=${spec//[:,]/_}
   left=$(( LIMIT - SECONDS - 5 ))
   [ "$left" -gt 60 ] || break
   case "$run" in cold*) rm -rf "$JCPL_COMPILE_CACHE" ;; esac
   nice=0; [ "$run" = cold-nice ] && nice=10
-  ( time JCPL_COMPILE_NICE=$nice timeout "$left" python3 -m jcpl_jax.reproduce --out "/tmp/$run" ) \
-    > "$OUT/grid_$run.log" 2>&1
-  grep -A24 "stage timings" "$OUT/grid_$run.log"; tail -3 "$OUT/grid_$run.log"
-  cp "/tmp/$run/timings.json" "$OUT/${run}_timings.json" 2>/dev/null
+  rm -rf "/tmp/$tag"
+  ( time JCPL_COMPILE_NICE=$nice timeout "$left" python3 -m jcpl_jax.reproduce "${envs[@]}" --out "/tmp/$tag" ) \
+    > "$OUT/grid_$tag.log" 2>&1
+  echo "== $spec"; grep -A24 "stage timings" "$OUT/grid_$tag.log"; tail -3 "$OUT/grid_$tag.log"
+  cp "/tmp/$tag/timings.json" "$OUT/${tag}_timings.json" 2>/dev/null
 done
-tar czf "$OUT/cold.tgz" --exclude=checkpoint -C /tmp cold
+[ -d /tmp/cold ] && tar czf "$OUT/cold.tgz" --exclude=checkpoint -C /tmp cold
