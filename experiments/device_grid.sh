@@ -12,6 +12,10 @@
 # Ant's programs loading beside it, "warm:pendulum,mountaincar" with Pendulum's measures in the
 # workers beside it (the A/B of why MountainCar trains in 23 s alone and 29 s in the warm grid on an
 # H200, 2026-12-22: RUNS="cold warm:mountaincar warm:mountaincar,ant warm:pendulum,mountaincar").
+# "cold-tuned" is a cold run that keeps the GEMM autotuner's results (JAX keeps XLA's per-fusion
+# autotune cache in the compile cache's xla_gpu_per_fusion_autotune_cache_dir): everything compiles
+# again but nothing autotunes on the GPU, for whether autotuning is what slows the training beside
+# the next env's compiles ("cold-tuned:mountaincar,ant" after a cold run).
 set -u
 LIMIT=${LIMIT:-575}  # seconds the whole script may take
 export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-grid
@@ -23,12 +27,17 @@ for spec in ${RUNS:-cold warm}; do
   tag=${spec//[:,]/_}
   left=$(( LIMIT - SECONDS - 5 ))
   [ "$left" -gt 60 ] || break
-  case "$run" in cold*) rm -rf "$JCPL_COMPILE_CACHE" ;; esac
+  case "$run" in
+    cold-tuned) [ -d "$JCPL_COMPILE_CACHE" ] && find "$JCPL_COMPILE_CACHE" -mindepth 1 -maxdepth 1 \
+                  ! -name xla_gpu_per_fusion_autotune_cache_dir -exec rm -rf {} + ;;
+    cold*) rm -rf "$JCPL_COMPILE_CACHE" ;;
+  esac
   nice=0; [ "$run" = cold-nice ] && nice=10
   rm -rf "/tmp/$tag"
   ( time JCPL_COMPILE_NICE=$nice timeout "$left" python3 -m jcpl_jax.reproduce "${envs[@]}" --out "/tmp/$tag" ) \
     > "$OUT/grid_$tag.log" 2>&1
   echo "== $spec"; grep -A24 "stage timings" "$OUT/grid_$tag.log"; tail -3 "$OUT/grid_$tag.log"
   cp "/tmp/$tag/timings.json" "$OUT/${tag}_timings.json" 2>/dev/null
+  echo "autotune cache entries: $(ls "$JCPL_COMPILE_CACHE/xla_gpu_per_fusion_autotune_cache_dir" 2>/dev/null | wc -l)"
 done
 [ -d /tmp/cold ] && tar czf "$OUT/cold.tgz" --exclude=checkpoint -C /tmp cold
