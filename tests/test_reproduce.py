@@ -3,6 +3,8 @@
 import importlib.util
 import json
 import os
+import sys
+import time
 
 import matplotlib.image
 import numpy as np
@@ -444,3 +446,35 @@ def test_measure_workers_run_below_the_training_process():
                                                 initializer=grid_lib._worker_init) as pool:
         assert pool.submit(os.nice, 0).result() == min(19, os.nice(0) + 10)
         assert pool.submit(os.getenv, "JAX_PLATFORMS").result() == "cpu"
+
+
+def test_the_rejax_peer_is_skipped_by_name_when_absent_and_timed_from_its_set_up(monkeypatch, tmp_path, capsys):
+    """benchmark.py --peer rejax: without rejax one line says so and the JSON holds no peers; with it,
+    rejax's wall time counts its `SAC.create` as ours counts `make_trainer` (a stub rejax whose set-up
+    takes 0.3 s: the wall exceeds compile + run by that)."""
+    import types
+
+    import jax.numpy as jnp
+
+    benchmark = _experiment("benchmark")
+    monkeypatch.setitem(sys.modules, "rejax", None)  # `import rejax` raises ImportError
+    out = tmp_path / "peer.json"
+    assert benchmark.main(["--peer", "rejax", "--skip-sac", "--out", str(out)]) == 0
+    assert "--peer rejax skipped: rejax is not importable here" in capsys.readouterr().out
+    assert json.load(open(out))["peers"] == []
+
+    class Algo:
+        def replace(self, **_):
+            return self
+
+        def train(self, key):
+            return jnp.sum(key.astype(jnp.float32))
+
+    def create(**_):
+        time.sleep(0.3)
+        return Algo()
+
+    monkeypatch.setitem(sys.modules, "rejax", types.SimpleNamespace(SAC=types.SimpleNamespace(create=create)))
+    r = benchmark.peer_rejax(2, 100, 10)
+    assert r["who"] == "rejax SAC" and r["seeds"] == 2
+    assert r["wall_s"] >= r["compile_s"] + r["run_s"] + 0.3
