@@ -80,7 +80,6 @@ class EnvJob:
     trainer: Trainer | None = None  # None when its sweep has finished already
     sweep: sweep_lib.Sweep | None = None
     resume: bool = False
-    seconds: float = 0.0  # spent preparing (tracing; the compiles go on in threads)
 
 
 def plan(env: str, config: RunConfig, s: GridSettings) -> EnvJob:
@@ -114,13 +113,11 @@ def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
     """Builds the sweep and starts compiling its programs (training and evaluation) in the background."""
     if job.trainer is None:
         return job
-    t0 = time.perf_counter()
     seeds = list(range(s.seeds))
     job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), seeds, job.trainer)
     rows = job.sweep.runs + job.sweep.padding
     job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
                                 eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size))
-    job.seconds = time.perf_counter() - t0
     return job
 
 
@@ -138,7 +135,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         g.set_phase("writing files")
         results.write_training(job.train_dir, job.config, sweep, result)
         t = result.timings
-        timings[f"{env}: compile (waited for)"] = t.get("compile_warmup", 0) + t["compile_learn"] + job.seconds
+        timings[f"{env}: compile (waited for)"] += t.get("compile_warmup", 0) + t["compile_learn"]
         timings[f"{env}: train"] = t.get("warmup", 0) + t["learn"]
         timings[f"{env}: checkpoints"] = t["checkpoint"]
         t0 = time.perf_counter()
@@ -231,10 +228,15 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
     ready = prep.submit(prepare, jobs[0], s)
     try:
         for k, job in enumerate(jobs):
+            t0 = time.perf_counter()
             job = ready.result()
+            waited = time.perf_counter() - t0
             if k + 1 < len(jobs):  # the next env compiles while this one trains
                 ready = prep.submit(prepare, jobs[k + 1], s)
             if job.trainer is not None:
+                # the first env's whole preparation; a later env's, made while the one before trained,
+                # only what was left of it then
+                timings[f"{job.env}: compile (waited for)"] = waited
                 train_and_evaluate(job, s, g, timings)
             if not parallel.is_writer():
                 continue

@@ -316,6 +316,34 @@ def test_each_envs_measures_get_the_cores_the_envs_after_it_leave(monkeypatch):
     assert [x["env"] for x in summaries] == envs
 
 
+
+def test_a_later_envs_compile_counts_only_the_wait_its_preparation_left(monkeypatch):
+    """The grid prepares env k+1 (traces, starts its compiles) while env k trains: the first env's
+    "compile (waited for)" is its whole preparation, a later one's only what the driver waited for
+    after the env before (here none: each preparation, 0.3 s, ends within the training, 0.6 s)."""
+    import time
+
+    from jcpl_jax import grid, guard
+
+    def prepare(job, s):
+        time.sleep(0.3)
+        job.trainer = "stub"
+        return job
+
+    def train_and_evaluate(job, s, g, timings):
+        timings[f"{job.env}: compile (waited for)"] += 0.01  # the programs' own waits
+        time.sleep(0.6)
+
+    monkeypatch.setattr(grid, "plan", lambda env, config, s: grid.EnvJob(env, config, env, env))
+    monkeypatch.setattr(grid, "prepare", prepare)
+    monkeypatch.setattr(grid, "train_and_evaluate", train_and_evaluate)
+    monkeypatch.setattr(grid.parallel, "is_writer", lambda: False)  # no measures
+    envs = ["cartpole", "pendulum", "mountaincar"]
+    s = grid.GridSettings(out="unused", labels=("hidden",), seeds=1, episodes=1)
+    _, timings = grid.run_grid({env: None for env in envs}, s, guard.RunGuard(hard_exit=False))
+    waited = [timings[f"{env}: compile (waited for)"] for env in envs]
+    assert 0.3 <= waited[0] < 0.5 and all(0.01 <= w < 0.15 for w in waited[1:]), waited
+
 def test_agent_bootstrap_keeps_an_agents_contexts_together():
     """Scores that share an agent effect across contexts (a good seed is good everywhere): redrawing
     each context's agents independently averages the effect away, redrawing whole agents keeps it.
