@@ -7,7 +7,8 @@ Per env, into <out>/<env>/:
    program (uniform actions selected by data)                 -> train/scores.npz, references/
 3. measures (IQM + CIs, profiles, AUC, random-forest MSE), the paper's tables 1, 2, 4 and the
    figures                                                     -> summary.json, tables.md, figures/
-and <out>/summary.md with every env's tables, <out>/timings.json.
+and <out>/summary.md with every env's tables, <out>/timings.json, <out>/timeline.{json,png} (what
+ran when: each env's stages and program builds, `timeline`).
 
 The pipeline (`run_grid`): env k+1's programs compile in background threads while env k trains
 (XLA compiles on the host and releases the GIL; with the persistent compilation cache a re-run
@@ -22,6 +23,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import json
 import multiprocessing
 import os
@@ -30,7 +32,7 @@ import time
 
 import numpy as np
 
-from jcpl_jax import evaluation, faults, guard, nonfinite, parallel, references, report, results
+from jcpl_jax import evaluation, faults, guard, nonfinite, parallel, references, report, results, timeline
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import RunConfig
 from jcpl_jax.programs import Trainer
@@ -113,11 +115,11 @@ def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
     """Builds the sweep and starts compiling its programs (training and evaluation) in the background."""
     if job.trainer is None:
         return job
-    seeds = list(range(s.seeds))
-    job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), seeds, job.trainer)
-    rows = job.sweep.runs + job.sweep.padding
-    job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
-                                eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size))
+    with timeline.span(f"{job.env}: prepare"):
+        job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), list(range(s.seeds)), job.trainer)
+        rows = job.sweep.runs + job.sweep.padding
+        job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
+                                    eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size))
     return job
 
 
@@ -129,16 +131,17 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     checkpointer, start = sweep_lib.open_run_folder(trainer, sweep, job.config, job.train_dir, job.resume)
     g.track(job.train_dir)
     try:
-        result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
-                                     start=start, stop_on_divergence=s.stop_on_divergence,
-                                     nonfinite_mode=s.nonfinite_mode, wait_for_last=False)
+        with timeline.span(f"{env}: train"):  # its compile waits included
+            result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
+                                         start=start, stop_on_divergence=s.stop_on_divergence,
+                                         nonfinite_mode=s.nonfinite_mode, wait_for_last=False)
         g.set_phase("writing files")
         results.write_training(job.train_dir, job.config, sweep, result)
         t = result.timings
         timings[f"{env}: compile (waited for)"] += t.get("compile_warmup", 0) + t["compile_learn"]
         timings[f"{env}: train"] = t.get("warmup", 0) + t["learn"]
         timings[f"{env}: checkpoints"] = t["checkpoint"]
-        t0 = time.perf_counter()
+        t0 = t_eval = time.perf_counter()
         g.set_phase("evaluation")
         seeds = list(range(s.seeds))
         trained, rand = evaluation.evaluate_sweep(trainer, result.state, sweep, s.episodes, random_seeds=seeds)
@@ -157,6 +160,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         t0 = time.perf_counter()  # the final checkpoint was written behind the evaluation
         checkpointer.wait()
         timings[f"{env}: checkpoints"] += time.perf_counter() - t0
+        timeline.add(f"{env}: evaluate", t_eval, t0)
     except guard.Interrupted:
         _settle(checkpointer)
         raise
@@ -242,11 +246,15 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
                 continue
             if pool is None:
                 g.set_phase("measures")
-                summaries[job.env], seconds = measures(job.env_dir, s.reps, s.latent_protocol)
+                with timeline.span(f"{job.env}: measures"):
+                    summaries[job.env], seconds = measures(job.env_dir, s.reps, s.latent_protocol)
                 timings[f"{job.env}: measures + figures"] = seconds
             else:
                 pending[job.env] = pool.submit(measures, job.env_dir, s.reps, s.latent_protocol,
                                                _forest_jobs(workers, len(jobs) - k))
+                pending[job.env].add_done_callback(functools.partial(  # from submitted to done
+                    lambda env, t0, _: timeline.add(f"{env}: measures (worker)", t0, time.perf_counter()),
+                    job.env, time.perf_counter()))
         t0 = time.perf_counter()
         g.set_phase("measures")
         for env, future in pending.items():
@@ -261,9 +269,12 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
     return [summaries[env] for env in configs if env in summaries], timings
 
 
-def write_overview(out: str, summaries: list[dict], timings: dict, total: float) -> str:
-    """<out>/summary.md (every env's tables) and <out>/timings.json; returns the tables."""
+def write_overview(out: str, summaries: list[dict], timings: dict, total: float, spans: list[dict] = ()) -> str:
+    """<out>/summary.md (every env's tables), <out>/timings.json and, given the job's `timeline`
+    spans, <out>/timeline.{json,png}; returns the tables."""
     tables = report.tables(summaries)
     results.atomic_write(os.path.join(out, "summary.md"), (tables + "\n").encode())
     results.write_json(os.path.join(out, "timings.json"), {**timings, "total": total})
+    if spans:
+        timeline.write(out, list(spans))
     return tables

@@ -34,7 +34,7 @@ from flax import struct
 
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import buffer as replay
-from jcpl_jax import envs, methods, program_cache, xla_options
+from jcpl_jax import envs, methods, program_cache, timeline, xla_options
 from jcpl_jax.buffer import ReplayBuffer, Transition
 from jcpl_jax.config import RunConfig
 from jcpl_jax.contexts import ContextSet
@@ -210,7 +210,10 @@ class Trainer:
                 return xla_options.compile(jitted, *args, one_shot=one_shot), None
             traced = trace()
             return xla_options.compile(traced, one_shot=one_shot), traced.out_info
-        return program_cache.get(self._program_key(key, args, one_shot), build, self.runs.devices)
+        k = self._program_key(key, args, one_shot)
+        with timeline.span(f"{self.config.env}: {key[0]} program",
+                           source="program cache" if program_cache.exists(k) else "compiled"):
+            return program_cache.get(k, build, self.runs.devices)
 
     def abstract_state(self, init_inputs) -> RunState:
         """Shapes (and shardings) of the sweep's RunState, for `init_inputs` (`sweep.init_inputs`)."""

@@ -6,7 +6,7 @@
 
 Per env, into <out>/<env>/: train/ (the sweep of every method, its scores and latents),
 references/ (random and default), summary.json, tables.md, figures/; and <out>/summary.md,
-<out>/timings.json. Finished parts are skipped (their config must match, unless --force);
+<out>/timings.json, <out>/timeline.{json,png} (what ran when, and beside what). Finished parts are skipped (their config must match, unless --force);
 unfinished or stale ones continue from their checkpoints. A per-stage timing breakdown is
 printed at the end.
 """
@@ -17,7 +17,7 @@ import os
 import sys
 import time
 
-from jcpl_jax import analysis, cli, envs, grid, guard, methods, nonfinite, parallel, results
+from jcpl_jax import analysis, cli, envs, grid, guard, methods, nonfinite, parallel, results, timeline
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.programs import validate
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
             return cli.EXIT_OK
         g.set_phase("writing files")
         total = time.perf_counter() - start
-        tables = grid.write_overview(args.out, summaries, timings, total)
+        tables = grid.write_overview(args.out, summaries, timings, total, timeline.since(start))
         parallel.finish()
     print("\n" + tables + "\n")
     for s in summaries:

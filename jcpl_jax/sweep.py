@@ -25,7 +25,7 @@ import numpy as np
 
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import checkpoint as checkpoint_lib
-from jcpl_jax import divergence, envs, faults, guard, methods, nonfinite, parallel, results
+from jcpl_jax import divergence, envs, faults, guard, methods, nonfinite, parallel, results, timeline
 from jcpl_jax import metrics as metrics_lib
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
@@ -388,8 +388,10 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
             for first in range(done, b.learn_iters, b.chunk_iters):
                 faults.point("chunk")
                 n = min(b.chunk_iters, b.learn_iters - first)
+                t_chunk = time.perf_counter()
                 state, m = learn(state, jnp.int32(first), jnp.int32(n))
                 m = trainer.runs.host(m)
+                timeline.add(f"{trainer.config.env}: learning chunk", t_chunk, time.perf_counter(), env_steps=n * b.num_envs)
                 at = b.warmup_iters + first
                 _store(records.iterations, m, at, n)
                 steps = (at + n) * b.num_envs

@@ -77,6 +77,28 @@ def test_the_final_checkpoint_written_behind_the_evaluation_is_on_disk_and_resto
     assert resumed.learn_iters_done == trainer.budget.learn_iters
 
 
+
+def test_the_timeline_says_what_ran_when(grid):
+    """<out>/timeline.{json,png}: the env's stages in order, each program it built with where it came
+    from, and its learning chunks inside its training, covering the learning budget. (Before the
+    rerun test, which skips the finished env and writes a timeline of what it did instead.)"""
+    spans = json.load(open(grid / "timeline.json"))
+    by = {}
+    for s in spans:
+        assert 0 <= s["start"] <= s["end"], s
+        by.setdefault(s["what"], []).append(s)
+    (prepare,), (train,), (evaluate,) = by["pendulum: prepare"], by["pendulum: train"], by["pendulum: evaluate"]
+    (measures,) = by.get("pendulum: measures", []) + by.get("pendulum: measures (worker)", [])
+    assert prepare["end"] <= train["start"] < train["end"] <= evaluate["start"] < evaluate["end"] <= measures["start"]
+    for program in ("init", "warmup", "learn_chunk", "evaluate"):
+        (built,) = by[f"pendulum: {program} program"]
+        assert built["source"] in ("compiled", "program cache") and built["start"] >= prepare["start"]
+    chunks = by["pendulum: learning chunk"]
+    assert all(train["start"] <= c["start"] and c["end"] <= train["end"] for c in chunks)
+    assert sum(c["env_steps"] for c in chunks) == 2100 - 500  # TINY's steps after its learning starts
+    image = matplotlib.image.imread(grid / "timeline.png")
+    assert image.shape[0] > 100 and image.std() > 0.05
+
 def test_figures_are_non_empty_images(grid):
     for name in FIGURES:
         png = grid / "pendulum" / "figures" / f"{name}.png"
