@@ -38,6 +38,8 @@ for spec in ${RUNS:-cold warm}; do
     > "$OUT/grid_$tag.log" 2>&1
   echo "== $spec"; grep -A24 "stage timings" "$OUT/grid_$tag.log"; tail -3 "$OUT/grid_$tag.log"
   cp "/tmp/$tag/timings.json" "$OUT/${tag}_timings.json" 2>/dev/null
+  cp "/tmp/$tag/timeline.json" "$OUT/${tag}_timeline.json" 2>/dev/null  # what ran beside each chunk
+  cp "/tmp/$tag/timeline.png" "$OUT/${tag}_timeline.png" 2>/dev/null
   echo "autotune cache entries: $(ls "$JCPL_COMPILE_CACHE/xla_gpu_per_fusion_autotune_cache_dir" 2>/dev/null | wc -l)"
 done
 [ -d /tmp/cold ] && tar czf "$OUT/cold.tgz" --exclude=checkpoint -C /tmp cold
