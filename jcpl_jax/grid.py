@@ -23,7 +23,6 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
-import functools
 import json
 import multiprocessing
 import os
@@ -123,7 +122,7 @@ def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
     return job
 
 
-def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings: dict) -> None:
+def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings: dict, prepare_wait: float = 0.0) -> None:
     """The device part of one env: train its sweep (or continue it) and evaluate it together with
     the random reference; writes train/ and references/."""
     env, trainer, sweep = job.env, job.trainer, job.sweep
@@ -138,7 +137,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         g.set_phase("writing files")
         results.write_training(job.train_dir, job.config, sweep, result)
         t = result.timings
-        timings[f"{env}: compile (waited for)"] += t.get("compile_warmup", 0) + t["compile_learn"]
+        timings[f"{env}: compile (waited for)"] = prepare_wait + t.get("compile_warmup", 0) + t["compile_learn"]
         timings[f"{env}: train"] = t.get("warmup", 0) + t["learn"]
         timings[f"{env}: checkpoints"] = t["checkpoint"]
         t0 = t_eval = time.perf_counter()
@@ -238,10 +237,9 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
             if k + 1 < len(jobs):  # the next env compiles while this one trains
                 ready = prep.submit(prepare, jobs[k + 1], s)
             if job.trainer is not None:
-                # the first env's whole preparation; a later env's, made while the one before trained,
-                # only what was left of it then
-                timings[f"{job.env}: compile (waited for)"] = waited
-                train_and_evaluate(job, s, g, timings)
+                # waited: the first env's whole preparation; a later env's, made while the one before
+                # trained, only what was left of it then
+                train_and_evaluate(job, s, g, timings, prepare_wait=waited)
             if not parallel.is_writer():
                 continue
             if pool is None:
@@ -252,9 +250,9 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
             else:
                 pending[job.env] = pool.submit(measures, job.env_dir, s.reps, s.latent_protocol,
                                                _forest_jobs(workers, len(jobs) - k))
-                pending[job.env].add_done_callback(functools.partial(  # from submitted to done
-                    lambda env, t0, _: timeline.add(f"{env}: measures (worker)", t0, time.perf_counter()),
-                    job.env, time.perf_counter()))
+                pending[job.env].add_done_callback(  # from submitted to done
+                    lambda _, env=job.env, t0=time.perf_counter(): timeline.add(f"{env}: measures (worker)", t0,
+                                                                                 time.perf_counter()))
         t0 = time.perf_counter()
         g.set_phase("measures")
         for env, future in pending.items():

@@ -330,8 +330,8 @@ def test_a_later_envs_compile_counts_only_the_wait_its_preparation_left(monkeypa
         job.trainer = "stub"
         return job
 
-    def train_and_evaluate(job, s, g, timings):
-        timings[f"{job.env}: compile (waited for)"] += 0.01  # the programs' own waits
+    def train_and_evaluate(job, s, g, timings, prepare_wait=0.0):
+        timings[f"{job.env}: compile (waited for)"] = prepare_wait + 0.01  # and the programs' own waits
         time.sleep(0.6)
 
     monkeypatch.setattr(grid, "plan", lambda env, config, s: grid.EnvJob(env, config, env, env))
