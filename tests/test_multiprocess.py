@@ -186,7 +186,10 @@ def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(tmp
     status = results.read_status(str(out))
     assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
     assert status["reason"].endswith(f"resume with: python -m jcpl_jax.train --resume {out}")
-    assert [p.name for p in (out / "checkpoint").iterdir()] == ["0.orbax-checkpoint-tmp"]  # a resume deletes it
+    # process 1 dies just after `manager.save` returns, so orbax's commit of that checkpoint races the
+    # kill: left as a temporary folder (which a resume deletes) or, where the commit won, complete
+    # (4 of 16 runs on the 2-core CPU, 2026-12-22, with either form of `agent.update`); never anything else
+    assert [p.name for p in (out / "checkpoint").iterdir()] in (["0.orbax-checkpoint-tmp"], ["0"])
 
 
 def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(monkeypatch, tmp_path, capsys):
