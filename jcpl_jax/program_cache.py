@@ -123,9 +123,40 @@ def fingerprint(*parts) -> str:
     return _digest(*[part(p) for p in parts])
 
 
+def _stable(x) -> str:
+    """A node's static data as text that is the same in every process: `repr`, except that
+    arrays are described by their bytes and objects whose `repr` is their address (MJX's
+    `_NumPyArrayHashWrapper` in `Contact`'s static fields) by their attributes."""
+    if isinstance(x, (tuple, list)):
+        return f"{type(x).__name__}({','.join(map(_stable, x))})"
+    if isinstance(x, dict):
+        return "{" + ",".join(f"{_stable(k)}:{_stable(v)}" for k, v in x.items()) + "}"
+    if isinstance(x, np.ndarray):
+        return f"ndarray{x.shape}{x.dtype}:{hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()}"
+    text = repr(x)
+    if " at 0x" not in text:
+        return text
+    fields = vars(x) if hasattr(x, "__dict__") else {
+        s: getattr(x, s) for s in getattr(type(x), "__slots__", ()) if hasattr(x, s)}
+    return f"{type(x).__module__}.{type(x).__qualname__}{_stable(dict(sorted(fields.items())))}"
+
+
+def _structure(treedef) -> str:
+    """`str(treedef)` with each node's static data through `_stable`: an Ant state's treedef
+    printed MJX's wrappers by address, so its programs' keys changed with every process and
+    trace, and no process ever found Ant's learning chunk or warm-up in the cache (H100 warm grid,
+    2026-12-22: both built again in 8-11 s beside MountainCar's training)."""
+    data = treedef.node_data()
+    if data is None:
+        return "*"
+    node, static = data
+    children = ",".join(_structure(c) for c in treedef.children())
+    return f"{node.__module__}.{node.__qualname__}[{_stable(static)}]({children})"
+
+
 def _abstract(tree):
     leaves, treedef = jax.tree.flatten(tree)
-    return str(treedef), [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)),
+    return _structure(treedef), [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)),
                            str(getattr(x, "sharding", None))) for x in leaves]
 
 

@@ -85,6 +85,28 @@ def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_ar
     assert key(TINY) != base
 
 
+_SPHERES = """<mujoco><worldbody><geom type="plane" size="1 1 .1"/>{}</worldbody></mujoco>"""
+_BALL = '<body pos="0 0 {}"><freejoint/><geom type="sphere" size=".1"/></body>'
+
+
+def test_an_mjx_state_has_the_same_key_in_every_process_and_its_static_arrays_are_in_it():
+    # MJX's Contact keeps static arrays in wrappers that print as their address: keyed by
+    # str(treedef), Ant's learning chunk and warm-up missed the cache in every new process
+    mujoco = pytest.importorskip("mujoco")
+    from mujoco import mjx
+    from mujoco.mjx._src.dataclasses import _NumPyArrayHashWrapper
+
+    one = mujoco.MjModel.from_xml_string(_SPHERES.format(_BALL.format(0.5)))
+    two = mujoco.MjModel.from_xml_string(_SPHERES.format(_BALL.format(0.5) + _BALL.format(1.0)))
+    key = lambda tree: program_cache.key("learn_chunk", "owner", tree, False, None)
+    first, again = mjx.make_data(one), mjx.make_data(one)  # equal data, wrappers at other addresses
+    assert "at 0x" in str(jax.tree.structure(first))  # what made the old key change
+    assert key(first) == key(again)
+    assert key(mjx.make_data(two)) != key(first)
+    same, other = (program_cache._stable(_NumPyArrayHashWrapper(np.array(v, np.int32))) for v in ([0, 1], [0, 2]))
+    assert same == program_cache._stable(_NumPyArrayHashWrapper(np.array([0, 1], np.int32))) and same != other
+
+
 def test_an_executable_jax_s_cache_served_is_not_stored_and_each_process_has_its_own_entries(cache, monkeypatch):
     compiled = jax.jit(lambda x: x * 2).lower(np.float32(1)).compile()
 
