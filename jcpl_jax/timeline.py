@@ -53,6 +53,7 @@ def _lane(stage: str) -> str:
 def write(out: str, spans: list[dict]) -> list[str]:
     """<out>/timeline.json and <out>/timeline.png (one bar per span; a row per env and lane: the
     driver's stages, the measures' worker, each program); returns the paths."""
+    import matplotlib.patches
     import matplotlib.pyplot as plt
 
     path = os.path.join(out, "timeline.json")
@@ -65,9 +66,14 @@ def write(out: str, spans: list[dict]) -> list[str]:
     fig, ax = plt.subplots(figsize=(12, 0.8 + 0.28 * len(rows)))
     for s, (env, stage) in zip(spans, parts):
         ax.broken_barh([(s["start"], max(s["end"] - s["start"], 1e-3))], (rows.index(f"{env}: {_lane(stage)}") - 0.4, 0.8),
-                       color=cmap(stages.index(stage) % 20), label=stage, edgecolor="white", linewidth=0.5)
+                       facecolor=cmap(stages.index(stage) % 20), label=stage, linewidth=0.5,
+                       **({"hatch": "///", "edgecolor": "0.3"} if s.get("source") == "compiled" else {"edgecolor": "white"}))
     handles, labels = ax.get_legend_handles_labels()
-    unique = dict(zip(labels, handles))
+    unique = {}
+    for label, handle in zip(labels, handles):  # each stage's first bar: plain unless nothing came from a cache
+        unique.setdefault(label, handle)
+    if any(s.get("source") == "compiled" for s in spans):  # a program the program cache did not give
+        unique["hatched: compiled here"] = matplotlib.patches.Patch(facecolor="white", hatch="///", edgecolor="0.3")
     ax.legend(unique.values(), unique.keys(), loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8)
     ax.set_yticks(range(len(rows)), rows, fontsize=8)
     ax.invert_yaxis()
