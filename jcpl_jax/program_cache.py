@@ -18,7 +18,9 @@ bytes and its argument/result trees): the cache folder must be as trusted as the
 Only an executable this process compiled is stored: one that JAX's cache gave back serializes
 without all of its code on the CPU (JAX 0.10, 2026-12-22: its next load failed at dispatch,
 "Function divide_sqrt_fusion.1 not found"), so a program JAX's cache holds is stored the first time
-a process really compiles it.
+a process really compiles it. (While JAX's cache keeps a program whose key here changed, e.g. after
+an edit of jcpl_jax that left its HLO alone, that is never: `experiments/serialize_check.py` asks
+whether a GPU backend serializes such an executable whole, which would let it be stored there.)
 
 Off unless `enable`d (the commands do it beside JAX's cache, in <compile cache>/programs, and
 `--no-compile-cache` turns both off). In a job of several processes each process keeps entries of
