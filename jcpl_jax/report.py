@@ -99,21 +99,44 @@ def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.n
     label -> subset -> (point, low, high): `iqm`, normalised, the paper's protocol (seeds x episodes
     as runs, stratified); `iqm_seed`, normalised per-seed means, whole agents resampled; `iqm_raw` and
     `iqm_raw_seed`, the same two of raw returns (every context kept: the verdicts without the references)."""
-    return {k: f.result() for k, f in _submit_iqm_measures(None, returns, rand, default, subsets, reps,
+    return {k: _gather(f) for k, f in _submit_iqm_measures(None, returns, rand, default, subsets, reps,
                                                            min_span_fraction).items()}
 
 
 def _submit_iqm_measures(pool, returns, rand, default, subsets, reps, min_span_fraction) -> dict:
-    """`iqm_measures`' four bootstraps as futures of `pool` (each seeds its own draws: the same
-    numbers in any process); `pool` None: computed here, as done futures."""
+    """`iqm_measures`' four bootstraps, one future of `pool` per measure and subset (each seeds its
+    own draws: the same numbers in any process and split; Ant's normalised IQM over every subset
+    was ~40% of its measures' critical path in one piece); `pool` None: computed here, as done
+    futures. Returns measure -> [futures], `_gather`ed into label -> subset -> (point, low, high)."""
     norm = lambda m: metrics.normalise(m, rand, default, min_span_fraction)
     runs = {l: metrics.score_matrix(r) for l, r in returns.items()}
     seeds = {l: metrics.seed_matrix(r) for l, r in returns.items()}
     calls = {"iqm": ({l: norm(m) for l, m in runs.items()}, "runs"),
              "iqm_seed": ({l: norm(m) for l, m in seeds.items()}, "agents"),
              "iqm_raw": (runs, "runs"), "iqm_raw_seed": (seeds, "agents")}
-    return {k: _submit(pool, metrics.iqm_intervals, scores, subsets, reps=reps, resample=resample)
-            for k, (scores, resample) in calls.items()}
+    return {k: [_submit(pool, metrics.iqm_intervals, scores, {name: mask}, reps=reps, resample=resample)
+                for name, mask in subsets.items()] for k, (scores, resample) in calls.items()}
+
+
+def _gather(futures) -> dict:
+    """label -> subset -> interval, from the per-subset futures of one measure (in their order)."""
+    out: dict[str, dict] = {}
+    for future in futures:
+        for label, by_subset in future.result().items():
+            out.setdefault(label, {}).update(by_subset)
+    return out
+
+
+PROFILE_TAUS = np.linspace(-0.5, 1.5, 41)  # the normalised-score thresholds of the profiles figure
+
+
+def _profile(normalised: dict, reps: int) -> dict:
+    """The performance profiles (`metrics.performance_profiles`) as a summary's JSON: the taus and,
+    per label, the fraction of scores above each with its 95% band."""
+    curves, bands = metrics.performance_profiles(normalised, PROFILE_TAUS, reps=reps)
+    return {"taus": PROFILE_TAUS.tolist(),
+            "labels": {l: {"fraction": curves[l].tolist(), "low": bands[l][0].tolist(), "high": bands[l][1].tolist()}
+                       for l in curves}}
 
 
 def _submit(pool, fn, *args, **kwargs) -> concurrent.futures.Future:
@@ -142,6 +165,8 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
     rand, default = _references(d, env_dir)
     subsets = metrics.subset_masks(interp)
     iqm = _submit_iqm_measures(pool, d["returns"], rand, default, subsets, reps, min_span_fraction)  # first: the longest
+    # the profiles' bootstrap beside them, not after them in the figures' round (the next longest)
+    profile = _submit(pool, _profile, _normalised(d, env_dir, min_span_fraction)[0], reps)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
     mse = latent_mses(d, latent_protocol, pool=pool)
     train_summary = results.read_json(os.path.join(env_dir, "train", "summary.json"))
@@ -154,7 +179,8 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
         "normalisation": {"return_scale": metrics.return_scale(rand, default), "min_span_fraction": min_span_fraction},
         "random_mean": rand.tolist(),
         "default_mean": default.tolist(),
-        **{k: f.result() for k, f in iqm.items()},
+        **{k: _gather(f) for k, f in iqm.items()},
+        "performance_profile": profile.result(),
         "seed_level_resampling": "agents",
         "auc": {l: {"mean": metrics.finite_mean(a), "per_seed": a.tolist()} for l, a in auc.items()},
         "latent_mse": {l: {"mean": float(np.mean(m)), "per_seed": m.tolist()} for l, m in mse.items()},
@@ -192,11 +218,13 @@ def _fig_iqm(d, summary, env_dir):
 
 
 def _fig_profiles(d, summary, env_dir):
-    taus = np.linspace(-0.5, 1.5, 41)
-    fraction = summary.get("normalisation", {}).get("min_span_fraction", metrics.MIN_SPAN_FRACTION)
-    curves, bands = metrics.performance_profiles(_normalised(d, env_dir, fraction)[0], taus,
-                                                 reps=summary.get("bootstrap_reps", 2000))
-    return plots.profiles(taus, curves, bands, d["env"])
+    profile = summary.get("performance_profile")
+    if profile is None:  # a summary written before it held the profiles
+        fraction = summary.get("normalisation", {}).get("min_span_fraction", metrics.MIN_SPAN_FRACTION)
+        profile = _profile(_normalised(d, env_dir, fraction)[0], summary.get("bootstrap_reps", 2000))
+    labels = profile["labels"]
+    return plots.profiles(np.asarray(profile["taus"]), {l: np.asarray(v["fraction"]) for l, v in labels.items()},
+                          {l: np.asarray([v["low"], v["high"]]) for l, v in labels.items()}, d["env"])
 
 
 def _fig_learning_curves(d, summary, env_dir):

@@ -362,3 +362,20 @@ def test_agent_bootstrap_keeps_an_agents_contexts_together():
     assert other != agents
     with pytest.raises(ValueError, match="unknown resampling 'seeds'"):
         metrics.iqm_intervals({"m": x}, every, resample="seeds")
+
+
+def test_the_summarys_iqm_measures_split_by_subset_are_those_of_one_bootstrap_over_all():
+    # report submits one bootstrap per measure and subset (the measures' critical path): each subset
+    # seeds its own draws, so the pieces are the whole call's numbers, labels and order
+    from jcpl_jax import report
+
+    rng = np.random.default_rng(0)
+    returns = {l: rng.normal(size=(3, 5, 4)) + i for i, l in enumerate(("hidden", "jcpl", "default"))}
+    rand, default = np.full(5, -1.0), np.full(5, 3.0)
+    subsets = metrics.subset_masks(np.array([True, True, False, False, True]))
+    split = report.iqm_measures(returns, rand, default, subsets, reps=100)
+    runs = {l: metrics.score_matrix(r) for l, r in returns.items()}
+    whole = metrics.iqm_intervals(runs, subsets, reps=100)
+    assert split["iqm_raw"] == whole and list(split["iqm_raw"]["jcpl"]) == list(metrics.SUBSETS)
+    seeds = {l: metrics.normalise(metrics.seed_matrix(r), rand, default) for l, r in returns.items()}
+    assert split["iqm_seed"] == metrics.iqm_intervals(seeds, subsets, reps=100, resample="agents")

@@ -267,6 +267,29 @@ def test_measures_in_a_pool_of_processes_are_those_of_one_process(grid, tmp_path
                                       matplotlib.image.imread(str(grid / "pendulum" / "figures" / f"{name}.png")))
 
 
+def test_the_summary_holds_the_performance_profiles_and_an_older_summary_draws_the_same_figure(grid, tmp_path):
+    """The profiles' bootstrap runs beside the IQM ones and its curves go into summary.json; the
+    figure drawn from them is the one a summary without them (written before) computes afresh."""
+    import shutil
+
+    from jcpl_jax import report
+
+    summary = json.loads((grid / "pendulum" / "summary.json").read_text())
+    profile = summary["performance_profile"]
+    assert profile["taus"] == report.PROFILE_TAUS.tolist() and set(profile["labels"]) == set(summary["iqm_raw"])
+    for curve in profile["labels"].values():
+        fraction, low, high = (np.asarray(curve[k]) for k in ("fraction", "low", "high"))
+        assert fraction.shape == (41,) and np.all((low <= fraction) & (fraction <= high))
+        assert np.all(np.diff(fraction) <= 0)  # a profile falls with tau
+    env = tmp_path / "pendulum"
+    shutil.copytree(grid / "pendulum", env)
+    del summary["performance_profile"]
+    (env / "summary.json").write_text(json.dumps(summary))
+    assert str(env / "figures" / "profiles.png") in report.make_figures(str(env), names=["profiles"])
+    np.testing.assert_array_equal(matplotlib.image.imread(str(env / "figures" / "profiles.png")),
+                                  matplotlib.image.imread(str(grid / "pendulum" / "figures" / "profiles.png")))
+
+
 def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypatch, capsys):
     env = grid / "pendulum"
     out = _run_script("score_run.py", [str(env / "train"), "--references", str(env), "--reps", "200"],
