@@ -306,7 +306,7 @@ def make_update(agent: AgentDef) -> Callable:
     step = functools.partial(_step, opts)
     gated_step = functools.partial(_gated_step, opts)
 
-    def actor_steps(state: AgentState, batch, lists, valid, method, key, shared):
+    def actor_steps(method: Method, state: AgentState, batch, lists, valid, key, shared):
         # When the actor loss cannot train the encoder, every actor step acts on the latent the
         # critic loss computed (before this update's encoder steps): the authors' code forms the
         # augmented observation once per batch, and the encoder runs once instead of three times.
@@ -331,7 +331,7 @@ def make_update(agent: AgentDef) -> Callable:
         state, (actor_l, alpha_l, entropy) = jax.lax.scan(one, state, jax.random.split(key, freq))
         return state, (jnp.mean(actor_l), jnp.mean(alpha_l), entropy[-1], jnp.float32(freq))
 
-    def no_actor_steps(state: AgentState, batch, lists, valid, method, key, shared):
+    def no_actor_steps(method: Method, state: AgentState, *_):
         zero = jnp.zeros(())
         return state, (zero, zero, zero, zero)
 
@@ -356,16 +356,15 @@ def make_update(agent: AgentDef) -> Callable:
                                             params.encoder, g_enc)
             params = params.replace(predictor=predictor, encoder=encoder)
 
-        operands = (AgentState(params, opt_state), batch, lists, valid, method, k_actor, shared)
+        # the method is bound, not an operand: a cond's operands become traced values in its
+        # branches, which would turn a specialised method's static flags into data and trace the
+        # steps it never needs (the encoder in every actor step of hidden and jcpl)
+        without, with_ = (functools.partial(f, method) for f in (no_actor_steps, actor_steps))
+        operands = (AgentState(params, opt_state), batch, lists, valid, k_actor, shared)
         if isinstance(actor_step, bool):
-            state, (a_loss, alpha_loss, entropy, n_actor) = (actor_steps if actor_step else no_actor_steps)(*operands)
+            state, (a_loss, alpha_loss, entropy, n_actor) = (with_ if actor_step else without)(*operands)
         else:
-            # the method is closed over, not an operand: a cond's operands become traced values in
-            # its branches, which would turn a specialised method's static flags into data and trace
-            # the steps it never needs (the encoder in every actor step of hidden and jcpl)
-            branch = lambda steps: lambda state, *rest: steps(state, *rest[:3], method, *rest[3:])
-            state, (a_loss, alpha_loss, entropy, n_actor) = jax.lax.cond(
-                actor_step, branch(actor_steps), branch(no_actor_steps), *operands[:4], *operands[5:])
+            state, (a_loss, alpha_loss, entropy, n_actor) = jax.lax.cond(actor_step, with_, without, *operands)
 
         params = state.params
         target = optax.incremental_update(params.critic, params.critic_target, agent.sac.tau)
