@@ -1,5 +1,5 @@
 """The paper's measures: normalised scores, IQM with stratified-bootstrap CIs and performance
-profiles (rliable), learning curves and their area (Table 1).
+profiles (rliable's numbers, computed here vectorised), learning curves and their area (Table 1).
 
 Zero-shot scores arrive as returns [seeds, contexts, episodes]. For rliable a method's scores are
 a matrix [N, C]: N = seeds x episodes "runs" (200 in the paper) per task, the tasks being eval
@@ -112,14 +112,13 @@ def iqm_intervals(score_dict: dict[str, np.ndarray], subsets: dict[str, np.ndarr
     resample: "runs", rliable's stratified bootstrap (each context's N runs redrawn on their own:
     the paper's protocol, right where a context's runs are independent of the other contexts');
     "agents", whole rows redrawn (arch's IID bootstrap): a row is one trained agent's scores on
-    every context, which are not independent (see the module docstring).
+    every context, which are not independent (see the module docstring). Each subset's bootstrap
+    is seeded by `seed` alone. The numbers are rliable's and arch's, bit for bit (`_stratified`).
     """
-    from rliable import library as rly
-
     if resample not in RESAMPLING:
         raise ValueError(f"unknown resampling {resample!r}; valid: {', '.join(RESAMPLING)}")
     out: dict[str, dict[str, tuple[float, float, float]]] = {m: {} for m in score_dict}
-    aggregate = lambda x: np.array([iqm(x)])
+    statistic = lambda x: _iqm_rows(x)[:, None]
     for name, mask in subsets.items():
         sub = {}
         for method, scores in score_dict.items():
@@ -129,12 +128,11 @@ def iqm_intervals(score_dict: dict[str, np.ndarray], subsets: dict[str, np.ndarr
         if not sub:
             continue
         if resample == "runs":
-            points, cis = _seeded(seed, rly.get_interval_estimates, sub, aggregate, reps=reps)
+            cis = _stratified(sub, statistic, reps, seed)
         else:
-            points = {m: aggregate(x) for m, x in sub.items()}
-            cis = {m: _agent_interval(x, aggregate, reps, seed) for m, x in sub.items()}
-        for method in sub:
-            out[method][name] = (float(points[method][0]), float(cis[method][0, 0]), float(cis[method][1, 0]))
+            cis = {m: _agent_interval(x, statistic, reps, seed) for m, x in sub.items()}
+        for method, x in sub.items():
+            out[method][name] = (iqm(x), float(cis[method][0, 0]), float(cis[method][1, 0]))
     return out
 
 
@@ -142,42 +140,78 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, re
                          seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Score distributions: fraction of scores > tau, with 95% stratified-bootstrap bands.
 
-    The same function as rliable's `create_performance_profile`, computed through
-    `get_interval_estimates` so that the bootstrap can be seeded. Returns (profiles [T], bands [2, T]).
+    The same function as rliable's `create_performance_profile`, with the bands of its
+    `get_interval_estimates` seeded by `seed` (bit for bit). Returns (profiles [T], bands [2, T]).
     """
-    from rliable import library as rly
-
     taus = np.asarray(taus, np.float64)
     finite = {m: s[:, np.all(np.isfinite(s), 0)] for m, s in score_dict.items()}
-    profile = lambda scores: np.mean(scores[..., None] > taus, axis=tuple(range(scores.ndim)))
-    return _seeded(seed, rly.get_interval_estimates, finite, profile, reps=reps)
+    profiles = {m: np.mean(s[..., None] > taus, axis=(0, 1)) for m, s in finite.items()}
+    bands = _stratified(finite, lambda x: _fractions_above(x, taus), reps, seed)
+    return profiles, bands
 
 
-def _agent_interval(scores: np.ndarray, aggregate, reps: int, seed: int) -> np.ndarray:
-    """[2, 1] 95% percentile CI of `aggregate` over bootstrap draws of whole rows of `scores` [N, C]."""
-    from arch.bootstrap import IIDBootstrap
+# ---- the bootstraps, vectorised over replications ----------------------------------------------
+# rliable 1.2.0 and arch call the statistic once per replication in Python: 2000 calls per method
+# and subset were ~half of an env's measures (Ant, one process: the IQM bootstraps 16 s, the
+# profiles' 11 s of 56 s). Here every replication's draws come from the same generator calls in
+# the same order (a generator's draws for r replications at once are those of r calls one by
+# one), the statistic runs on all of them as one array, and the percentiles are arch's: the
+# intervals are the libraries' to the bit (tests compare them).
 
-    return IIDBootstrap(scores, seed=np.random.default_rng(seed)).conf_int(
-        aggregate, reps=reps, method="percentile", size=0.95)
+_BLOCK = 1 << 23  # resampled values per block of replications (64 MB of float64), whatever N is
 
 
-def _seeded(seed: int, fn, *args, **kwargs):
-    """Calls an rliable bootstrap reproducibly.
+def _iqm_rows(x: np.ndarray) -> np.ndarray:
+    """[R, ...] -> [R]: `iqm` of each replication (the same partition and mean per row)."""
+    a = x.reshape(len(x), -1)
+    low = int(0.25 * a.shape[1])
+    return np.mean(np.partition(a, (low, a.shape[1] - low - 1), axis=1)[:, low:a.shape[1] - low], axis=1)
 
-    rliable 1.2.0's `StratifiedBootstrap.update_indices` draws from the global `np.random`,
-    ignoring the `random_state` it is given, so the global generator is seeded for the call and
-    restored after it. arch's FutureWarning about RandomState is silenced.
-    """
-    import warnings
 
-    saved = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
-            return fn(*args, random_state=np.random.RandomState(seed), **kwargs)
-    finally:
-        np.random.set_state(saved)
+def _fractions_above(x: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """[R, ...] -> [R, T]: the fraction of each replication's scores above each tau, counted in its
+    sorted scores (the same count, so the same float, as the mean of `x > tau`; 9x faster for
+    Ant's 41 taus than comparing every score with every tau)."""
+    a = np.sort(x.reshape(len(x), -1), axis=1)
+    n = a.shape[1]
+    return np.array([n - np.searchsorted(row, taus, side="right") for row in a]) / n
+
+
+def _percentile_interval(results: np.ndarray) -> np.ndarray:
+    """[reps, K] replications -> [2, K]: arch's 95% percentile interval (its alpha, its calls)."""
+    alpha = (1.0 - 0.95) / 2
+    q = [100 * alpha, 100 * (1.0 - alpha)]
+    return np.array([np.percentile(results[:, i], q) for i in range(results.shape[1])]).T
+
+
+def _replicate(statistic, draw, reps: int, per_rep: int) -> np.ndarray:
+    """[reps, K] of `statistic` over `draw(r)` (r replications' resamples), r bounded by _BLOCK."""
+    step = max(1, _BLOCK // max(per_rep, 1))
+    return np.concatenate([statistic(draw(min(step, reps - start))) for start in range(0, reps, step)])
+
+
+def _stratified(score_dict: dict[str, np.ndarray], statistic, reps: int, seed: int) -> dict:
+    """rliable's `get_interval_estimates` (percentile, 95%) with the global NumPy generator seeded
+    by `seed` for the call, as `np.random.RandomState(seed)`: each method in turn draws, per
+    replication, an [N, C] index of runs from its context's own N (`StratifiedBootstrap`).
+    statistic: [R, N, C] -> [R, K]."""
+    state = np.random.RandomState(seed)
+    out = {}
+    for method, scores in score_dict.items():
+        n, c = scores.shape
+        columns = np.arange(c)
+        draw = lambda r: scores[state.choice(n, (r, n, c), replace=True), columns]
+        out[method] = _percentile_interval(_replicate(statistic, draw, reps, scores.size))
+    return out
+
+
+def _agent_interval(scores: np.ndarray, statistic, reps: int, seed: int) -> np.ndarray:
+    """[2, K] 95% percentile CI of `statistic` ([R, N, C] -> [R, K]) over bootstrap draws of whole
+    rows of `scores` [N, C]: arch's `IIDBootstrap(scores, seed=np.random.default_rng(seed))`."""
+    generator = np.random.default_rng(seed)
+    n = len(scores)
+    draw = lambda r: scores[generator.integers(n, size=(r, n), dtype=np.int64)]
+    return _percentile_interval(_replicate(statistic, draw, reps, scores.size))
 
 LOSS_CURVES = ("critic_loss", "q", "predictor_loss", "alpha")
 ACTOR_CURVES = ("actor_loss", "alpha_loss", "entropy")  # only iterations with actor steps count

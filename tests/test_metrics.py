@@ -14,21 +14,64 @@ def test_iqm_matches_a_trimmed_mean():
 
 
 def test_iqm_is_rliables_aggregate_iqm_bitwise():
-    """`iqm` replaces rliable's `aggregate_iqm` inside the bootstrap for speed: it must return the
-    same float, to the bit, for every shape (odd sizes, ties, 25% cuts that round down) and so give
-    the same intervals as rliable's own function."""
+    """`iqm` and its per-replication form stand in for rliable's `aggregate_iqm` (scipy's
+    trim_mean): the same float, to the bit, for every shape (odd sizes, ties, 25% cuts that round down)."""
     from rliable import metrics as rl_metrics
 
     rng = np.random.default_rng(4)
     for shape in [(1, 1), (3, 1), (7, 3), (10, 11), (200, 10), (13, 5)]:
         for x in (rng.normal(size=shape), rng.integers(0, 3, size=shape).astype(float)):
             assert metrics.iqm(x) == float(rl_metrics.aggregate_iqm(x))
-    x = rng.normal(size=(20, 6))
-    ours = metrics.iqm_intervals({"m": x}, {"all": np.ones(6, bool)}, reps=300, seed=5)["m"]["all"]
-    with pytest.MonkeyPatch.context() as mp:  # the same bootstrap through rliable's own aggregate
-        mp.setattr(metrics, "iqm", lambda s: float(rl_metrics.aggregate_iqm(s)))
-        theirs = metrics.iqm_intervals({"m": x}, {"all": np.ones(6, bool)}, reps=300, seed=5)["m"]["all"]
-    assert ours == theirs
+            rows = np.stack([x, x[::-1], x * 2.0])
+            assert metrics._iqm_rows(rows).tolist() == [float(rl_metrics.aggregate_iqm(r)) for r in rows]
+
+
+def _rliable(score_dict, statistic, reps, seed):
+    """rliable's own stratified bootstrap, seeded as the paper's code would (its draws use the global generator)."""
+    import warnings
+
+    from rliable import library as rly
+
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning)
+            return rly.get_interval_estimates(score_dict, statistic, reps=reps)
+    finally:
+        np.random.set_state(saved)
+
+
+@pytest.mark.parametrize("shape", [(200, 11), (6, 3), (7, 1), (31, 4)])
+def test_the_vectorised_bootstraps_are_rliables_and_archs_to_the_bit(shape, monkeypatch):
+    """The intervals and profiles come from one array of replications, not 2000 Python calls: they
+    must be rliable's `get_interval_estimates` (stratified) and arch's `IIDBootstrap` (agents),
+    bit for bit, whatever the shape, and the same when the replications come in many blocks."""
+    from arch.bootstrap import IIDBootstrap
+    from rliable import metrics as rl_metrics
+
+    rng = np.random.default_rng(shape[0])
+    taus = np.linspace(-0.5, 1.5, 41)
+    scores = {m: rng.normal(size=shape) + i for i, m in enumerate(("hidden", "jcpl", "default"))}
+    scores["ties"] = rng.choice(taus[::4], size=shape)  # scores equal to taus and to each other
+    every = {"all": np.ones(shape[1], bool)}
+    aggregate = lambda x: np.array([rl_metrics.aggregate_iqm(x)])
+    points, cis = _rliable(scores, aggregate, 300, 7)
+    ours = metrics.iqm_intervals(scores, every, reps=300, seed=7)
+    assert {m: ours[m]["all"] for m in scores} == {m: (float(points[m][0]), *map(float, cis[m][:, 0])) for m in scores}
+    profile = lambda x: np.mean(x[..., None] > taus, axis=tuple(range(x.ndim)))
+    curves, bands = _rliable(scores, profile, 200, 3)
+    our_curves, our_bands = metrics.performance_profiles(scores, taus, reps=200, seed=3)
+    for m in scores:
+        assert np.array_equal(our_curves[m], curves[m]) and np.array_equal(our_bands[m], bands[m])
+    agents = metrics.iqm_intervals(scores, every, reps=300, seed=2, resample="agents")
+    for m, x in scores.items():
+        theirs = IIDBootstrap(x, seed=np.random.default_rng(2)).conf_int(aggregate, reps=300, method="percentile", size=0.95)
+        assert agents[m]["all"][1:] == (float(theirs[0, 0]), float(theirs[1, 0]))
+    monkeypatch.setattr(metrics, "_BLOCK", 3 * shape[0] * shape[1])  # three replications per block
+    assert metrics.iqm_intervals(scores, every, reps=300, seed=7) == ours
+    assert metrics.iqm_intervals(scores, every, reps=300, seed=2, resample="agents") == agents
+    assert all(np.array_equal(b, our_bands[m]) for m, b in metrics.performance_profiles(scores, taus, reps=200, seed=3)[1].items())
 
 
 def test_ci_contains_the_point_estimate_and_subsets_are_respected():
