@@ -152,8 +152,8 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, re
 
 # ---- the bootstraps, vectorised over replications ----------------------------------------------
 # rliable 1.2.0 and arch call the statistic once per replication in Python: 2000 calls per method
-# and subset were ~half of an env's measures (Ant, one process: the IQM bootstraps 16 s, the
-# profiles' 11 s of 56 s). Here every replication's draws come from the same generator calls in
+# and subset (Ant on the 2-core CPU: its four IQM measures 9.75 s, its profiles 2.31 s, of 34.7 s of
+# measures in one process; 3.26 s and 0.63 s here). Here every replication's draws come from the same generator calls in
 # the same order (a generator's draws for r replications at once are those of r calls one by
 # one), the statistic runs on all of them as one array, and the percentiles are arch's: the
 # intervals are the libraries' to the bit (tests compare them).
@@ -170,8 +170,8 @@ def _iqm_rows(x: np.ndarray) -> np.ndarray:
 
 def _fractions_above(x: np.ndarray, taus: np.ndarray) -> np.ndarray:
     """[R, ...] -> [R, T]: the fraction of each replication's scores above each tau, counted in its
-    sorted scores (the same count, so the same float, as the mean of `x > tau`; 9x faster for
-    Ant's 41 taus than comparing every score with every tau)."""
+    sorted scores (the same count, so the same float, as the mean of `x > tau`; Ant's profiles
+    in 0.63 s instead of 1.73 s comparing every score with each of the 41 taus)."""
     a = np.sort(x.reshape(len(x), -1), axis=1)
     n = a.shape[1]
     return np.array([n - np.searchsorted(row, taus, side="right") for row in a]) / n
