@@ -92,12 +92,9 @@ def degenerate(random_mean: np.ndarray, default_mean: np.ndarray,
 
 def iqm(scores: np.ndarray) -> float:
     """Interquartile mean of all entries: the value of rliable's `aggregate_iqm` (scipy's
-    `trim_mean(scores, 0.25, axis=None)`: the same partition and mean) for finite scores, without
-    scipy's per-call argument handling, whose ~0.2 ms times 2000 bootstrap reps per method and
-    subset was most of an env's measures."""
-    a = np.ravel(np.asarray(scores, np.float64))
-    low = int(0.25 * a.size)
-    return float(np.mean(np.partition(a, (low, a.size - low - 1))[low:a.size - low]))
+    `trim_mean(scores, 0.25, axis=None)`: the same partition and mean) for finite scores: one
+    replication of `_iqm_rows`."""
+    return float(_iqm_rows(np.asarray(scores, np.float64).reshape(1, -1))[0])
 
 
 RESAMPLING = ("runs", "agents")
@@ -145,18 +142,18 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, re
     """
     taus = np.asarray(taus, np.float64)
     finite = {m: s[:, np.all(np.isfinite(s), 0)] for m, s in score_dict.items()}
-    profiles = {m: np.mean(s[..., None] > taus, axis=(0, 1)) for m, s in finite.items()}
+    profiles = {m: _fractions_above(s[None], taus)[0] for m, s in finite.items()}
     bands = _stratified(finite, lambda x: _fractions_above(x, taus), reps, seed)
     return profiles, bands
 
 
 # ---- the bootstraps, vectorised over replications ----------------------------------------------
 # rliable 1.2.0 and arch call the statistic once per replication in Python: 2000 calls per method
-# and subset (Ant on the 2-core CPU: its four IQM measures 9.75 s, its profiles 2.31 s, of 34.7 s of
-# measures in one process; 3.26 s and 0.63 s here). Here every replication's draws come from the same generator calls in
-# the same order (a generator's draws for r replications at once are those of r calls one by
-# one), the statistic runs on all of them as one array, and the percentiles are arch's: the
-# intervals are the libraries' to the bit (tests compare them).
+# and subset (Ant on the 2-core CPU: its four IQM measures 9.75 s, its profiles 2.31 s, of 34.7 s
+# of measures in one process; 3.26 s and 0.63 s here). Here every replication's draws come from
+# the same generator calls in the same order (a generator's draws for r replications at once are
+# those of r calls one by one), the statistic runs on all of them as one array, and the
+# percentiles are arch's: the intervals are the libraries' to the bit (tests compare them).
 
 _BLOCK = 1 << 23  # resampled values per block of replications (64 MB of float64), whatever N is
 

@@ -105,9 +105,9 @@ def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.n
 
 def _submit_iqm_measures(pool, returns, rand, default, subsets, reps, min_span_fraction) -> dict:
     """`iqm_measures`' four bootstraps, one future of `pool` per measure and subset (each seeds its
-    own draws: the same numbers in any process and split; Ant's normalised IQM over every subset
-    was ~40% of its measures' critical path in one piece); `pool` None: computed here, as done
-    futures. Returns measure -> [futures], `_gather`ed into label -> subset -> (point, low, high)."""
+    own draws: the same numbers in any process and however split; the pieces spread over the pool
+    instead of one measure's three subsets waiting in one process); `pool` None: computed here, as
+    done futures. Returns measure -> [futures], `_gather`ed into label -> subset -> (point, low, high)."""
     norm = lambda m: metrics.normalise(m, rand, default, min_span_fraction)
     runs = {l: metrics.score_matrix(r) for l, r in returns.items()}
     seeds = {l: metrics.seed_matrix(r) for l, r in returns.items()}
