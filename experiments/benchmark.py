@@ -16,7 +16,9 @@ Measures, each after a warm-up call (compile time reported apart):
 6. with --peer rejax: rejax's SAC (an optional dependency: rejax 0.1.3, gymnax 0.0.9, distrax and a
    tensorflow-probability that imports under this JAX) on MJX Ant at the paper's budget (one env,
    UTD 1, no evaluation), vmapped over S seeds, beside our `hidden` sweep of the same budget:
-   compile seconds, run seconds, agent env-steps per second, wall time including compilation.
+   compile seconds, run seconds, agent env-steps per second, wall time including compilation;
+   each measurement in a fresh process of its own (after the backend's start), so that neither
+   side gets the other's first compile in the process for free.
 Prints one table and writes JSON.
 """
 
@@ -26,6 +28,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 
@@ -277,6 +280,22 @@ def ours_hidden(seeds: int, steps: int, learning_starts: int) -> dict:
             "env_steps_per_s": seeds * steps / run_s, "wall_s": wall}
 
 
+PEERS = {"ours": ours_hidden, "rejax": peer_rejax}
+
+
+def _peer_fresh(who: str, seeds: int, steps: int, learning_starts: int) -> dict:
+    """One peer measurement in a process of its own, so that neither side inherits the other's
+    first compile in the process (XLA's and the GPU's one-time set-up; on 2026-12-22 our S = 50
+    sweep took 70.4 s first in a process and 59.5 s third) nor its jit caches."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--peer-one", who, "--peer-seeds", str(seeds),
+           "--peer-steps", str(steps), "--peer-learning-starts", str(learning_starts)]
+    done = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
+    lines = done.stdout.strip().splitlines()
+    if done.returncode != 0 or not lines:
+        raise RuntimeError(f"the {who} measurement at S = {seeds} failed (exit {done.returncode}); its output is above")
+    return json.loads(lines[-1])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="pendulum")
@@ -293,6 +312,8 @@ def main(argv=None) -> int:
     p.add_argument("--peer-seeds", nargs="+", type=int, default=[1, 10, 50])
     p.add_argument("--peer-steps", type=int, default=30_000, help="env steps per run of the peer comparison")
     p.add_argument("--peer-learning-starts", type=int, default=5000)
+    p.add_argument("--peer-one", choices=sorted(PEERS), default=None,
+                   help="internal: one peer measurement at the one --peer-seeds, printed as a JSON line")
     p.add_argument("--skip-sac", action="store_true", help="only the peer comparison")
     p.add_argument("--per-update-cond", action="store_true",
                    help="the programs' updates each with a lax.cond around the actor steps (the layout before "
@@ -300,6 +321,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="JSON file of every number")
     args = p.parse_args(argv)
     programs.GROUPED_UPDATES = not args.per_update_cond
+    if args.peer_one:  # `_peer_fresh`'s process
+        jax.devices()  # the backend's start is no part of either side's wall time
+        print(json.dumps(PEERS[args.peer_one](args.peer_seeds[0], args.peer_steps, args.peer_learning_starts)))
+        return 0
     config = RunConfig(env=args.env, log_every=args.chunk_steps)
     device = jax.devices()[0]
     info = {"device": getattr(device, "device_kind", str(device)), "backend": jax.default_backend(),
@@ -320,8 +345,8 @@ def main(argv=None) -> int:
                   "pip install rejax==0.1.3 gymnax==0.0.9", flush=True)
         else:
             for s in args.peer_seeds:
-                for fn in (ours_hidden, peer_rejax):
-                    r = fn(s, args.peer_steps, args.peer_learning_starts)
+                for who in PEERS:
+                    r = _peer_fresh(who, s, args.peer_steps, args.peer_learning_starts)
                     peers.append(r)
                     print(f"peer {r['who']:<16s} S={s:<3d} compile {r['compile_s']:7.1f} s  run {r['run_s']:7.1f} s  "
                           f"{r['env_steps_per_s']:10.0f} env-steps/s  wall {r['wall_s']:7.1f} s", flush=True)

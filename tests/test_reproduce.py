@@ -523,3 +523,30 @@ def test_the_rejax_peer_is_skipped_by_name_when_absent_and_timed_from_its_set_up
     r = benchmark.peer_rejax(2, 100, 10)
     assert r["who"] == "rejax SAC" and r["seeds"] == 2
     assert r["wall_s"] >= r["compile_s"] + r["run_s"] + 0.3
+
+
+def test_each_peer_measurement_runs_in_a_fresh_process_and_a_failed_one_is_named(monkeypatch, tmp_path):
+    """`_peer_fresh` times one side in a child process (a stub rejax on its path, whose `SAC.create`
+    records the child's pid): the result comes back from the child, and a child that fails raises
+    an error naming the side and S."""
+    benchmark = _experiment("benchmark")
+    (tmp_path / "rejax").mkdir()
+    (tmp_path / "rejax" / "__init__.py").write_text(
+        "import os, types, jax.numpy as jnp\n"
+        f"PIDS = {str(tmp_path / 'pids')!r}\n"
+        "class Algo:\n"
+        "    def replace(self, **_): return self\n"
+        "    def train(self, key): return jnp.sum(key.astype(jnp.float32))\n"
+        "def create(**kw):\n"
+        "    if kw['total_timesteps'] == 13: raise SystemExit(3)\n"
+        "    open(PIDS, 'a').write(f'{os.getpid()}\\n'); return Algo()\n"
+        "SAC = types.SimpleNamespace(create=create)\n")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    r = benchmark._peer_fresh("rejax", 3, 100, 10)
+    assert r["who"] == "rejax SAC" and r["seeds"] == 3 and r["env_steps_per_s"] > 0
+    assert r["wall_s"] >= r["compile_s"] + r["run_s"]
+    pids = (tmp_path / "pids").read_text().split()
+    assert len(pids) == 1 and int(pids[0]) != os.getpid()
+    with pytest.raises(RuntimeError, match="the rejax measurement at S = 2 failed"):
+        benchmark._peer_fresh("rejax", 2, 13, 10)
