@@ -15,12 +15,12 @@ variables, the devices and the host CPU's features. Anything else that changed a
 make a stale entry wrong, so the key errs towards misses. Entries are pickles (the executable's
 bytes and its argument/result trees): the cache folder must be as trusted as the code.
 
-Only an executable this process compiled is stored: one that JAX's cache gave back serializes
-without all of its code on the CPU (JAX 0.10, 2026-12-22: its next load failed at dispatch,
+On the CPU only an executable this process compiled is stored: one that JAX's cache gave back
+serializes without all of its code there (JAX 0.10, 2026-12-22: its next load failed at dispatch,
 "Function divide_sqrt_fusion.1 not found"), so a program JAX's cache holds is stored the first time
-a process really compiles it. (While JAX's cache keeps a program whose key here changed, e.g. after
-an edit of jcpl_jax that left its HLO alone, that is never: `experiments/serialize_check.py` asks
-whether a GPU backend serializes such an executable whole, which would let it be stored there.)
+a process really compiles it, which after an edit of jcpl_jax that left its HLO alone is never.
+On GPUs such an executable serializes whole (`experiments/serialize_check.py`, one H100 with JAX
+0.11.2, 2026-12-23) and is stored too: after an upgrade the program cache fills again from JAX's.
 
 Off unless `enable`d (the commands do it beside JAX's cache, in <compile cache>/programs, and
 `--no-compile-cache` turns both off). In a job of several processes each process keeps entries of
@@ -48,6 +48,8 @@ SUBDIR = "programs"
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "chex", "brax", "mujoco", "mujoco-mjx", "numpy", "ml_dtypes")
 _STATE = {"dir": None}
 _THREAD = threading.local()  # .jax_cache_hit: JAX's cache served a compile of this thread
+# platforms whose executables serialize whole even when JAX's cache served them (see above)
+SERVED_SERIALIZE_WHOLE = frozenset({"gpu", "cuda"})  # a CUDA device's platform is "gpu", its client's "cuda"
 
 
 def _on_event(event: str, **_) -> None:
@@ -178,14 +180,14 @@ def exists(k: str) -> bool:
 
 def get(k: str, build, devices):
     """The program of entry `k`: loaded if the cache holds it, else `build()` -> (compiled, info),
-    stored unless JAX's cache served its compile. `devices`: those it runs on, in the order it
-    was compiled for."""
+    stored unless JAX's cache served its compile on a platform where that serializes incompletely.
+    `devices`: those it runs on, in the order it was compiled for."""
     hit = load(k, devices)
     if hit is not None:
         return hit[0]
     _THREAD.jax_cache_hit = False
     compiled, info = build()
-    if not _THREAD.jax_cache_hit:
+    if not _THREAD.jax_cache_hit or list(devices)[0].platform in SERVED_SERIALIZE_WHOLE:
         store(k, compiled, info)
     return compiled
 

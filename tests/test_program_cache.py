@@ -1,6 +1,7 @@
 """The program cache (`jcpl_jax.program_cache`): a second sweep of the same shape neither traces nor
 lowers its programs and gives the same bits; what a program is made of is in its key; a damaged
-entry is deleted and the program built afresh; an executable JAX's own cache served is never stored."""
+entry is deleted and the program built afresh; an executable JAX's own cache served is stored only
+on platforms where it serializes whole (GPUs), not on the CPU."""
 
 import dataclasses
 import os
@@ -107,14 +108,18 @@ def test_an_mjx_state_has_the_same_key_in_every_process_and_its_static_arrays_ar
     assert same == program_cache._stable(_NumPyArrayHashWrapper(np.array([0, 1], np.int32))) and same != other
 
 
-def test_an_executable_jax_s_cache_served_is_not_stored_and_each_process_has_its_own_entries(cache, monkeypatch):
+def test_an_executable_jax_s_cache_served_is_stored_only_where_it_serializes_whole_and_each_process_has_its_own_entries(cache, monkeypatch):
     compiled = jax.jit(lambda x: x * 2).lower(np.float32(1)).compile()
 
     def served_by_jax_cache():
         jax.monitoring.record_event("/jax/compilation_cache/cache_hits")
         return compiled, None
     assert program_cache.get("k1", served_by_jax_cache, jax.devices()[:1]) is compiled
-    assert not program_cache.exists("k1")
+    assert not program_cache.exists("k1")  # on the CPU
+    monkeypatch.setattr(program_cache, "SERVED_SERIALIZE_WHOLE", frozenset({jax.devices()[0].platform}))
+    assert program_cache.get("k3", served_by_jax_cache, jax.devices()[:1]) is compiled
+    assert program_cache.exists("k3")  # on a platform that serializes it whole (GPUs)
+    monkeypatch.undo()
     assert program_cache.get("k2", lambda: (compiled, None), jax.devices()[:1]) is compiled
     assert program_cache.exists("k2")
     loaded = program_cache.get("k2", lambda: pytest.fail("compiled again"), jax.devices()[:1])
