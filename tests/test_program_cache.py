@@ -108,7 +108,7 @@ def test_an_mjx_state_has_the_same_key_in_every_process_and_its_static_arrays_ar
     assert same == program_cache._stable(_NumPyArrayHashWrapper(np.array([0, 1], np.int32))) and same != other
 
 
-def test_an_executable_jax_s_cache_served_is_stored_only_where_it_serializes_whole_and_each_process_has_its_own_entries(cache, monkeypatch):
+def test_a_served_executable_is_stored_only_where_it_loads_whole_and_each_process_keeps_its_own(cache, monkeypatch):
     compiled = jax.jit(lambda x: x * 2).lower(np.float32(1)).compile()
 
     def served_by_jax_cache():
