@@ -191,17 +191,29 @@ def evaluate_sweep(source, episodes: int = 20, random_seeds: Sequence[int] = ())
     """Zero-shot evaluation on C_eval of `source`: a `SweepResult` of `train_sweep`, or a run
     folder (its latest checkpoint). Returns an `evaluation.Evaluation` (and the random reference's,
     with `random_seeds`)."""
+    trainer, sweep, state = _trained(source)
+    return evaluation.evaluate_sweep(trainer, state, sweep, episodes, random_seeds)
+
+
+def evaluate_interventions(source, episodes: int = 20):
+    """`evaluate_sweep` and the latent interventions of `source` (a `SweepResult` or a run folder):
+    (the Evaluation, condition -> Evaluation with the latent held, `evaluation.INTERVENTIONS`)."""
+    trainer, sweep, state = _trained(source)
+    inferred = evaluation.evaluate_sweep(trainer, state, sweep, episodes)
+    return inferred, evaluation.evaluate_interventions(trainer, state, sweep, episodes, inferred)
+
+
+def _trained(source):
+    """(trainer, sweep, final state) of a `SweepResult` or a run folder (its latest checkpoint)."""
     if isinstance(source, (str, os.PathLike)):
         trainer, sweep, _ = sweep_lib.load_run(str(source))
-        state = sweep_lib.restore_state(trainer, sweep, str(source))
-    else:
-        trainer, sweep, state = source.trainer, source.sweep, source.state
-    return evaluation.evaluate_sweep(trainer, state, sweep, episodes, random_seeds)
+        return trainer, sweep, sweep_lib.restore_state(trainer, sweep, str(source))
+    return source.trainer, source.sweep, source.state
 
 
 def reproduce_grid(envs: Sequence[str], out: str, seeds: int = 10, episodes: int = 20,
               methods: Sequence[str] = ("hidden", "explicit", "predictive", "jcpl", "default"),
-              reps: int = 2000, workers: int | None = 0, **config) -> list[dict]:
+              reps: int = 2000, workers: int | None = 0, interventions: bool = True, **config) -> list[dict]:
     """The paper's grid (`python -m jcpl_jax.reproduce`) from Python: every method x seed of each env,
     references, measures, tables and figures into `out`; returns each env's summary. `config`:
     RunConfig fields shared by every env (steps=..., sac=SACConfig(...))."""
@@ -211,7 +223,7 @@ def reproduce_grid(envs: Sequence[str], out: str, seeds: int = 10, episodes: int
     for c in configs.values():
         validate(c)
     settings = grid.GridSettings(out=out, labels=tuple(methods), seeds=seeds, episodes=episodes, reps=reps,
-                                 workers=workers)
+                                 workers=workers, interventions=interventions)
     os.makedirs(out, exist_ok=True)
     with _guard() as g:
         summaries, timings = grid.run_grid(configs, settings, g)

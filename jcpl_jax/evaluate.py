@@ -11,7 +11,8 @@ import os
 import sys
 from typing import Sequence
 
-from jcpl_jax import api, cli, envs, guard, parallel, results
+from jcpl_jax import api, cli, envs, guard, parallel, report, results
+from jcpl_jax import interventions as interventions_lib
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser
 from jcpl_jax.evaluation import evaluate_random, write_scores
@@ -24,6 +25,9 @@ def _parser() -> argparse.ArgumentParser:
                       description="Zero-shot evaluation (Algorithm 2) of a trained run, or the random reference.")
     p.add_argument("run_dir", nargs="?", help="a run folder written by `python -m jcpl_jax.train`")
     p.add_argument("--episodes", type=int, default=20, help="episodes per eval context (default: %(default)s)")
+    p.add_argument("--interventions", action="store_true",
+                   help="also evaluate each run with its latent held at its own, the mirrored context's and its "
+                        "mean latent (does the policy use what the latent carries?)")
     p.add_argument("--random", action="store_true", help="evaluate the uniform random policy (the `random` reference)")
     p.add_argument("--env", default=None, help="environment, with --random")
     p.add_argument("--seeds", type=int, default=10, help="seeds of the random reference (default: %(default)s)")
@@ -82,18 +86,25 @@ def _main(argv: Sequence[str] | None) -> int:
                              f"{results.describe_status(args.run_dir)}); resume it with: "
                              f"python -m jcpl_jax.train --resume {args.run_dir}")
         guard.set_phase("evaluation")
-        evaluation = api.evaluate_sweep(args.run_dir, args.episodes)
+        if args.interventions:
+            evaluation, held = api.evaluate_interventions(args.run_dir, args.episodes)
+        else:
+            evaluation, held = api.evaluate_sweep(args.run_dir, args.episodes), None
     except (FileNotFoundError, ValueError) as err:
         parser.error(str(err))
     guard.set_phase("writing files")
     labels, seeds = sweep_lib.read_run(args.run_dir)[1:]
     try:
         write_scores(args.run_dir, config.env, evaluation, labels, seeds, args.episodes, config.steps,
-                     config.ant_mass)
+                     config.ant_mass, interventions=held)
+        measured = report.run_interventions(args.run_dir) if held is not None and parallel.is_writer() else None
     except OSError as err:
         parser.exit(1, f"{parser.prog}: error: cannot write scores into {args.run_dir}: {err.strerror or err}\n")
     if parallel.is_writer():
         print(f"scores written to {os.path.join(args.run_dir, 'scores.npz')}", file=sys.stderr)
+    if measured is not None:
+        print(interventions_lib.table([{"env": config.env, "interventions": measured}])
+              or f"no run of {args.run_dir} has a latent: nothing to intervene on")
     return 0
 
 

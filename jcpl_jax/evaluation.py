@@ -48,21 +48,23 @@ def eval_keys(seeds: Sequence[int]) -> jax.Array:
 
 
 def make_episode(env, agent: agent_lib.AgentDef, list_size: int, static_method: Method | None = None,
-                 trace: bool = False, record_states: bool = False):
-    """`episode(params, method, context, key, random) -> (return, length, latent at the end, info means,
-    per-step latents[, latents at every step][, physics])`: one evaluation episode of Algorithm 2 for
-    one run. `record_states` also returns the env's physics before the first step and after every
-    step, stacked (T + 1, ...) (for rendering).
+                 trace: bool = False, record_states: bool = False, hold_latent: bool = False):
+    """`episode(params, method, context, key, random[, held]) -> (return, length, latent at the end,
+    info means, per-step latents[, latents at every step][, physics])`: one evaluation episode of
+    Algorithm 2 for one run. `record_states` also returns the env's physics before the first step
+    and after every step, stacked (T + 1, ...) (for rendering).
 
     `random` (() bool, traced) replaces the policy's action with a uniform one (the `random`
-    reference, as a mode of the same program). Jittable and vmappable.
+    reference, as a mode of the same program). `hold_latent`: the episode takes `held` (latent,)
+    and acts on it from the first step to the last, never inferring one (the interventions of
+    `interventions`). Jittable and vmappable.
     """
     static = None if static_method is None else methods.specialise(static_method)
     T, L = env.episode_length, agent.encoder_cfg.latent_size
 
-    def episode(params: agent_lib.AgentParams, method: Method, context, key, random=False):
+    def episode(params: agent_lib.AgentParams, method: Method, context, key, random=False, held=None):
         method = method if static is None else static
-        uses_latent = not is_off(method.use_latent)
+        uses_latent = not is_off(method.use_latent) and not hold_latent
         k_reset, k_steps = jax.random.split(key)
         state = envs.reset_for_step(env, k_reset, context)
 
@@ -90,15 +92,16 @@ def make_episode(env, agent: agent_lib.AgentDef, list_size: int, static_method: 
             return (nxt, emb, emb_sum, latent, ret, info, alive_after), per_step
 
         zero = jnp.zeros((L,))
+        first = jnp.asarray(held, jnp.float32) if hold_latent else zero
         info = {k: jnp.zeros((), jnp.float32) for k in state.info}
-        carry = (state, jnp.zeros((T, L)), zero, zero, jnp.zeros(()), info, jnp.ones((), bool))
-        carry, (length_inc, acted_on, held, alive, *physics) = jax.lax.scan(
+        carry = (state, jnp.zeros((T, L)), zero, first, jnp.zeros(()), info, jnp.ones((), bool))
+        carry, (length_inc, acted_on, holding, alive, *physics) = jax.lax.scan(
             step, carry, (jnp.arange(T), jax.random.split(k_steps, T)))
         # the latent held when the episode ended (its last alive step)
         length = jnp.sum(length_inc)
         info_mean = {k: v / length for k, v in carry[5].items()}
         steps = jnp.where(alive[:STEP_LATENTS, None], acted_on[:STEP_LATENTS], jnp.nan)  # NaN once it ended
-        out = (carry[4], length, held[length - 1], info_mean, steps) + ((acted_on,) if trace else ())
+        out = (carry[4], length, holding[length - 1], info_mean, steps) + ((acted_on,) if trace else ())
         if record_states:
             out += (jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state.physics, physics[0]),)
         return out
@@ -114,27 +117,31 @@ def episode_key(run_key: jax.Array, context_index, episode, episodes: int) -> ja
 
 def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int,
                    static_method: Method | None = None, trace: bool = False,
-                   runs_axis: RunsAxis | None = None):
-    """`evaluate(params, method, contexts, keys, random) -> Evaluation`, vmapped over runs (and
-    sharded over `runs_axis`'s devices, if given); not jitted (`programs.Trainer` compiles it).
+                   runs_axis: RunsAxis | None = None, hold_latent: bool = False):
+    """`evaluate(params, method, contexts, keys, random[, held]) -> Evaluation`, vmapped over runs
+    (and sharded over `runs_axis`'s devices, if given); not jitted (`programs.Trainer` compiles it).
 
     params / method / keys / random carry a leading runs axis; `contexts` (C,) is shared by all runs.
     `random` (runs,) bool: rows that act uniformly at random (the `random` reference) instead of by
     their policy. `trace` also returns the latent acted on at every step (for tests and plots:
-    memory grows with the episode length).
+    memory grows with the episode length). `hold_latent`: `held` (runs, C, latent) is the latent
+    each run acts on at each context, held for every step of every episode there.
     """
-    episode = make_episode(env, agent, list_size, static_method, trace)
+    episode = make_episode(env, agent, list_size, static_method, trace, hold_latent=hold_latent)
 
-    def per_run(params, method, contexts, key, random):
-        def per_context(i, context):
+    def per_run(params, method, contexts, key, random, held):
+        def per_context(i, context, held_here):
             keys = jax.vmap(lambda e: episode_key(key, i, e, episodes))(jnp.arange(episodes))
-            return jax.vmap(episode, (None, None, None, 0, None))(params, method, context, keys, random)
-        return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts)
+            return jax.vmap(episode, (None, None, None, 0, None, None))(params, method, context, keys, random,
+                                                                        held_here)
+        return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts, held)
 
-    over_runs = (runs_axis or RunsAxis([jax.local_devices()[0]])).map(per_run, (True, True, False, True, True))
+    over_runs = (runs_axis or RunsAxis([jax.local_devices()[0]])).map(per_run, (True, True, False, True, True, True))
 
-    def evaluate(params, method, contexts, keys, random) -> Evaluation:
-        out = over_runs(params, method, contexts, keys, random)
+    def evaluate(params, method, contexts, keys, random, held=None) -> Evaluation:
+        if held is None:  # one zero latent per run and context, unread unless hold_latent
+            held = jnp.zeros(keys.shape[:1] + contexts.shape[:1] + (agent.encoder_cfg.latent_size,), jnp.float32)
+        out = over_runs(params, method, contexts, keys, random, held)
         return Evaluation(out[0], out[1], out[2], out[5] if trace else None, out[3], out[4][:, :, 0])
 
     return evaluate
@@ -187,16 +194,57 @@ def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int, ant_mass
 
 
 def write_scores(out: str, env_name: str, evaluation: Evaluation, labels: Sequence[str],
-                 seeds: Sequence[int], episodes: int, steps: int | None, ant_mass: str = "relative") -> None:
+                 seeds: Sequence[int], episodes: int, steps: int | None, ant_mass: str = "relative",
+                 interventions: dict[str, Evaluation] | None = None) -> None:
     """`scores.npz` (returns per run, context, episode, and the env's per-episode measures such as
-    Ant's `forward_velocity`) and `latents.npz` of one evaluation."""
+    Ant's `forward_velocity`) and `latents.npz` of one evaluation; with `interventions`
+    (`evaluate_interventions`), also `returns_<condition>` (and `<measure>_<condition>`) of each."""
     cs = envs.contexts_of(env_name)
     meta = dict(env=np.array(env_name), contexts=np.asarray(cs.eval, np.float32),
                 interpolation=contexts_lib.interpolation_mask(cs.eval, cs.train),
                 methods=np.array(list(labels)), seeds=np.asarray(seeds), episodes=np.int64(episodes),
                 train_steps=np.int64(-1 if steps is None else steps), ant_mass=np.array(ant_mass))
     info = {k: np.asarray(v) for k, v in evaluation.info.items()}
+    for condition, ev in (interventions or {}).items():
+        info[f"returns_{condition}"] = np.asarray(ev.returns)
+        info.update({f"{k}_{condition}": np.asarray(v) for k, v in ev.info.items()})
     results.write_npz(os.path.join(out, "scores.npz"), returns=np.asarray(evaluation.returns),
                       lengths=np.asarray(evaluation.lengths), **info, **meta)
     results.write_npz(os.path.join(out, "latents.npz"), latents=np.asarray(evaluation.latents),
                       latent_steps=np.asarray(evaluation.latent_steps), **meta)
+
+
+# ---- interventions: does the policy act on a latent that carries the context? -----------------
+INTERVENTIONS = ("own", "swapped", "mean")  # latents held fixed from the first step, beside `inferred`
+
+
+def held_latents(latents: np.ndarray) -> dict[str, np.ndarray]:
+    """The latent each intervention holds, per run and eval context, from the latents at the
+    episodes' ends of an ordinary evaluation (runs, C, episodes, L): `own`, the run's mean latent at
+    that context; `swapped`, its mean latent at the mirrored context (index C - 1 - i: the lightest
+    mass gets the heaviest's latent); `mean`, its mean latent over every eval context.
+    Returns condition -> (runs, C, L)."""
+    own = np.asarray(latents, np.float32).mean(2)
+    mean = np.broadcast_to(own.mean(1, keepdims=True), own.shape)
+    return {"own": own, "swapped": own[:, ::-1], "mean": np.ascontiguousarray(mean)}
+
+
+def evaluate_interventions(trainer, state, sweep, episodes: int, inferred: Evaluation) -> dict[str, Evaluation]:
+    """Every run of a trained sweep on C_eval again, under each of INTERVENTIONS: its latent held
+    at `held_latents(inferred.latents)` from the first step (no inference). The episodes' keys are
+    those of `evaluate_sweep`, so each episode differs from its `inferred` twin by the latent alone
+    (paired differences). Returns condition -> Evaluation (host arrays, padded runs dropped)."""
+    rows = sweep.runs + sweep.padding
+    params, method = state.agent.params, state.method
+    seeds = sweep.seeds + sweep.seeds[-1:] * sweep.padding
+    keys = trainer.runs.put(np.asarray(eval_keys(seeds)))
+    random = trainer.runs.put(np.zeros((rows,), bool))
+    contexts = jnp.asarray(trainer.contexts.eval, jnp.float32)
+    evaluate = trainer.compiled_evaluator(episodes, rows, hold_latent=True)
+    out = {}
+    for condition, held in held_latents(inferred.latents).items():
+        held = np.concatenate([held, np.zeros((sweep.padding,) + held.shape[1:], np.float32)])
+        faults.point("evaluation")
+        ev = trainer.runs.host(evaluate(params, method, contexts, keys, random, trainer.runs.put(held)))
+        out[condition] = jax.tree.map(lambda x: x[:sweep.runs], ev)
+    return out

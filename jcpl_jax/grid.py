@@ -52,6 +52,12 @@ class GridSettings:
     stop_on_divergence: bool = False
     nonfinite_mode: str = "record"  # a run that goes NaN/Inf: recorded, left out of the measures (`nonfinite`)
     workers: int | None = None  # measure processes; None: by the core count (0 on two cores: inline)
+    interventions: bool = True  # evaluate every run again with its latent held (`interventions`)
+    first_seed: int = 0  # seeds first_seed .. first_seed + seeds - 1: a seed group, complete on its own
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.seeds))
 
 
 def same_config(run_dir: str, config: RunConfig, labels: list[str], seeds: list[int]) -> str | None:
@@ -89,7 +95,7 @@ def plan(env: str, config: RunConfig, s: GridSettings) -> EnvJob:
     job = EnvJob(env, config, env_dir, os.path.join(env_dir, "train"))
     status = results.get_status(job.train_dir)
     if status is not None and not s.force:
-        run_seeds = [seed for _ in s.labels for seed in range(s.seeds)]  # labels outermost, as make_sweep
+        run_seeds = [seed for _ in s.labels for seed in s.seed_list]  # labels outermost, as make_sweep
         differs = same_config(job.train_dir, config, _labels(s), run_seeds)
         if differs:
             raise GridError(f"{job.train_dir} was made with another config ({differs}); pass --force to redo it, "
@@ -115,10 +121,11 @@ def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
     if job.trainer is None:
         return job
     with timeline.span(f"{job.env}: prepare"):
-        job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), list(range(s.seeds)), job.trainer)
+        job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), s.seed_list, job.trainer)
         rows = job.sweep.runs + job.sweep.padding
         job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
-                                    eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size))
+                                    eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size),
+                                    interventions=s.interventions)
     return job
 
 
@@ -142,11 +149,13 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         timings[f"{env}: checkpoints"] = t["checkpoint"]
         t0 = t_eval = time.perf_counter()
         g.set_phase("evaluation")
-        seeds = list(range(s.seeds))
+        seeds = s.seed_list
         trained, rand = evaluation.evaluate_sweep(trainer, result.state, sweep, s.episodes, random_seeds=seeds)
+        held = (evaluation.evaluate_interventions(trainer, result.state, sweep, s.episodes, trained)
+                if s.interventions else None)
         g.set_phase("writing files")
         evaluation.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
-                                job.config.ant_mass)
+                                job.config.ant_mass, interventions=held)
         results.add_evaluation(job.train_dir, trained, result.nonfinite_at < 0)
         rand_dir = os.path.join(job.env_dir, "random")
         if parallel.is_writer():

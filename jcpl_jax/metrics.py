@@ -147,6 +147,56 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, re
     return profiles, bands
 
 
+# ---- differences and verdicts: a claim "a beats b" is decided by a CI of IQM(a) - IQM(b) ---------
+
+VERDICTS = ("reproduced", "contradicted", "inconclusive")
+
+
+def iqm_difference(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """IQM(a) - IQM(b) of two methods' per-agent score matrices a [Na, C], b [Nb, C] (the contexts
+    finite in both), with its 95% percentile-bootstrap CI: each method's trained agents redrawn
+    whole and independently of the other's (they are different agents; seed level)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    keep = np.all(np.isfinite(a), 0) & np.all(np.isfinite(b), 0)
+    if not keep.any():
+        raise ValueError("no context is finite for both methods: no difference to compute")
+    a, b = a[:, keep], b[:, keep]
+    generator = np.random.default_rng(seed)
+    ia = generator.integers(len(a), size=(reps, len(a)), dtype=np.int64)
+    ib = generator.integers(len(b), size=(reps, len(b)), dtype=np.int64)
+    diff = _iqm_rows(a[ia]) - _iqm_rows(b[ib])
+    low, high = _percentile_interval(diff[:, None])[:, 0]
+    return iqm(a) - iqm(b), float(low), float(high)
+
+
+def mean_interval(values: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """The mean of per-agent values [N] (NaNs left out) with its 95% percentile-bootstrap CI over
+    agents (for paired differences: each agent's own difference between two conditions)."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    draws = v[np.random.default_rng(seed).integers(v.size, size=(reps, v.size), dtype=np.int64)]
+    low, high = _percentile_interval(draws.mean(1)[:, None])[:, 0]
+    return float(v.mean()), float(low), float(high)
+
+
+def verdict(interval, margin: float | None = None) -> str:
+    """The verdict on a claim from the CI (point, low, high) of its difference, oriented so that
+    the paper's direction is positive. A claim "a beats b": reproduced if the CI excludes 0 above,
+    contradicted if it excludes 0 below, else inconclusive. A claim "a matches b" (`margin`, stated
+    before looking): reproduced if the CI lies inside (-margin, margin), contradicted if it lies
+    wholly outside it, else inconclusive."""
+    _, low, high = interval
+    if not (np.isfinite(low) and np.isfinite(high)):
+        return "inconclusive"
+    if margin is None:
+        return "reproduced" if low > 0 else "contradicted" if high < 0 else "inconclusive"
+    if -margin < low and high < margin:
+        return "reproduced"
+    return "contradicted" if low >= margin or high <= -margin else "inconclusive"
+
+
 # ---- the bootstraps, vectorised over replications ----------------------------------------------
 # rliable 1.2.0 and arch call the statistic once per replication in Python: 2000 calls per method
 # and subset (Ant on the 2-core CPU: its four IQM measures 9.75 s, its profiles 2.31 s, of 34.7 s

@@ -134,6 +134,38 @@ def per_context(values: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndar
     return fig
 
 
+CONDITION_STYLES = {"inferred": ("black", "-"), "own": ("#1f77b4", "--"), "swapped": ("#d62728", "-"),
+                    "mean": ("#7f7f7f", ":")}
+
+
+def interventions(returns: dict[str, dict[str, np.ndarray]], cs: ContextSet, contexts: np.ndarray,
+                  interpolation: np.ndarray):
+    """Return per eval context under each latent condition (condition -> label -> [seeds, C, E]),
+    one panel per method: mean over agents with a 95% CI band. `swapped` below `own` is a policy
+    that acts on what its latent carries."""
+    labels = list(next(iter(returns.values())))
+    fig, axes = plt.subplots(1, len(labels), layout="constrained", squeeze=False, sharey=True,
+                             figsize=(max(6.5, 0.6 * len(contexts)) * min(len(labels), 3) / 1.5, 4))
+    x = np.arange(len(contexts))
+    for ax, label in zip(axes[0], labels):
+        for i in np.flatnonzero(interpolation):
+            ax.axvspan(i - 0.5, i + 0.5, color="0.93", zorder=0)
+        for condition, (c, style) in CONDITION_STYLES.items():
+            y = np.asarray(returns[condition][label], np.float64).mean(2)
+            n = max(len(y), 1)
+            mean, half = y.mean(0), 1.96 * y.std(0) / np.sqrt(n)
+            ax.plot(x, mean, color=c, linestyle=style, label=condition)
+            ax.fill_between(x, mean - half, mean + half, color=c, alpha=0.12)
+        ax.set_xticks(x, _context_ticks(contexts), fontsize="small")
+        ax.set_xlabel(cs.label)
+        ax.set_title(label)
+    axes[0][0].set_ylabel("zero-shot return (mean over seeds, 95% CI)")
+    axes[0][0].legend(fontsize="small", title="latent")
+    fig.suptitle(f"{cs.env}: latent interventions (own: the latent it infers here; swapped: the one it infers "
+                 f"at the mirrored context; mean: its mean over C_eval)", fontsize="medium")
+    return fig
+
+
 def learning_curves(step: np.ndarray, returns: dict[str, np.ndarray], env: str):
     """Mean training episodic return over seeds vs env steps, 95% CI band."""
     fig, ax = plt.subplots(layout="constrained", figsize=(6.5, 4))

@@ -174,7 +174,7 @@ class Trainer:
         self.init = jax.jit(self.runs.map(self._init, (True, True, True)))
         self.warmup = jax.jit(self.runs.map(self._warmup, (True,)), donate_argnums=0)
         self.learn_chunk = jax.jit(self.runs.map(self._learn_chunk, (True, False, False)), donate_argnums=0)
-        self._evaluators: dict[int, Callable] = {}  # eval episodes -> jitted evaluator
+        self._evaluators: dict[tuple, Callable] = {}  # (eval episodes, hold_latent) -> jitted evaluator
         self._compiled: dict[tuple, concurrent.futures.Future] = {}
         self._init_traces: dict[tuple, jax.stages.Traced] = {}
         self._init_infos: dict[tuple, RunState] = {}  # init's result shapes per input shape
@@ -251,10 +251,12 @@ class Trainer:
                     self._init_traces[key] = self.init.trace(*init_inputs)
             return self._init_traces[key]
 
-    def start_compiling(self, init_inputs, eval_episodes: int = 0, eval_rows: int = 0) -> dict:
+    def start_compiling(self, init_inputs, eval_episodes: int = 0, eval_rows: int = 0,
+                        interventions: bool = False) -> dict:
         """Starts compiling every program a sweep with these inputs runs (`init`, `warmup`,
-        `learn_chunk`, and with `eval_episodes` the evaluator for `eval_rows` runs), each in its own
-        thread; returns name -> Future of the compiled program. Compiles each once per shape."""
+        `learn_chunk`, with `eval_episodes` the evaluator for `eval_rows` runs, and with
+        `interventions` the held-latent evaluator for the sweep's runs), each in its own thread;
+        returns name -> Future of the compiled program. Compiles each once per shape."""
         rows = int(jax.tree.leaves(init_inputs)[0].shape[0])
         state = self.abstract_state(init_inputs)
         i32 = jax.ShapeDtypeStruct((), jnp.int32)
@@ -267,6 +269,8 @@ class Trainer:
                "learn_chunk": self._compile(("learn_chunk", rows), self.learn_chunk, state, i32, i32)}
         if eval_episodes:
             out["evaluate"] = self._evaluator_future(eval_episodes, eval_rows or rows, state)
+        if eval_episodes and interventions:
+            out["evaluate-held"] = self._evaluator_future(eval_episodes, rows, state, hold_latent=True)
         return out
 
     def _trace_env_step(self, state: RunState) -> None:
@@ -278,35 +282,37 @@ class Trainer:
         self._step_envs.trace(one.env, jax.ShapeDtypeStruct((n, self.env.action_size), jnp.float32),
                               one.contexts, jax.ShapeDtypeStruct((n,) + one.key.shape, one.key.dtype))
 
-    def _evaluator_future(self, episodes: int, rows: int, state: RunState | None = None):
+    def _evaluator_future(self, episodes: int, rows: int, state: RunState | None = None, hold_latent: bool = False):
         from jcpl_jax import evaluation
 
-        key = ("evaluate", episodes, rows)
+        key = ("evaluate-held" if hold_latent else "evaluate", episodes, rows)
         with self._lock:
             if key in self._compiled:  # started before (`start_compiling`): no shapes to trace again
                 return self._compiled[key]
-        if episodes not in self._evaluators:
-            self._evaluators[episodes] = jax.jit(evaluation.make_evaluator(
+        if (episodes, hold_latent) not in self._evaluators:
+            self._evaluators[episodes, hold_latent] = jax.jit(evaluation.make_evaluator(
                 self.env, self.agent, episodes, self.config.encoder.context_list_size,
-                static_method=self.static_method, runs_axis=self.runs))
+                static_method=self.static_method, runs_axis=self.runs, hold_latent=hold_latent))
         leaf = lambda x: jax.ShapeDtypeStruct((rows,) + x.shape[1:], x.dtype)
         if state is None:
             state = jax.eval_shape(self.init, *self._example_inputs(rows))  # shapes only: no trace kept
         params, method = jax.tree.map(leaf, state.agent.params), jax.tree.map(leaf, state.method)
-        sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
-                                      jax.ShapeDtypeStruct((rows,), jnp.bool_)))
         contexts = jax.ShapeDtypeStruct((len(self.contexts.eval),), jnp.float32)
-        return self._compile(key, self._evaluators[episodes],
-                             sharded[0], sharded[1], contexts, sharded[2], sharded[3], one_shot=True)
+        held = jax.ShapeDtypeStruct((rows, len(self.contexts.eval), self.agent.encoder_cfg.latent_size), jnp.float32)
+        sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
+                                      jax.ShapeDtypeStruct((rows,), jnp.bool_)) + ((held,) if hold_latent else ()))
+        return self._compile(key, self._evaluators[episodes, hold_latent],
+                             sharded[0], sharded[1], contexts, *sharded[2:], one_shot=True)
 
     def _example_inputs(self, rows: int):
         method = methods.make_method("hidden", self.contexts)
         return (methods.stack([method] * rows), jnp.zeros((rows, self.budget.num_partitions), jnp.float32),
                 jnp.zeros((rows, 2), jnp.uint32))
 
-    def compiled_evaluator(self, episodes: int, rows: int):
-        """The compiled evaluator for `rows` runs (compiling it now, unless it was started before)."""
-        return self._evaluator_future(episodes, rows).result()
+    def compiled_evaluator(self, episodes: int, rows: int, hold_latent: bool = False):
+        """The compiled evaluator for `rows` runs (compiling it now, unless it was started before);
+        `hold_latent`: the one that acts on given latents (`evaluation.make_evaluator`)."""
+        return self._evaluator_future(episodes, rows, hold_latent=hold_latent).result()
 
     # ---- pure pieces ----------------------------------------------------------------------------
 

@@ -18,6 +18,7 @@ import os
 import numpy as np
 
 from jcpl_jax import analysis, envs, metrics, nonfinite, plots, references, results
+from jcpl_jax import interventions as interventions_lib
 
 PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
 
@@ -57,6 +58,9 @@ def load_env(env_dir: str) -> dict:
         train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
         **({"forward_velocity": group_by_label(scores["forward_velocity"], labels)}
            if "forward_velocity" in scores else {}),
+        # condition -> label -> returns, where the evaluation ran the latent interventions
+        interventions={c: group_by_label(scores[f"returns_{c}"] if c != "inferred" else scores["returns"], labels)
+                       for c in interventions_lib.CONDITIONS} if "returns_own" in scores else None,
         latents=group_by_label(latents, labels), step=curves["step"],
         latent_steps=None if latent_steps is None else group_by_label(latent_steps, labels),
         curves={name: group_by_label(curves[name], curves["methods"]) for name in curves
@@ -194,12 +198,43 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
     }
     if "forward_velocity" in d:
         summary["forward_velocity_mean"] = {l: v.mean((0, 2)).tolist() for l, v in d["forward_velocity"].items()}
+    if d["interventions"] is not None:
+        summary["interventions"] = interventions_measures(d, reps)
     results.write_json(os.path.join(env_dir, "summary.json"), summary)
     results.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
     if figures:
         summary["figures"] = make_figures(env_dir, d=d, summary=summary, pool=pool)
         results.write_json(os.path.join(env_dir, "summary.json"), summary)
     return summary
+
+
+def interventions_measures(d: dict, reps: int = 2000) -> dict:
+    """`interventions.measures` of the labels with a latent, from `load_env`'s dict."""
+    returns = {c: _with_latents(r) for c, r in d["interventions"].items()}
+    return interventions_lib.measures(returns, _with_latents(d["latents"]), d["contexts"], reps)
+
+
+def run_interventions(run_dir: str, reps: int = 2000) -> dict:
+    """The intervention measures of one run folder whose scores hold them (`evaluate --interventions`):
+    added to its summary.json (`interventions`) and drawn into figures/interventions.{png,pdf};
+    returns them (label -> measures; empty where no run has a latent)."""
+    with np.load(os.path.join(run_dir, "scores.npz")) as f:
+        scores = {k: f[k] for k in f.files}
+    with np.load(os.path.join(run_dir, "latents.npz")) as f:
+        latents = f["latents"]
+    labels = scores["methods"]
+    d = {"env": str(scores["env"]), "contexts": scores["contexts"], "interpolation": scores["interpolation"],
+         "latents": group_by_label(latents, labels),
+         "interventions": {c: group_by_label(scores["returns" if c == "inferred" else f"returns_{c}"], labels)
+                           for c in interventions_lib.CONDITIONS}}
+    measured = interventions_measures(d, reps)
+    path = os.path.join(run_dir, "summary.json")
+    summary = results.read_json(path)
+    summary["interventions"] = measured
+    results.write_json(path, summary)
+    if measured:
+        plots.save(_fig_interventions(d, summary, run_dir), os.path.join(run_dir, "figures", "interventions"))
+    return measured
 
 
 def _with_latents(per_label: dict) -> dict:
@@ -248,9 +283,16 @@ def _fig_velocity(d, summary, env_dir):  # Ant's: do the agents walk, and how fa
                              "forward velocity of the torso (m/s, zero-shot)", "forward velocity")
 
 
+def _fig_interventions(d, summary, env_dir):  # does the policy act on what the latent carries?
+    if not summary.get("interventions"):
+        return None
+    returns = {c: _with_latents(r) for c, r in d["interventions"].items()}
+    return plots.interventions(returns, envs.contexts_of(d["env"]), d["contexts"], d["interpolation"])
+
+
 FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,
            "learning_curves": _fig_learning_curves, "losses": _fig_losses, "latents": _fig_latents,
-           "velocity": _fig_velocity}
+           "velocity": _fig_velocity, "interventions": _fig_interventions}
 
 
 def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summary: dict | None = None,
@@ -347,8 +389,10 @@ def table2(summaries: list[dict], seed_level: bool = False, key: str | None = No
 
 
 def tables(summaries: list[dict]) -> str:
-    """Tables 1, 2 (the paper's CIs, seed-level ones, raw returns) and 4, as Markdown."""
-    return "\n\n".join([table1(summaries)] + [table2(summaries, key=k) for k in TABLE2_KINDS] + [table4(summaries)])
+    """Tables 1, 2 (the paper's CIs, seed-level ones, raw returns) and 4, and the interventions
+    table where the summaries hold one, as Markdown."""
+    parts = [table1(summaries)] + [table2(summaries, key=k) for k in TABLE2_KINDS] + [table4(summaries)]
+    return "\n\n".join(parts + [t for t in [interventions_lib.table(summaries)] if t])
 
 
 def table4(summaries: list[dict]) -> str:

@@ -13,6 +13,7 @@ printed at the end.
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
@@ -34,6 +35,9 @@ def _parser() -> OneLineParser:
     p.add_argument("--ablations", nargs="*", default=[], choices=sorted(methods.ABLATIONS),
                    help="add the variants of these options to every sweep")
     p.add_argument("--seeds", type=int, default=10, help="seeds per method (default: %(default)s)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first seed: runs seeds FIRST .. FIRST + SEEDS - 1, a seed group whose folder is "
+                        "complete on its own (`experiments/merge_groups.py` pools groups) (default: %(default)s)")
     p.add_argument("--episodes", type=int, default=20, help="eval episodes per eval context (default: %(default)s)")
     p.add_argument("--out", default="results", help="results root (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="recompute parts already on disk")
@@ -49,6 +53,9 @@ def _parser() -> OneLineParser:
                         "stop the grid (default: %(default)s)")
     p.add_argument("--checkpoint-every", type=int, default=10000,
                    help="env steps between checkpoints of each sweep (default: %(default)s)")
+    p.add_argument("--interventions", action=argparse.BooleanOptionalAction, default=True,
+                   help="evaluate every run again with its latent held at its own, the mirrored context's and "
+                        "its mean latent (the latent-intervention measure; default: on)")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for the measures and figures, overlapping the next env's training "
                         "(default: by the core count; 0 on two cores: inline)")
@@ -63,6 +70,8 @@ def parse(parser: OneLineParser, args) -> tuple[grid.GridSettings, dict[str, Run
     for name in ("seeds", "episodes", "bootstrap_reps"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.first_seed < 0:
+        parser.error(f"--first-seed must be >= 0, got {args.first_seed}")
     labels = list(dict.fromkeys(list(args.methods) + [l for a in args.ablations for l in methods.ABLATIONS[a]]))
     if "default" not in labels:
         parser.error("--methods must include default: its scores normalise every other method's")
@@ -85,7 +94,7 @@ def parse(parser: OneLineParser, args) -> tuple[grid.GridSettings, dict[str, Run
     settings = grid.GridSettings(out=args.out, labels=tuple(labels), seeds=args.seeds, episodes=args.episodes,
                                  reps=args.bootstrap_reps, force=args.force, checkpoint_every=args.checkpoint_every,
                                  latent_protocol=args.latent_protocol, stop_on_divergence=args.stop_on_divergence,
-                                 nonfinite_mode=args.nonfinite,
+                                 nonfinite_mode=args.nonfinite, interventions=args.interventions, first_seed=args.first_seed,
                                  workers=args.workers)
     return settings, configs
 

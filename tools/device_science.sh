@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# GPU jobs of the science measures, in order, on one device call (after the wheel install line):
+#   JOBS="paper ant300k-g0 antnull-g0" LIMIT=580 bash tools/device_science.sh
+# Each job is one `reproduce` into /tmp/science/<job>; a job cut by the limit leaves its checkpoints
+# there, and the same JOBS on the same warm machine resumes it. A finished job's folder comes back
+# as $OUT/<job>.tgz (checkpoints left out), with its log.
+#   paper         the paper's grid (four envs, 30 000 steps, 10 seeds, interventions on)
+#   ant300k-gN    Ant at 300 000 steps, seeds 4N .. 4N+3: hidden, jcpl, predictive (two-phase),
+#                 predictive-concurrent, explicit-normalised, default
+#   antnull-gN    the null: the same on ant-ignore-context (the physics ignores the mass), jcpl and default
+set -u
+LIMIT=${LIMIT:-580}
+export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-science PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader > "$OUT/device.txt"
+ANT_METHODS="hidden jcpl predictive predictive-concurrent explicit-normalised default"
+for job in ${JOBS:-paper}; do
+  case "$job" in
+    paper) args=() ;;
+    ant300k-g*) g=${job#ant300k-g}; args=(--envs ant --steps 300000 --checkpoint-every 30000 --seeds 4
+                                          --first-seed $((4 * g)) --methods $ANT_METHODS) ;;
+    antnull-g*) g=${job#antnull-g}; args=(--envs ant-ignore-context --steps 300000 --checkpoint-every 30000
+                                          --seeds 4 --first-seed $((4 * g)) --methods jcpl default) ;;
+    *) echo "unknown job $job"; exit 2 ;;
+  esac
+  left=$(( LIMIT - SECONDS - 40 ))
+  [ "$left" -gt 60 ] || { echo "== $job: no time left"; break; }
+  ( time timeout -k 30 "$left" python3 -m jcpl_jax.reproduce "${args[@]}" --out "/tmp/science/$job" ) \
+    >> "$OUT/$job.log" 2>&1
+  echo "== $job: exit $?"; tail -4 "$OUT/$job.log"
+  [ -f "/tmp/science/$job/summary.md" ] && tar czf "$OUT/$job.tgz" --exclude=checkpoint -C /tmp/science "$job"
+done
+ls -la "$OUT"
