@@ -113,3 +113,22 @@ def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
         assert f["forward_velocity"].shape == (1, 11, 2) and str(f["ant_mass"]) == "relative"
     pendulum = _evaluate(STATE)
     assert pendulum.info == {}  # the classic envs report no extra measure
+
+
+def test_the_evaluate_command_runs_the_interventions_into_the_run_folder(tmp_path, capsys):
+    import json
+
+    from jcpl_jax import api
+    from jcpl_jax import evaluate as evaluate_cli
+
+    out = str(tmp_path / "run")
+    api.train_sweep(CONFIG, ["jcpl"], [0, 1], out=out, progress=False)
+    assert evaluate_cli.main([out, "--episodes", "2", "--interventions"]) == 0
+    scores = np.load(tmp_path / "run" / "scores.npz")
+    for condition in evaluation.INTERVENTIONS:
+        assert scores[f"returns_{condition}"].shape == scores["returns"].shape == (2, 10, 2)
+    measured = json.load(open(tmp_path / "run" / "summary.json"))["interventions"]["jcpl"]
+    low, high = measured["own_minus_swapped"][1:]
+    assert low <= measured["own_minus_swapped"][0] <= high and measured["seeds"] == 2
+    assert (tmp_path / "run" / "figures" / "interventions.png").stat().st_size > 0
+    assert "| pendulum | jcpl |" in capsys.readouterr().out

@@ -10,12 +10,12 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from jcpl_jax import metrics
+from jcpl_jax import evaluation, metrics
 
 HERE = os.path.dirname(__file__)
 TINY = ["--seeds", "2", "--steps", "2100", "--learning-starts", "500", "--episodes", "3",
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "250", "--bootstrap-reps", "200"]
-FIGURES = ["violins", "iqm", "profiles", "learning_curves", "losses", "latents"]
+FIGURES = ["violins", "iqm", "profiles", "learning_curves", "losses", "latents", "interventions"]
 
 
 def _experiment(name: str):
@@ -62,6 +62,13 @@ def test_every_file_is_written(grid):
         assert title in tables
     scores = np.load(env / "train" / "scores.npz")
     assert scores["returns"].shape == (10, 10, 3)  # 5 methods x 2 seeds, 10 eval contexts, 3 episodes
+    # the interventions, on by default: every run again under each held latent, measured for the latent methods
+    for condition in evaluation.INTERVENTIONS:
+        assert scores[f"returns_{condition}"].shape == (10, 10, 3)
+    hidden = scores["methods"] == "hidden"
+    np.testing.assert_array_equal(scores["returns_swapped"][hidden], scores["returns_own"][hidden])
+    assert set(summary["interventions"]) == {"predictive", "jcpl"}
+    assert "**Latent interventions.**" in tables
 
 
 def test_the_final_checkpoint_written_behind_the_evaluation_is_on_disk_and_restores(grid):
