@@ -8,7 +8,9 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs, results  # noqa: E402
+from jcpl_jax import envs  # noqa: E402
+
+from jcpl_jax import files
 
 
 def parse(description: str, extra=None) -> argparse.Namespace:
@@ -33,4 +35,4 @@ def parse(description: str, extra=None) -> argparse.Namespace:
 
 
 def summaries(args) -> list[dict]:
-    return [results.read_json(os.path.join(args.results, env, "summary.json")) for env in args.envs]
+    return [files.read_json(os.path.join(args.results, env, "summary.json")) for env in args.envs]

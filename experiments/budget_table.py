@@ -15,7 +15,7 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 
 import _cli  # noqa: E402
-from jcpl_jax import results  # noqa: E402
+from jcpl_jax import files
 
 
 def _ci(v: list[float], digits: int) -> str:
@@ -54,7 +54,7 @@ def main() -> int:
         path = os.path.join(args.base, env, "summary.json")
         if not os.path.exists(path):
             sys.exit(f"no results for {env} under {args.base}/{env}: --base names the other budget's root")
-        base.append(results.read_json(path))
+        base.append(files.read_json(path))
     print(table(base, _cli.summaries(args), *args.names))
     return 0
 

@@ -17,7 +17,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs, metrics, paper, references, report, results  # noqa: E402
+from jcpl_jax import envs, metrics, paper, references, report  # noqa: E402
+
+from jcpl_jax import files
 
 
 def first_seeds(env_dir: str, k: int, reps: int) -> dict:
@@ -30,7 +32,7 @@ def first_seeds(env_dir: str, k: int, reps: int) -> dict:
     with np.load(references.path(env_dir, "default")) as f:
         default = metrics.reference_mean(f["returns"][:k])
     rand = references.load(env_dir, d["env"], "random", d["contexts"], mass_mode=d["ant_mass"])
-    old = results.read_json(os.path.join(env_dir, "summary.json"))
+    old = files.read_json(os.path.join(env_dir, "summary.json"))
     returns = {l: r[:k] for l, r in d["returns"].items()}
     every = {"all": np.ones(len(d["contexts"]), bool)}
     return {**report.iqm_measures(returns, rand, default, every, reps, old["normalisation"]["min_span_fraction"]),

@@ -11,7 +11,9 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs, report, results  # noqa: E402
+from jcpl_jax import envs, report  # noqa: E402
+
+from jcpl_jax import files
 
 
 def remeasure(root: str, figures: bool) -> list[str]:
@@ -21,16 +23,16 @@ def remeasure(root: str, figures: bool) -> list[str]:
         path = os.path.join(env_dir, "summary.json")
         if not os.path.exists(path):
             continue
-        old = results.read_json(path)
+        old = files.read_json(path)
         new = report.env_report(env_dir, reps=old.get("bootstrap_reps", 2000), figures=figures,
                                 latent_protocol=old.get("latent_protocol", "episode-end"), jobs=os.cpu_count() or 1)
         if not figures and "figures" in old:  # the same files, named from where they are now
             new["figures"] = [os.path.join(env_dir, "figures", os.path.basename(f)) for f in old["figures"]]
-            results.write_json(path, new)
+            files.write_json(path, new)
         done.append(new)
     if not done:
         sys.exit(f"no env summary under {root}: make one with python -m jcpl_jax.reproduce --out {root}")
-    results.atomic_write(os.path.join(root, "summary.md"), (report.tables(done) + "\n").encode())
+    files.atomic_write(os.path.join(root, "summary.md"), (report.tables(done) + "\n").encode())
     return [s["env"] for s in done]
 
 

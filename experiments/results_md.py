@@ -10,7 +10,9 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs, paper, results  # noqa: E402
+from jcpl_jax import envs, paper  # noqa: E402
+
+from jcpl_jax import files
 
 
 def main() -> int:
@@ -21,7 +23,7 @@ def main() -> int:
     p.add_argument("--jcpl", default="jcpl", help="the label that stands for the paper's method in the claims "
                    "(e.g. jcpl-both, Algorithm 1 as printed, in an --ablations encoder-grad run)")
     args = p.parse_args()
-    summaries = {e: results.read_json(os.path.join(args.results, e, "summary.json"))
+    summaries = {e: files.read_json(os.path.join(args.results, e, "summary.json"))
                  for e in envs.REGISTRY if os.path.exists(os.path.join(args.results, e, "summary.json"))}
     if not summaries:
         sys.exit(f"no results under {args.results}: make them with python -m jcpl_jax.reproduce --out {args.results}")

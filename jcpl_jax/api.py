@@ -28,6 +28,8 @@ import numpy as np
 from flax import struct
 
 from jcpl_jax import evaluation, guard, methods, results
+
+from jcpl_jax import evaluate_runs
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.agent import AgentDef, AgentParams
 from jcpl_jax.buffer import Transition
@@ -87,10 +89,10 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
             results.write_training(out, config, sweep, result)
         if config.eval_episodes:
             g.set_phase("evaluation")
-            result.evaluation = evaluation.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
+            result.evaluation = evaluate_runs.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
             if out is not None:
                 g.set_phase("writing files")
-                evaluation.write_scores(out, config.env, result.evaluation, sweep.labels, sweep.seeds,
+                evaluate_runs.write_scores(out, config.env, result.evaluation, sweep.labels, sweep.seeds,
                                         config.eval_episodes, config.steps, config.ant_mass)
                 results.add_evaluation(out, result.evaluation, result.nonfinite_at < 0)
     except guard.Interrupted as err:
@@ -192,15 +194,15 @@ def evaluate_sweep(source, episodes: int = 20, random_seeds: Sequence[int] = ())
     folder (its latest checkpoint). Returns an `evaluation.Evaluation` (and the random reference's,
     with `random_seeds`)."""
     trainer, sweep, state = _trained(source)
-    return evaluation.evaluate_sweep(trainer, state, sweep, episodes, random_seeds)
+    return evaluate_runs.evaluate_sweep(trainer, state, sweep, episodes, random_seeds)
 
 
 def evaluate_interventions(source, episodes: int = 20):
     """`evaluate_sweep` and the latent interventions of `source` (a `SweepResult` or a run folder):
     (the Evaluation, condition -> Evaluation with the latent held, `evaluation.INTERVENTIONS`)."""
     trainer, sweep, state = _trained(source)
-    inferred = evaluation.evaluate_sweep(trainer, state, sweep, episodes)
-    return inferred, evaluation.evaluate_interventions(trainer, state, sweep, episodes, inferred)
+    inferred = evaluate_runs.evaluate_sweep(trainer, state, sweep, episodes)
+    return inferred, evaluate_runs.evaluate_interventions(trainer, state, sweep, episodes, inferred)
 
 
 def _trained(source):

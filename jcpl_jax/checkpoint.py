@@ -30,7 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jcpl_jax import faults, results
+from jcpl_jax import faults
+
+from jcpl_jax import files
 
 
 LAYOUT_KEY = "layout"
@@ -172,13 +174,13 @@ class Checkpointer:
         program and go on filling `metrics` in place) and writes them in a background thread,
         behind the next learning chunk; the next `save` or `wait` waits for it. A sweep over
         several processes always waits. The call is a critical section: a signal waits
-        for it (`results.critical`); a process killed mid-write leaves an orbax temporary folder
+        for it (`files.critical`); a process killed mid-write leaves an orbax temporary folder
         that `remove_incomplete` deletes, and the checkpoints before it intact."""
         # orbax copies device arrays to host and deep-copies host arrays before `save` returns (its
         # defaults: no device_host_max_bytes, deepcopy_host_arrays); several processes' commit is a
         # barrier between them, which stays in the driver's thread where a lost process is handled
         background = not wait and jax.process_count() == 1
-        with results.critical():
+        with files.critical():
             try:
                 # quiet: orbax counts our own wait for the previous save (below) as this save's wait
                 # and warns "consider checkpointing less frequently" about it

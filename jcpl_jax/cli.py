@@ -48,7 +48,9 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     launch setting is a one-line parser error."""
     import jax
 
-    from jcpl_jax import parallel, program_cache, results, xla_options
+    from jcpl_jax import parallel, program_cache, xla_options
+
+    from jcpl_jax import files
 
     try:
         xla_options.threefry_kernel()  # a bad JCPL_THREEFRY_KERNEL or JCPL_COMPILE_NICE, named before anything runs
@@ -67,7 +69,7 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         program_cache.enable(os.path.join(args.compile_cache, program_cache.SUBDIR))
     if not parallel.is_writer():  # process 0 writes every file
-        results.disable_writes()
+        files.disable_writes()
 
 
 def add_logging_arguments(parser: argparse.ArgumentParser) -> None:

@@ -12,10 +12,12 @@ import sys
 from typing import Sequence
 
 from jcpl_jax import api, cli, envs, guard, parallel, report, results
+
+from jcpl_jax import files
 from jcpl_jax import interventions as interventions_lib
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser
-from jcpl_jax.evaluation import evaluate_random, write_scores
+from jcpl_jax.evaluate_runs import evaluate_random, write_scores
 
 PROG = "python -m jcpl_jax.evaluate"
 
@@ -68,7 +70,7 @@ def _main(argv: Sequence[str] | None) -> int:
         seeds = list(range(args.seeds))
         try:
             os.makedirs(out, exist_ok=True)
-            results.check_writable(out)
+            files.check_writable(out)
         except OSError as err:
             parser.error(f"cannot write {out}: {err.strerror or err}")
         guard.set_phase("evaluation")

@@ -12,7 +12,6 @@ One compiled call evaluates a whole sweep: vmapped over runs x eval contexts x e
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple, Sequence
 
 import jax
@@ -20,10 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import agent as agent_lib
-from jcpl_jax import contexts as contexts_lib
-from jcpl_jax import envs, faults, methods, results
+from jcpl_jax import envs, methods
 from jcpl_jax.methods import Method, is_off
-from jcpl_jax.parallel import RunsAxis
 
 EVAL_STREAM = 0x5EED_E7A1  # folded into a run's seed: evaluation never reuses training randomness
 
@@ -38,6 +35,18 @@ class Evaluation(NamedTuple):
     latent_steps: jax.Array  # (runs, contexts, STEP_LATENTS, latent) latent acted on at each of the first
     #                          steps of each context's first episode, the initial 0 included, NaN after
     #                          the episode ended (Table 4, the authors' protocol)
+
+
+class EpisodeCarry(NamedTuple):
+    """What one evaluation episode carries from step to step."""
+
+    env: object  # EnvState of the instance
+    embeddings: jax.Array  # (T, L) psi's embedding of each transition so far (the context list)
+    embedding_sum: jax.Array  # (L,) their sum
+    latent: jax.Array  # (L,) the latent the next step acts on
+    episode_return: jax.Array  # () undiscounted return so far
+    info: dict  # name -> () sum of the env's per-step measure so far
+    alive: jax.Array  # () bool: the episode has not ended
 
 
 STEP_LATENTS = 20  # per-step latents kept from one episode per context (the authors' Table 4 script)
@@ -68,40 +77,42 @@ def make_episode(env, agent: agent_lib.AgentDef, list_size: int, static_method: 
         k_reset, k_steps = jax.random.split(key)
         state = envs.reset_for_step(env, k_reset, context)
 
-        def step(carry, xs):
-            state, emb, emb_sum, latent, ret, info, alive = carry
+        def step(carry: EpisodeCarry, xs):
             t, key = xs
             k_act, k_list = jax.random.split(key)
+            state, latent = carry.env, carry.latent
             s = agent.augment(state.obs, context, latent, method)
             action = jnp.where(random, jax.random.uniform(k_act, (env.action_size,), minval=-1.0, maxval=1.0),
                                agent.policy(params.actor, s, k_act)[0])
             nxt = env.step(state, action, context)
-            acted_on = latent
+            embeddings, embedding_sum = carry.embeddings, carry.embedding_sum
             if uses_latent:
                 e = agent.encoder.apply(params.encoder, state.obs, action, nxt.obs)  # (L,)
-                emb = emb.at[t].set(e)
-                emb_sum = emb_sum + e
+                embeddings = embeddings.at[t].set(e)
+                embedding_sum = embedding_sum + e
                 n = t + 1  # transitions in this episode's list
                 drawn = jax.random.randint(k_list, (list_size,), 0, n)
-                latent = jnp.where(n <= list_size, emb_sum / n, jnp.mean(emb[drawn], 0))
-            ret = ret + jnp.where(alive, nxt.reward, 0.0)
-            info = {k: v + jnp.where(alive, nxt.info[k], 0.0) for k, v in info.items()}
-            alive_after = alive & ~nxt.done
-            length_inc = alive.astype(jnp.int32)
-            per_step = (length_inc, acted_on, latent, alive) + ((nxt.physics,) if record_states else ())
-            return (nxt, emb, emb_sum, latent, ret, info, alive_after), per_step
+                latent = jnp.where(n <= list_size, embedding_sum / n, jnp.mean(embeddings[drawn], 0))
+            alive = carry.alive
+            per_step = (alive.astype(jnp.int32), carry.latent, latent, alive) + ((nxt.physics,) if record_states else ())
+            return EpisodeCarry(
+                env=nxt, embeddings=embeddings, embedding_sum=embedding_sum, latent=latent,
+                episode_return=carry.episode_return + jnp.where(alive, nxt.reward, 0.0),
+                info={k: v + jnp.where(alive, nxt.info[k], 0.0) for k, v in carry.info.items()},
+                alive=alive & ~nxt.done), per_step
 
         zero = jnp.zeros((L,))
-        first = jnp.asarray(held, jnp.float32) if hold_latent else zero
-        info = {k: jnp.zeros((), jnp.float32) for k in state.info}
-        carry = (state, jnp.zeros((T, L)), zero, first, jnp.zeros(()), info, jnp.ones((), bool))
+        carry = EpisodeCarry(env=state, embeddings=jnp.zeros((T, L)), embedding_sum=zero,
+                             latent=jnp.asarray(held, jnp.float32) if hold_latent else zero,
+                             episode_return=jnp.zeros(()), info={k: jnp.zeros((), jnp.float32) for k in state.info},
+                             alive=jnp.ones((), bool))
         carry, (length_inc, acted_on, holding, alive, *physics) = jax.lax.scan(
             step, carry, (jnp.arange(T), jax.random.split(k_steps, T)))
         # the latent held when the episode ended (its last alive step)
         length = jnp.sum(length_inc)
-        info_mean = {k: v / length for k, v in carry[5].items()}
+        info_mean = {k: v / length for k, v in carry.info.items()}
         steps = jnp.where(alive[:STEP_LATENTS, None], acted_on[:STEP_LATENTS], jnp.nan)  # NaN once it ended
-        out = (carry[4], length, holding[length - 1], info_mean, steps) + ((acted_on,) if trace else ())
+        out = (carry.episode_return, length, holding[length - 1], info_mean, steps) + ((acted_on,) if trace else ())
         if record_states:
             out += (jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state.physics, physics[0]),)
         return out
@@ -117,7 +128,7 @@ def episode_key(run_key: jax.Array, context_index, episode, episodes: int) -> ja
 
 def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int,
                    static_method: Method | None = None, trace: bool = False,
-                   runs_axis: RunsAxis | None = None, hold_latent: bool = False):
+                   runs_axis=None, hold_latent: bool = False):
     """`evaluate(params, method, contexts, keys, random[, held]) -> Evaluation`, vmapped over runs
     (and sharded over `runs_axis`'s devices, if given); not jitted (`programs.Trainer` compiles it).
 
@@ -136,7 +147,9 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
                                                                         held_here)
         return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts, held)
 
-    over_runs = (runs_axis or RunsAxis([jax.local_devices()[0]])).map(per_run, (True, True, False, True, True, True))
+    batched = (True, True, False, True, True, True)
+    over_runs = (runs_axis.map(per_run, batched) if runs_axis is not None
+                 else jax.vmap(per_run, in_axes=tuple(0 if b else None for b in batched)))
 
     def evaluate(params, method, contexts, keys, random, held=None) -> Evaluation:
         if held is None:  # one zero latent per run and context, unread unless hold_latent
@@ -145,73 +158,6 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
         return Evaluation(out[0], out[1], out[2], out[5] if trace else None, out[3], out[4][:, :, 0])
 
     return evaluate
-
-
-def eval_rows(rows: int, random_rows: int, devices: int) -> int:
-    """The evaluator's runs for a sweep of `rows` (padding included) and `random_rows` of the random
-    reference: padded to a multiple of the devices (what `evaluate_sweep` compiles and runs)."""
-    return rows + random_rows + (-(rows + random_rows) % devices)
-
-
-def evaluate_sweep(trainer, state, sweep, episodes: int, random_seeds: Sequence[int] = ()) -> Evaluation:
-    """Evaluates every run of a trained sweep (`trainer`, final `state`) on C_eval (host arrays,
-    padded runs dropped). With `random_seeds`, the same compiled program also evaluates the
-    `random` reference, one row per seed, returned as a second Evaluation."""
-    rows = sweep.runs + sweep.padding
-    n_random = len(random_seeds)
-    extra = eval_rows(rows, n_random, trainer.runs.size) - rows  # 0 without random rows: rows are padded
-    params, method = state.agent.params, state.method
-    if extra:
-        grow = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], extra, 0)])
-        params, method = jax.tree.map(grow, params), jax.tree.map(grow, method)
-    seeds = sweep.seeds + sweep.seeds[-1:] * sweep.padding + list(random_seeds) + [0] * (extra - n_random)
-    keys = trainer.runs.put(np.asarray(eval_keys(seeds)))
-    random = trainer.runs.put(np.arange(rows + extra) >= rows)
-    contexts = jnp.asarray(trainer.contexts.eval, jnp.float32)
-    evaluate = trainer.compiled_evaluator(episodes, rows + extra)
-    faults.point("evaluation")
-    out = trainer.runs.host(evaluate(params, method, contexts, keys, random))
-    trained = jax.tree.map(lambda x: x[:sweep.runs], out)
-    if not n_random:
-        return trained
-    return trained, jax.tree.map(lambda x: x[rows:rows + n_random], out)
-
-
-def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int, ant_mass: str = "relative") -> Evaluation:
-    """The `random` reference alone: uniform random actions, through the same evaluation program."""
-    from jcpl_jax.config import RunConfig
-
-    config = RunConfig(env=env_name, ant_mass=ant_mass)
-    env = envs.from_config(config)
-    agent = agent_lib.AgentDef.for_env(env, config.sac, config.encoder)
-    method = methods.make_method("hidden", env.contexts)
-    runs = len(seeds)
-    params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(
-        jax.random.split(jax.random.PRNGKey(0), runs))
-    evaluate = jax.jit(make_evaluator(env, agent, episodes, config.encoder.context_list_size, static_method=method))
-    return evaluate(params, methods.stack([method] * runs), jnp.asarray(env.contexts.eval, jnp.float32),
-                    eval_keys(seeds), jnp.ones((runs,), bool))
-
-
-def write_scores(out: str, env_name: str, evaluation: Evaluation, labels: Sequence[str],
-                 seeds: Sequence[int], episodes: int, steps: int | None, ant_mass: str = "relative",
-                 interventions: dict[str, Evaluation] | None = None) -> None:
-    """`scores.npz` (returns per run, context, episode, and the env's per-episode measures such as
-    Ant's `forward_velocity`) and `latents.npz` of one evaluation; with `interventions`
-    (`evaluate_interventions`), also `returns_<condition>` (and `<measure>_<condition>`) of each."""
-    cs = envs.contexts_of(env_name)
-    meta = dict(env=np.array(env_name), contexts=np.asarray(cs.eval, np.float32),
-                interpolation=contexts_lib.interpolation_mask(cs.eval, cs.train),
-                methods=np.array(list(labels)), seeds=np.asarray(seeds), episodes=np.int64(episodes),
-                train_steps=np.int64(-1 if steps is None else steps), ant_mass=np.array(ant_mass))
-    info = {k: np.asarray(v) for k, v in evaluation.info.items()}
-    for condition, ev in (interventions or {}).items():
-        info[f"returns_{condition}"] = np.asarray(ev.returns)
-        info.update({f"{k}_{condition}": np.asarray(v) for k, v in ev.info.items()})
-    results.write_npz(os.path.join(out, "scores.npz"), returns=np.asarray(evaluation.returns),
-                      lengths=np.asarray(evaluation.lengths), **info, **meta)
-    results.write_npz(os.path.join(out, "latents.npz"), latents=np.asarray(evaluation.latents),
-                      latent_steps=np.asarray(evaluation.latent_steps), **meta)
 
 
 # ---- interventions: does the policy act on a latent that carries the context? -----------------
@@ -229,22 +175,3 @@ def held_latents(latents: np.ndarray) -> dict[str, np.ndarray]:
     return {"own": own, "swapped": own[:, ::-1], "mean": np.ascontiguousarray(mean)}
 
 
-def evaluate_interventions(trainer, state, sweep, episodes: int, inferred: Evaluation) -> dict[str, Evaluation]:
-    """Every run of a trained sweep on C_eval again, under each of INTERVENTIONS: its latent held
-    at `held_latents(inferred.latents)` from the first step (no inference). The episodes' keys are
-    those of `evaluate_sweep`, so each episode differs from its `inferred` twin by the latent alone
-    (paired differences). Returns condition -> Evaluation (host arrays, padded runs dropped)."""
-    rows = sweep.runs + sweep.padding
-    params, method = state.agent.params, state.method
-    seeds = sweep.seeds + sweep.seeds[-1:] * sweep.padding
-    keys = trainer.runs.put(np.asarray(eval_keys(seeds)))
-    random = trainer.runs.put(np.zeros((rows,), bool))
-    contexts = jnp.asarray(trainer.contexts.eval, jnp.float32)
-    evaluate = trainer.compiled_evaluator(episodes, rows, hold_latent=True)
-    out = {}
-    for condition, held in held_latents(inferred.latents).items():
-        held = np.concatenate([held, np.zeros((sweep.padding,) + held.shape[1:], np.float32)])
-        faults.point("evaluation")
-        ev = trainer.runs.host(evaluate(params, method, contexts, keys, random, trainer.runs.put(held)))
-        out[condition] = jax.tree.map(lambda x: x[:sweep.runs], ev)
-    return out

@@ -31,7 +31,11 @@ import time
 
 import numpy as np
 
-from jcpl_jax import evaluation, faults, guard, nonfinite, parallel, references, report, results, timeline
+from jcpl_jax import faults, guard, nonfinite, parallel, references, report, results, timeline
+
+from jcpl_jax import evaluate_runs
+
+from jcpl_jax import files
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import RunConfig
 from jcpl_jax.programs import Trainer
@@ -62,7 +66,7 @@ class GridSettings:
 
 def same_config(run_dir: str, config: RunConfig, labels: list[str], seeds: list[int]) -> str | None:
     """None if the run folder was made with this config and runs; else what differs."""
-    saved = results.read_json(os.path.join(run_dir, "config.json"))
+    saved = files.read_json(os.path.join(run_dir, "config.json"))
     old = RunConfig.from_dict(saved["config"]).to_dict()
     new = config.to_dict()
     same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-safe
@@ -124,7 +128,7 @@ def prepare(job: EnvJob, s: GridSettings) -> EnvJob:
         job.sweep = sweep_lib.for_trainer(job.config, list(s.labels), s.seed_list, job.trainer)
         rows = job.sweep.runs + job.sweep.padding
         job.trainer.start_compiling(sweep_lib.init_inputs(job.trainer, job.sweep), s.episodes,
-                                    eval_rows=evaluation.eval_rows(rows, s.seeds, job.trainer.runs.size),
+                                    eval_rows=evaluate_runs.eval_rows(rows, s.seeds, job.trainer.runs.size),
                                     interventions=s.interventions)
     return job
 
@@ -150,17 +154,17 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         t0 = t_eval = time.perf_counter()
         g.set_phase("evaluation")
         seeds = s.seed_list
-        trained, rand = evaluation.evaluate_sweep(trainer, result.state, sweep, s.episodes, random_seeds=seeds)
-        held = (evaluation.evaluate_interventions(trainer, result.state, sweep, s.episodes, trained)
+        trained, rand = evaluate_runs.evaluate_sweep(trainer, result.state, sweep, s.episodes, random_seeds=seeds)
+        held = (evaluate_runs.evaluate_interventions(trainer, result.state, sweep, s.episodes, trained)
                 if s.interventions else None)
         g.set_phase("writing files")
-        evaluation.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
+        evaluate_runs.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
                                 job.config.ant_mass, interventions=held)
         results.add_evaluation(job.train_dir, trained, result.nonfinite_at < 0)
         rand_dir = os.path.join(job.env_dir, "random")
         if parallel.is_writer():
             os.makedirs(rand_dir, exist_ok=True)
-        evaluation.write_scores(rand_dir, env, rand, ["random"] * len(seeds), seeds, s.episodes, None,
+        evaluate_runs.write_scores(rand_dir, env, rand, ["random"] * len(seeds), seeds, s.episodes, None,
                                 job.config.ant_mass)
         if parallel.is_writer():
             references.save(job.env_dir, "random", os.path.join(rand_dir, "scores.npz"))
@@ -280,8 +284,8 @@ def write_overview(out: str, summaries: list[dict], timings: dict, total: float,
     """<out>/summary.md (every env's tables), <out>/timings.json and, given the job's `timeline`
     spans, <out>/timeline.{json,png}; returns the tables."""
     tables = report.tables(summaries)
-    results.atomic_write(os.path.join(out, "summary.md"), (tables + "\n").encode())
-    results.write_json(os.path.join(out, "timings.json"), {**timings, "total": total})
+    files.atomic_write(os.path.join(out, "summary.md"), (tables + "\n").encode())
+    files.write_json(os.path.join(out, "timings.json"), {**timings, "total": total})
     if spans:
         timeline.write(out, list(spans))
     return tables

@@ -10,7 +10,7 @@ anything is compiled. It owns the `status` file of each run folder it tracks:
   evaluation, measures, file writing) a watchdog thread acts at once, also while the main thread
   is inside a long C++ call such as an XLA compile (Python runs signal handlers only between
   bytecodes; the watchdog wakes on `signal.set_wakeup_fd` instead): it waits for the critical
-  section in progress (a checkpoint or an atomic file write, `results.critical`) to finish,
+  section in progress (a checkpoint or an atomic file write, `files.critical`) to finish,
   writes the statuses and exits. A second signal does the same in the learning phase too, unless
   it comes within `REPEAT_S` of the first: that is one request delivered twice (`timeout` signals
   its child and then the child's whole process group; a batch system may do the same), which
@@ -40,6 +40,8 @@ import threading
 import time
 
 from jcpl_jax import results
+
+from jcpl_jax import files
 
 HEARTBEAT_S = 10.0
 POLLED_PHASES = ("learning",)  # the driver handles a first signal itself, at a chunk boundary
@@ -162,7 +164,7 @@ class RunGuard:
         if self.hard_exit and stopping:
             # no new write starts from here on (the one in progress ends): a main thread that ran on
             # before the watchdog woke could otherwise write the rest of the run and mark it finished
-            results.stop_writes(wait=False)
+            files.stop_writes(wait=False)
         elif stopping:
             raise Interrupted(signum, self.phase)
 
@@ -195,8 +197,8 @@ class RunGuard:
         """Ends the process from a guard thread: the critical section in progress finishes first
         (unless it never will) and no new one starts, every running folder is marked failed with
         `reason`, `line` goes to stderr."""
-        results.stop_writes(wait=wait_for_writes)
-        results.enable_final_writes()
+        files.stop_writes(wait=wait_for_writes)
+        files.enable_final_writes()
         self._mark_failed(reason)
         print(line, file=sys.stderr, flush=True)
         os._exit(code)

@@ -18,7 +18,8 @@ import os
 
 import numpy as np
 
-from jcpl_jax import results
+
+from jcpl_jax import files
 
 MODES = ("stop", "record")
 
@@ -62,7 +63,7 @@ def left_out(run_dir: str) -> dict[str, list[int]]:
     """label -> seeds of the runs a run folder's train summary names as non-finite ({} if none, or
     for a folder written before runs were recorded)."""
     path = os.path.join(run_dir, "summary.json")
-    runs = results.read_json(path).get("nonfinite", []) if os.path.exists(path) else []
+    runs = files.read_json(path).get("nonfinite", []) if os.path.exists(path) else []
     out: dict[str, list[int]] = {}
     for r in runs:
         out.setdefault(r["method"], []).append(int(r["seed"]))

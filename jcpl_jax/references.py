@@ -35,13 +35,13 @@ def save(env_dir: str, kind: str, scores_file: str, rows: np.ndarray | None = No
         shutil.copyfile(scores_file, path(env_dir, kind) + ".tmp")
         os.replace(path(env_dir, kind) + ".tmp", path(env_dir, kind))
         return
-    from jcpl_jax import results
+    from jcpl_jax import files
 
     with np.load(scores_file) as f:
         data = {k: f[k] for k in f.files}
     for key in ("returns", "lengths", "methods", "seeds"):
         data[key] = data[key][rows]
-    results.write_npz(path(env_dir, kind), **data)
+    files.write_npz(path(env_dir, kind), **data)
 
 
 def ant_mass(npz) -> str:

@@ -17,7 +17,9 @@ import os
 
 import numpy as np
 
-from jcpl_jax import analysis, envs, metrics, nonfinite, plots, references, results
+from jcpl_jax import analysis, envs, metrics, nonfinite, plots, references
+
+from jcpl_jax import files
 from jcpl_jax import interventions as interventions_lib
 
 PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
@@ -173,7 +175,7 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
     profile = _submit(pool, _profile, _normalised(d, env_dir, min_span_fraction)[0], reps)
     auc = {l: metrics.auc(d["step"], r) for l, r in d["curves"]["episode_return"].items()}
     mse = latent_mses(d, latent_protocol, pool=pool)
-    train_summary = results.read_json(os.path.join(env_dir, "train", "summary.json"))
+    train_summary = files.read_json(os.path.join(env_dir, "train", "summary.json"))
     diverged = train_summary.get("diverged", [])
     summary = {
         "env": env,
@@ -200,11 +202,11 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
         summary["forward_velocity_mean"] = {l: v.mean((0, 2)).tolist() for l, v in d["forward_velocity"].items()}
     if d["interventions"] is not None:
         summary["interventions"] = interventions_measures(d, reps)
-    results.write_json(os.path.join(env_dir, "summary.json"), summary)
-    results.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
+    files.write_json(os.path.join(env_dir, "summary.json"), summary)
+    files.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
     if figures:
         summary["figures"] = make_figures(env_dir, d=d, summary=summary, pool=pool)
-        results.write_json(os.path.join(env_dir, "summary.json"), summary)
+        files.write_json(os.path.join(env_dir, "summary.json"), summary)
     return summary
 
 
@@ -229,9 +231,9 @@ def run_interventions(run_dir: str, reps: int = 2000) -> dict:
                            for c in interventions_lib.CONDITIONS}}
     measured = interventions_measures(d, reps)
     path = os.path.join(run_dir, "summary.json")
-    summary = results.read_json(path)
+    summary = files.read_json(path)
     summary["interventions"] = measured
-    results.write_json(path, summary)
+    files.write_json(path, summary)
     if measured:
         plots.save(_fig_interventions(d, summary, run_dir), os.path.join(run_dir, "figures", "interventions"))
     return measured
@@ -299,7 +301,7 @@ def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summ
                  pool=None) -> list[str]:
     """Draws the figures `names` of one env into <env dir>/figures; returns the files written
     (`pool`: an executor to draw them in at once, each process reading the env's files itself)."""
-    summary = results.read_json(os.path.join(env_dir, "summary.json")) if summary is None else summary
+    summary = files.read_json(os.path.join(env_dir, "summary.json")) if summary is None else summary
     if pool is not None:
         return [f for future in [pool.submit(_draw, env_dir, name, None, summary) for name in names]
                 for f in future.result()]

@@ -18,7 +18,9 @@ import os
 import sys
 import time
 
-from jcpl_jax import analysis, cli, envs, grid, guard, methods, nonfinite, parallel, results, timeline
+from jcpl_jax import analysis, cli, envs, grid, guard, methods, nonfinite, parallel, timeline
+
+from jcpl_jax import files
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.programs import validate
@@ -88,7 +90,7 @@ def parse(parser: OneLineParser, args) -> tuple[grid.GridSettings, dict[str, Run
         configs[env] = config
     try:
         os.makedirs(args.out, exist_ok=True)
-        results.check_writable(args.out)
+        files.check_writable(args.out)
     except OSError as err:
         parser.error(f"cannot write --out {args.out}: {err.strerror or err}")
     settings = grid.GridSettings(out=args.out, labels=tuple(labels), seeds=args.seeds, episodes=args.episodes,

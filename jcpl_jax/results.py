@@ -1,4 +1,4 @@
-"""Run folders on disk: every file written atomically (temporary name, then rename).
+"""Run folders on disk: their status and the results files a sweep writes (each atomically, `files`).
 
 A run folder holds `config.json` (the config and the seeds), `curves.npz` (learning and loss
 curves, one row per run), `summary.json` and, after evaluation, `scores.npz` and `latents.npz`.
@@ -6,118 +6,17 @@ curves, one row per run), `summary.json` and, after evaluation, `scores.npz` and
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 import os
 import socket
-import tempfile
 import threading
 import time
-from typing import Any
 
 import numpy as np
 
-from jcpl_jax import divergence, metrics
-
-
-_WRITES = {"enabled": True}
-
-
-def disable_writes() -> None:
-    """Makes every writer below a no-op: the processes of a multi-host job other than process 0."""
-    _WRITES["enabled"] = False
-
-
-def writes_enabled() -> bool:
-    return _WRITES["enabled"]
+from jcpl_jax import divergence, files, metrics
 
 
 # ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
-
-_CRITICAL = threading.Condition()
-_BUSY = [0]  # critical sections in progress
-_STOPPING = [False]  # the process is exiting: no new critical section starts (but the exiting thread's)
-_FINAL = threading.local()
-
-
-@contextlib.contextmanager
-def critical():
-    """A checkpoint or file write in progress: a stopping command waits for it to end. Once the
-    command is stopping (`stop_writes`), a new critical section waits forever (the process exits),
-    except in the thread that writes the last statuses (`enable_final_writes`)."""
-    depth = getattr(_FINAL, "depth", 0)  # nested in this thread's own critical section: no wait
-    with _CRITICAL:
-        while depth == 0 and _STOPPING[0] and not getattr(_FINAL, "allowed", False):
-            _CRITICAL.wait()
-        _BUSY[0] += 1
-    _FINAL.depth = depth + 1
-    try:
-        yield
-    finally:
-        _FINAL.depth = depth
-        with _CRITICAL:
-            _BUSY[0] -= 1
-            _CRITICAL.notify_all()
-
-
-def stop_writes(wait: bool = True) -> None:
-    """Lets no new critical section start, then waits for those in progress (the process is exiting);
-    `wait=False` for one that will never end (a checkpoint waiting for a lost process)."""
-    with _CRITICAL:
-        _STOPPING[0] = True
-        while wait and _BUSY[0] > 0:
-            _CRITICAL.wait()
-
-
-def enable_final_writes() -> None:
-    """Lets the calling thread (the exiting watchdog) write the last statuses after `stop_writes`."""
-    _FINAL.allowed = True
-
-
-def atomic_write(path: str, data: bytes) -> None:
-    """Writes `data` to `path` so that a crash leaves either the old file or the new one."""
-    if not _WRITES["enabled"]:
-        return
-    from jcpl_jax import faults
-
-    folder = os.path.dirname(os.path.abspath(path))
-    with critical():
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            faults.point("file-write:" + os.path.basename(path))
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-
-
-def write_json(path: str, obj: Any) -> None:
-    atomic_write(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
-
-
-def read_json(path: str) -> Any:
-    with open(path) as f:
-        return json.load(f)
-
-
-def write_npz(path: str, **arrays) -> None:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write(path, buf.getvalue())
-
-
-def _json_default(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
 STATUSES = ("running", "finished", "failed")
@@ -132,8 +31,8 @@ def set_status(out: str, status: str, reason: str = "", heartbeat: dict | None =
     info = heartbeat if heartbeat is not None else {"host": socket.gethostname(), "pid": os.getpid(),
                                                     "heartbeat": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     lines += [f"{k}: {v}" for k, v in info.items()]
-    with critical(), _STATUS_LOCK:  # in this order: a stopping command's last status write cannot deadlock
-        atomic_write(os.path.join(out, "status"), ("\n".join(lines) + "\n").encode())
+    with files.critical(), _STATUS_LOCK:  # in this order: a stopping command's last status write cannot deadlock
+        files.atomic_write(os.path.join(out, "status"), ("\n".join(lines) + "\n").encode())
 
 
 def read_status(out: str) -> dict | None:
@@ -198,33 +97,16 @@ def describe_status(out: str) -> str:
     return info["state"] + (f": {info['reason']}" if info["reason"] else "")
 
 
-def remove_temporaries(folder: str) -> list[str]:
-    """Deletes the temporary files an atomic write killed before its rename left in `folder`."""
-    if not os.path.isdir(folder):
-        return []
-    gone = sorted(f for f in os.listdir(folder) if f.startswith(".tmp-"))
-    for f in gone:
-        os.unlink(os.path.join(folder, f))
-    return gone
-
-
-def check_writable(folder: str) -> None:
-    """Raises OSError unless a file can be created in `folder` (root ignores permission bits)."""
-    fd, tmp = tempfile.mkstemp(prefix=".write-test-", dir=folder)
-    os.close(fd)
-    os.unlink(tmp)
-
-
 def prepare_run_dir(out: str, config, labels, seeds) -> None:
     """Creates the run folder and writes `config.json`: the config, each run's method label and
     seed, and the JAX version and backend."""
     import jax
 
-    if not _WRITES["enabled"]:
+    if not files.writes_enabled():
         return
     os.makedirs(out, exist_ok=True)
-    check_writable(out)
-    write_json(os.path.join(out, "config.json"),
+    files.check_writable(out)
+    files.write_json(os.path.join(out, "config.json"),
                {"config": config.to_dict(), "labels": list(labels), "seeds": list(seeds),
                 "jax": jax.__version__, "backend": jax.default_backend()})
 
@@ -234,7 +116,7 @@ def write_training(out: str, config, sweep, result) -> dict:
     b = result.budget
     curves = metrics.learning_curves(result.metrics, b.num_envs, b.warmup_iters, config.log_every)
     curves.update(metrics.identification_curve(result.identification_loss))
-    write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.labels),
+    files.write_npz(os.path.join(out, "curves.npz"), methods=np.array(sweep.labels),
               seeds=np.array(sweep.seeds), **curves)
     final = metrics.final_return(result.metrics)
     kept = np.asarray(result.nonfinite_at) < 0  # runs that stayed finite (jcpl_jax.nonfinite)
@@ -259,7 +141,7 @@ def write_training(out: str, config, sweep, result) -> dict:
         "env_steps_per_s_sweep": b.learn_iters * b.num_envs * runs / max(t["learn"], 1e-9),
         "gradient_updates_per_s_sweep": b.updates * runs / max(t["learn"], 1e-9),
     }
-    write_json(os.path.join(out, "summary.json"), summary)
+    files.write_json(os.path.join(out, "summary.json"), summary)
     return summary
 
 
@@ -267,10 +149,10 @@ def add_evaluation(out: str, evaluation, kept=None) -> dict:
     """Adds the zero-shot return per run (mean over eval contexts and episodes) to `summary.json`,
     and per context over the runs `kept` ([runs] bool; default all: `SweepResult.nonfinite_at < 0`)."""
     path = os.path.join(out, "summary.json")
-    summary = read_json(path)
+    summary = files.read_json(path)
     returns = np.asarray(evaluation.returns)  # (runs, contexts, episodes)
     kept = np.ones(len(returns), bool) if kept is None else np.asarray(kept, bool)
     summary["eval_return_per_run"] = returns.mean((1, 2)).tolist()
     summary["eval_return_per_context"] = returns[kept].mean((0, 2)).tolist() if kept.any() else None
-    write_json(path, summary)
+    files.write_json(path, summary)
     return summary

@@ -26,6 +26,7 @@ import numpy as np
 from jcpl_jax import agent as agent_lib
 from jcpl_jax import checkpoint as checkpoint_lib
 from jcpl_jax import divergence, envs, faults, guard, methods, nonfinite, parallel, results, timeline
+from jcpl_jax import files
 from jcpl_jax import metrics as metrics_lib
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import RunConfig
@@ -292,8 +293,8 @@ def open_run_folder(trainer: Trainer, sweep: Sweep, config: RunConfig, out: str,
     if not resume:
         results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
         return Checkpointer(ckpt_dir), None
-    if results.writes_enabled():  # process 0 of a job of several
-        results.remove_temporaries(out)
+    if files.writes_enabled():  # process 0 of a job of several
+        files.remove_temporaries(out)
         removed = checkpoint_lib.remove_incomplete(ckpt_dir)
         if removed:
             print(f"removed incomplete checkpoint(s) {', '.join(removed)} of {out}", file=sys.stderr)
@@ -438,7 +439,7 @@ def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:
     if not os.path.exists(path):
         raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
     try:
-        saved = results.read_json(path)
+        saved = files.read_json(path)
         return RunConfig.from_dict(saved["config"]), saved["labels"], saved["seeds"]
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path} is corrupt: {err}") from None

@@ -16,7 +16,8 @@ import os
 import threading
 import time
 
-from jcpl_jax import results
+
+from jcpl_jax import files
 
 _LOCK = threading.Lock()
 _SPANS: list[dict] = []  # every span of this process: {"what", "start", "end", ...}, perf_counter s
@@ -57,7 +58,7 @@ def write(out: str, spans: list[dict]) -> list[str]:
     import matplotlib.pyplot as plt
 
     path = os.path.join(out, "timeline.json")
-    results.write_json(path, [{k: round(v, 3) if isinstance(v, float) else v for k, v in s.items()} for s in spans])
+    files.write_json(path, [{k: round(v, 3) if isinstance(v, float) else v for k, v in s.items()} for s in spans])
     parts = [s["what"].partition(": ")[::2] for s in spans]  # (env, stage)
     rows = list(dict.fromkeys(f"{env}: {_lane(stage)}" for env, stage in parts))
     rows.sort(key=lambda r: [env for env, _ in parts].index(r.split(": ")[0]))  # grouped by env

@@ -14,6 +14,8 @@ import sys
 from typing import Sequence
 
 from jcpl_jax import api, cli, guard, nonfinite, parallel, results
+
+from jcpl_jax import files
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
 from jcpl_jax.programs import validate
@@ -108,9 +110,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cli.EXIT_OK
         seeds = list(range(config.seed, config.seed + config.seeds))
         try:
-            if results.writes_enabled():
+            if files.writes_enabled():
                 os.makedirs(out, exist_ok=True)
-                results.check_writable(out)
+                files.check_writable(out)
             cli.make_logger(ns, None, [], [], config)  # an unusable --wandb fails here, before anything runs
         except OSError as err:
             return cli.fail(PROG, f"cannot write the run folder {out}: {err.strerror or err}", cli.EXIT_USAGE)
@@ -134,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         g.set_phase("done")
         parallel.finish()
-    summary = results.read_json(os.path.join(out, "summary.json")) if results.writes_enabled() else None
+    summary = files.read_json(os.path.join(out, "summary.json")) if files.writes_enabled() else None
     if summary is not None:
         final = summary["final_return_mean"]
         final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"

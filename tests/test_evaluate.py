@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import envs, evaluation, methods, networks, programs
+
+from jcpl_jax import evaluate_runs
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
@@ -75,8 +77,8 @@ def test_latent_is_the_mean_embedding_of_the_episode_so_far():
 
 
 def test_random_reference_is_reproducible_and_per_context():
-    a = evaluation.evaluate_random("pendulum", [0, 1], 3)
-    b = evaluation.evaluate_random("pendulum", [0, 1], 3)
+    a = evaluate_runs.evaluate_random("pendulum", [0, 1], 3)
+    b = evaluate_runs.evaluate_random("pendulum", [0, 1], 3)
     np.testing.assert_array_equal(np.asarray(a.returns), np.asarray(b.returns))
     assert a.returns.shape == (2, 10, 3)
     assert not np.allclose(a.returns[0], a.returns[1])  # seeds differ
@@ -85,11 +87,11 @@ def test_random_reference_is_reproducible_and_per_context():
 def test_random_reference_rows_of_the_sweeps_evaluation_equal_the_reference_alone():
     """The random reference as a mode of the one compiled evaluator: rows after the sweep's runs
     act uniformly at random and give what the reference evaluated alone gives."""
-    trained, rand = evaluation.evaluate_sweep(TRAINER, STATE, SWEEP, 3, random_seeds=[0, 1])
-    alone = evaluation.evaluate_random("pendulum", [0, 1], 3)
+    trained, rand = evaluate_runs.evaluate_sweep(TRAINER, STATE, SWEEP, 3, random_seeds=[0, 1])
+    alone = evaluate_runs.evaluate_random("pendulum", [0, 1], 3)
     np.testing.assert_allclose(rand.returns, np.asarray(alone.returns), rtol=1e-5)
     assert trained.returns.shape == (2, 10, 3)
-    np.testing.assert_allclose(trained.returns, evaluation.evaluate_sweep(TRAINER, STATE, SWEEP, 3).returns,
+    np.testing.assert_allclose(trained.returns, evaluate_runs.evaluate_sweep(TRAINER, STATE, SWEEP, 3).returns,
                                rtol=1e-5)
 
 
@@ -108,7 +110,7 @@ def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
     assert np.abs(velocity).max() < 5.0  # a random policy does not run (m/s)
     full = dict(out._asdict(), returns=np.zeros((1, 11, 2)), lengths=np.ones((1, 11, 2)),
                 latents=np.zeros((1, 11, 2, 2)), info={"forward_velocity": np.zeros((1, 11, 2))})
-    evaluation.write_scores(str(tmp_path), "ant", evaluation.Evaluation(**full), ["hidden"], [0], 2, 100)
+    evaluate_runs.write_scores(str(tmp_path), "ant", evaluation.Evaluation(**full), ["hidden"], [0], 2, 100)
     with np.load(tmp_path / "scores.npz") as f:
         assert f["forward_velocity"].shape == (1, 11, 2) and str(f["ant_mass"]) == "relative"
     pendulum = _evaluate(STATE)

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jcpl_jax import analysis, metrics, references, results
+from jcpl_jax import analysis, metrics, references
+
+from jcpl_jax import files
 
 
 def test_iqm_matches_a_trimmed_mean():
@@ -166,7 +168,7 @@ def test_auc_of_a_known_curve():
 
 def _write_reference(tmp_path, kind, env="pendulum", contexts=(0.1, 1.0), steps=-1, value=0.0):
     scores = tmp_path / f"{kind}-scores.npz"
-    results.write_npz(str(scores), returns=np.full((2, len(contexts), 3), value), lengths=np.zeros((2, len(contexts), 3)),
+    files.write_npz(str(scores), returns=np.full((2, len(contexts), 3), value), lengths=np.zeros((2, len(contexts), 3)),
                       env=np.array(env), contexts=np.array(contexts, np.float32), interpolation=np.ones(len(contexts), bool),
                       methods=np.array([kind, kind]), seeds=np.array([0, 1]), episodes=np.int64(3),
                       train_steps=np.int64(steps))

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from jcpl_jax import programs, results, train
+
+from jcpl_jax import files
 from jcpl_jax import sweep as sweep_lib
 from jcpl_jax.checkpoint import Checkpointer
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
@@ -204,7 +206,7 @@ def test_train_records_a_non_finite_seed_only_when_asked(tmp_path, monkeypatch, 
     out = tmp_path / "record"
     assert train.main(TINY + ["--method", "explicit", "--out", str(out), "--nonfinite", "record"]) == 0
     err = capsys.readouterr().err
-    summary = results.read_json(str(out / "summary.json"))
+    summary = files.read_json(str(out / "summary.json"))
     [bad] = summary["nonfinite"]  # NaN contexts: the warm-up's returns are NaN already
     assert bad["method"] == "explicit" and bad["seed"] == 1 and 0 < bad["env_step"] <= 400
     assert "(mean over 1 seed(s))" in err and "warning: non-finite values in 1 of 2 run(s), left out of the mean: " \
@@ -260,20 +262,20 @@ def test_a_stopping_signal_lets_no_new_write_start_before_the_watchdog_wakes(mon
     g = guard.RunGuard()  # not entered: no watchdog, the handler called as the main thread would
     g.phase = phase
     g.received = signal.SIGTERM  # the watchdog may read the signal's byte before the handler runs
-    with results.critical():  # the write the signal lands in
+    with files.critical():  # the write the signal lands in
         g._handle(signal.SIGTERM, None)
     wrote = threading.Event()
 
     def write():
-        with results.critical():
+        with files.critical():
             wrote.set()
 
     t = threading.Thread(target=write, daemon=True)
     t.start()
     t.join(0.5)
     assert wrote.is_set() == (not stops)
-    with results._CRITICAL:  # let the blocked thread go
-        results._STOPPING[0] = False
-        results._CRITICAL.notify_all()
+    with files._CRITICAL:  # let the blocked thread go
+        files._STOPPING[0] = False
+        files._CRITICAL.notify_all()
     t.join(2)
     assert wrote.is_set()

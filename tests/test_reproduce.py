@@ -121,14 +121,15 @@ def test_ant_draws_its_forward_velocity_per_mass_and_a_classic_env_does_not():
     masses, each point the mean over agents of their mean forward velocity (`summary.json`'s
     `forward_velocity_mean`); a classic env has no velocity and draws none (pendulum's figures:
     `test_figures_are_non_empty_images`)."""
-    from jcpl_jax import report, results
+    from jcpl_jax import report
+    from jcpl_jax import files
 
     committed = os.path.join(HERE, "..", "results", "paper")
     d = report.load_env(os.path.join(committed, "ant"))
     fig = report.FIGURES["velocity"](d, {}, "")
     lines = {line.get_label(): line.get_ydata() for line in fig.axes[0].get_lines()}
     assert list(lines) == ["hidden", "explicit", "predictive", "jcpl", "default"]
-    means = results.read_json(os.path.join(committed, "ant", "summary.json"))["forward_velocity_mean"]
+    means = files.read_json(os.path.join(committed, "ant", "summary.json"))["forward_velocity_mean"]
     for label, y in lines.items():
         assert len(y) == 11
         np.testing.assert_allclose(y, means[label], rtol=1e-6, err_msg=label)

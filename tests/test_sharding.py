@@ -10,6 +10,7 @@ import sys
 SCRIPT = r'''
 import json, jax, numpy as np
 from jcpl_jax import evaluation, programs, sweep as sweep_lib
+from jcpl_jax import evaluate_runs
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 from jcpl_jax.parallel import RunsAxis
 
@@ -23,7 +24,7 @@ for name, axis in (("one", RunsAxis(jax.devices()[:1])), ("four", RunsAxis())):
     trainer = programs.Trainer(config, runs_axis=axis)
     sweep = sweep_lib.for_trainer(config, labels, seeds, trainer)
     result = sweep_lib.run_sweep(trainer, sweep, progress=False)
-    ev = evaluation.evaluate_sweep(trainer, result.state, sweep, 2)
+    ev = evaluate_runs.evaluate_sweep(trainer, result.state, sweep, 2)
     params = np.asarray(result.state.agent.params.critic["params"]["VmapMLP_0"]["Dense_0"]["kernel"])
     shards = len(result.state.agent.params.log_alpha.sharding.device_set)
     out[name] = dict(padding=sweep.padding, shards=shards, critic=result.metrics.update.critic_loss,

@@ -1,0 +1,137 @@
+"""Files on disk, each written atomically (a temporary name, then a rename), and the critical
+sections a stopping command waits for: the ground floor every wing that writes files stands on.
+
+`disable_writes` makes every writer a no-op (the processes of a multi-host job other than process 0).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import tempfile
+import threading
+from typing import Any
+
+import numpy as np
+
+
+_WRITES = {"enabled": True}
+
+
+def disable_writes() -> None:
+    """Makes every writer below a no-op: the processes of a multi-host job other than process 0."""
+    _WRITES["enabled"] = False
+
+
+def writes_enabled() -> bool:
+    return _WRITES["enabled"]
+
+
+_CRITICAL = threading.Condition()
+
+
+_BUSY = [0]  # critical sections in progress
+
+
+_STOPPING = [False]  # the process is exiting: no new critical section starts (but the exiting thread's)
+
+
+_FINAL = threading.local()
+
+
+@contextlib.contextmanager
+def critical():
+    """A checkpoint or file write in progress: a stopping command waits for it to end. Once the
+    command is stopping (`stop_writes`), a new critical section waits forever (the process exits),
+    except in the thread that writes the last statuses (`enable_final_writes`)."""
+    depth = getattr(_FINAL, "depth", 0)  # nested in this thread's own critical section: no wait
+    with _CRITICAL:
+        while depth == 0 and _STOPPING[0] and not getattr(_FINAL, "allowed", False):
+            _CRITICAL.wait()
+        _BUSY[0] += 1
+    _FINAL.depth = depth + 1
+    try:
+        yield
+    finally:
+        _FINAL.depth = depth
+        with _CRITICAL:
+            _BUSY[0] -= 1
+            _CRITICAL.notify_all()
+
+
+def stop_writes(wait: bool = True) -> None:
+    """Lets no new critical section start, then waits for those in progress (the process is exiting);
+    `wait=False` for one that will never end (a checkpoint waiting for a lost process)."""
+    with _CRITICAL:
+        _STOPPING[0] = True
+        while wait and _BUSY[0] > 0:
+            _CRITICAL.wait()
+
+
+def enable_final_writes() -> None:
+    """Lets the calling thread (the exiting watchdog) write the last statuses after `stop_writes`."""
+    _FINAL.allowed = True
+
+
+def atomic_write(path: str, data: bytes) -> None:
+    """Writes `data` to `path` so that a crash leaves either the old file or the new one."""
+    if not _WRITES["enabled"]:
+        return
+    from jcpl_jax import faults
+
+    folder = os.path.dirname(os.path.abspath(path))
+    with critical():
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            faults.point("file-write:" + os.path.basename(path))
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+
+def write_json(path: str, obj: Any) -> None:
+    atomic_write(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+
+
+def read_json(path: str) -> Any:
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_npz(path: str, **arrays) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write(path, buf.getvalue())
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x)}")
+
+
+def remove_temporaries(folder: str) -> list[str]:
+    """Deletes the temporary files an atomic write killed before its rename left in `folder`."""
+    if not os.path.isdir(folder):
+        return []
+    gone = sorted(f for f in os.listdir(folder) if f.startswith(".tmp-"))
+    for f in gone:
+        os.unlink(os.path.join(folder, f))
+    return gone
+
+
+def check_writable(folder: str) -> None:
+    """Raises OSError unless a file can be created in `folder` (root ignores permission bits)."""
+    fd, tmp = tempfile.mkstemp(prefix=".write-test-", dir=folder)
+    os.close(fd)
+    os.unlink(tmp)
