@@ -38,10 +38,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jcpl_jax import agent as agent_lib  # noqa: E402
-from jcpl_jax import envs, methods, programs, xla_options  # noqa: E402
-from jcpl_jax import sweep as sweep_lib  # noqa: E402
-from jcpl_jax.buffer import Transition  # noqa: E402
+from jcpl_jax.algorithm import agent as agent_lib  # noqa: E402
+from jcpl_jax import envs  # noqa: E402
+from jcpl_jax.algorithm import methods  # noqa: E402
+from jcpl_jax.running import programs, xla_options  # noqa: E402
+from jcpl_jax.algorithm import loop
+from jcpl_jax.running import sweep as sweep_lib  # noqa: E402
+from jcpl_jax.running import driver
+from jcpl_jax.algorithm.buffer import Transition  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
 
 
@@ -161,7 +165,7 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
     freq = config.sac.policy_frequency
     # the layout the env's programs use (`programs.Trainer`): static groups of freq updates where an
     # iteration's updates are a multiple of freq (MountainCar, Ant), else a lax.cond per update
-    grouped = programs.GROUPED_UPDATES and programs.make_budget(config, env.contexts).updates_per_iter % freq == 0
+    grouped = loop.GROUPED_UPDATES and loop.make_budget(config, env.contexts).updates_per_iter % freq == 0
     size = freq if grouped else 1
     updates = updates // size * size
 
@@ -271,7 +275,7 @@ def ours_hidden(seeds: int, steps: int, learning_starts: int) -> dict:
                        sac=SACConfig(learning_starts=learning_starts))
     t0 = time.perf_counter()
     trainer, sweep = api.make_trainer(config, ["hidden"], list(range(seeds)))
-    result = sweep_lib.run_sweep(trainer, sweep, progress=False)
+    result = driver.run_sweep(trainer, sweep, progress=False)
     wall = time.perf_counter() - t0
     t = result.timings
     compile_s = t["compile_warmup"] + t["compile_learn"]
@@ -320,7 +324,7 @@ def main(argv=None) -> int:
                         "2026-12-18; only envs whose updates per iteration are a multiple of the policy frequency differ)")
     p.add_argument("--out", default=None, help="JSON file of every number")
     args = p.parse_args(argv)
-    programs.GROUPED_UPDATES = not args.per_update_cond
+    loop.GROUPED_UPDATES = not args.per_update_cond
     if args.peer_one:  # `_peer_fresh`'s process
         jax.devices()  # the backend's start is no part of either side's wall time
         print(json.dumps(PEERS[args.peer_one](args.peer_seeds[0], args.peer_steps, args.peer_learning_starts)))

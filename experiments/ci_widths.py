@@ -17,7 +17,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs, metrics, paper, references, report  # noqa: E402
+from jcpl_jax import envs  # noqa: E402
+from jcpl_jax.measures import metrics, paper, references, report  # noqa: E402
 
 from jcpl_jax import files
 

@@ -34,8 +34,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jcpl_jax import evaluation, programs, xla_options  # noqa: E402
-from jcpl_jax import sweep as sweep_lib  # noqa: E402
+from jcpl_jax.algorithm import evaluation  # noqa: E402
+from jcpl_jax.running import programs, xla_options  # noqa: E402
+from jcpl_jax.running import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
 
 

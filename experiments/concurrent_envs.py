@@ -30,10 +30,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jcpl_jax import sweep as sweep_lib  # noqa: E402
+from jcpl_jax.running import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
-from jcpl_jax.grid import DEFAULT_METHODS  # noqa: E402
-from jcpl_jax.programs import Trainer  # noqa: E402
+from jcpl_jax.running.grid import DEFAULT_METHODS  # noqa: E402
+from jcpl_jax.running.programs import Trainer
 
 
 def build(env: str, seeds: int, steps: int):

@@ -5,7 +5,7 @@ import sys
 
 import _cli
 
-from jcpl_jax import report
+from jcpl_jax.measures import report
 
 if __name__ == "__main__":
     args = _cli.parse(__doc__)

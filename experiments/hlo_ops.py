@@ -37,8 +37,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jcpl_jax import programs, xla_options  # noqa: E402
-from jcpl_jax import sweep as sweep_lib  # noqa: E402
+from jcpl_jax.running import programs, xla_options  # noqa: E402
+
+from jcpl_jax.algorithm import loop
+from jcpl_jax.running import sweep as sweep_lib  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
 
 OPS = ("copy", "dynamic-update-slice", "fusion", "custom-call", "while", "conditional", "gather", "scatter")
@@ -207,7 +209,7 @@ def main() -> None:
     args = p.parse_args()
     if args.gpu:  # the host runs the programs' tracing; the CUDA plugin only compiles
         jax.config.update("jax_platforms", "cpu")
-    programs.GROUPED_UPDATES = not args.per_update_cond
+    loop.GROUPED_UPDATES = not args.per_update_cond
     config = RunConfig(env=args.env)
     rows, listings, launches = [], {}, {}
     for label in args.methods:

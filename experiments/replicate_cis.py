@@ -19,7 +19,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs, metrics, report  # noqa: E402
+from jcpl_jax import envs  # noqa: E402
+from jcpl_jax.measures import metrics, report  # noqa: E402
 
 
 KINDS = ("paper", "seed, stratified", "seed, agents")

@@ -17,7 +17,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import metrics, nonfinite, references, report  # noqa: E402
+from jcpl_jax.measures import metrics, nonfinite, references, report  # noqa: E402
 
 
 def main() -> int:

@@ -3,7 +3,7 @@ the paper's CIs (seeds x episodes as runs), then seed-level ones (trained agents
 
 import _cli
 
-from jcpl_jax import report
+from jcpl_jax.measures import report
 
 if __name__ == "__main__":
     args = _cli.parse(__doc__)

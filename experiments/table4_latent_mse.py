@@ -14,7 +14,8 @@ import sys
 
 import _cli
 
-from jcpl_jax import analysis, envs, report
+from jcpl_jax import envs
+from jcpl_jax.measures import analysis, report
 
 
 def _extra(p):

@@ -27,16 +27,19 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jcpl_jax import evaluation, guard, methods, results
+from jcpl_jax.algorithm import evaluation, methods
+from jcpl_jax.running import guard, run_folder as results
 
-from jcpl_jax import evaluate_runs
-from jcpl_jax import sweep as sweep_lib
-from jcpl_jax.agent import AgentDef, AgentParams
-from jcpl_jax.buffer import Transition
+from jcpl_jax.running import evaluate_runs
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import resume
+from jcpl_jax.running import driver
+from jcpl_jax.algorithm.agent import AgentDef, AgentParams
+from jcpl_jax.algorithm.buffer import Transition
 from jcpl_jax.config import RunConfig
-from jcpl_jax.methods import Method
-from jcpl_jax.programs import Trainer, validate
-from jcpl_jax.sweep import SweepResult
+from jcpl_jax.algorithm.methods import Method
+from jcpl_jax.running.programs import Trainer, validate
+from jcpl_jax.running.sweep import SweepResult
 
 
 def make_trainer(config: RunConfig, methods_: Sequence[str], seeds: Sequence[int]) -> tuple[Trainer, sweep_lib.Sweep]:
@@ -75,12 +78,12 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
            logger):
     checkpointer, start = None, None
     if out is not None:
-        checkpointer, start = sweep_lib.open_run_folder(trainer, sweep, config, out, resume)
+        checkpointer, start = resume.open_run_folder(trainer, sweep, config, out, resume)
         g.track(out)
     if callable(logger) and not hasattr(logger, "chunk"):
         logger = logger()
     try:
-        result = sweep_lib.run_sweep(trainer, sweep, progress=progress, checkpointer=checkpointer,
+        result = driver.run_sweep(trainer, sweep, progress=progress, checkpointer=checkpointer,
                                      checkpoint_every=checkpoint_every, start=start,
                                      stop_on_divergence=stop_on_divergence, nonfinite_mode=nonfinite_mode,
                                      eval_episodes=config.eval_episodes, logger=logger)
@@ -170,14 +173,14 @@ class Policy(struct.PyTreeNode):
 def load_policy(run_dir: str, method: str | None = None, seed: int | None = None) -> Policy:
     """One trained run of a run folder: `method` (a label) and `seed` pick it (either may be left
     out where the folder holds one). Raises ValueError naming what the folder holds."""
-    trainer, sweep, _ = sweep_lib.load_run(run_dir)
+    trainer, sweep, _ = resume.load_run(run_dir)
     runs = [i for i in range(sweep.runs) if (method is None or sweep.labels[i] == method)
             and (seed is None or sweep.seeds[i] == seed)]
     if len(runs) != 1:
         held = ", ".join(f"{l} seed {s}" for l, s in zip(sweep.labels, sweep.seeds))
         raise ValueError(f"{run_dir}: method={method!r}, seed={seed!r} picks {len(runs)} runs; it holds {held}")
     i = runs[0]
-    state = sweep_lib.restore_state(trainer, sweep, run_dir)
+    state = resume.restore_state(trainer, sweep, run_dir)
     label, run_seed = sweep.labels[i], sweep.seeds[i]
     name, options = methods.parse_label(label, encoder_grad=trainer.config.encoder_grad,
                                         predictive_variant=trainer.config.predictive_variant,
@@ -208,8 +211,8 @@ def evaluate_interventions(source, episodes: int = 20):
 def _trained(source):
     """(trainer, sweep, final state) of a `SweepResult` or a run folder (its latest checkpoint)."""
     if isinstance(source, (str, os.PathLike)):
-        trainer, sweep, _ = sweep_lib.load_run(str(source))
-        return trainer, sweep, sweep_lib.restore_state(trainer, sweep, str(source))
+        trainer, sweep, _ = resume.load_run(str(source))
+        return trainer, sweep, resume.restore_state(trainer, sweep, str(source))
     return source.trainer, source.sweep, source.state
 
 
@@ -219,7 +222,7 @@ def reproduce_grid(envs: Sequence[str], out: str, seeds: int = 10, episodes: int
     """The paper's grid (`python -m jcpl_jax.reproduce`) from Python: every method x seed of each env,
     references, measures, tables and figures into `out`; returns each env's summary. `config`:
     RunConfig fields shared by every env (steps=..., sac=SACConfig(...))."""
-    from jcpl_jax import grid
+    from jcpl_jax.running import grid
 
     configs = {e: RunConfig(env=e, seeds=seeds, eval_episodes=episodes, **config) for e in envs}
     for c in configs.values():

@@ -48,7 +48,7 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     launch setting is a one-line parser error."""
     import jax
 
-    from jcpl_jax import parallel, program_cache, xla_options
+    from jcpl_jax.running import parallel, program_cache, xla_options
 
     from jcpl_jax import files
 
@@ -85,7 +85,7 @@ def add_logging_arguments(parser: argparse.ArgumentParser) -> None:
 def make_logger(args, run_dir: str | None, labels, seeds, config):
     """The sweep's `tensorboard.SweepLogger` (None when neither TensorBoard nor wandb is wanted, or
     on a process that writes no files). With `run_dir` None only checks that wandb can be had."""
-    from jcpl_jax import parallel, tensorboard
+    from jcpl_jax.running import parallel, tensorboard
 
     if run_dir is None:
         if args.wandb:
@@ -108,7 +108,7 @@ def fail(prog: str, message: str, status: int) -> int:
 def stopped(prog: str, err: BaseException, then: str) -> int:
     """One line and the exit status of a command whose sweep stopped early (`STOPPED`): interrupted
     (128 + signal), NaN/Inf (3), Q diverged (4); `then` says what to do next."""
-    from jcpl_jax import guard, sweep
+    from jcpl_jax.running import guard, sweep
 
     if isinstance(err, guard.Interrupted):
         print(f"{prog}: {err}; {then}", file=sys.stderr)
@@ -120,7 +120,7 @@ def stopped(prog: str, err: BaseException, then: str) -> int:
 def lost_peer(prog: str, err: BaseException) -> int:
     """A job of several processes whose peer went away: one line, then exit at once (JAX's own
     shutdown would wait for the lost process and abort)."""
-    from jcpl_jax import parallel
+    from jcpl_jax.running import parallel
 
     print(f"{prog}: error: {parallel.describe_failure(err)}", file=sys.stderr, flush=True)
     os._exit(EXIT_FAILED)

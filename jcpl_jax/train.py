@@ -13,12 +13,15 @@ import os
 import sys
 from typing import Sequence
 
-from jcpl_jax import api, cli, guard, nonfinite, parallel, results
+from jcpl_jax import api, cli
+from jcpl_jax.measures import nonfinite
+from jcpl_jax.running import guard, parallel, run_folder as results
 
 from jcpl_jax import files
-from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import resume
 from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
-from jcpl_jax.programs import validate
+from jcpl_jax.running.programs import validate
 
 PROG = "python -m jcpl_jax.train"
 
@@ -78,7 +81,7 @@ def config_of(parser: OneLineParser, ns: argparse.Namespace, argv: Sequence[str]
     config = from_arguments(RunConfig, ns)
     if ns.resume is not None:
         try:
-            saved, _, _ = sweep_lib.read_run(ns.resume)
+            saved, _, _ = resume.read_run(ns.resume)
         except (FileNotFoundError, ValueError) as err:
             parser.error(f"cannot resume: {err}")
         given = _explicit_flags(parser, argv) - {"resume", "checkpoint_every"}

@@ -46,7 +46,7 @@ def _program_cache_off_between_tests():
     """A command run in-process (`reproduce.main`, `train.main`) turns the program cache on for the
     rest of its process (`cli.launch`); each test starts with it off, as the API has it, so that
     what a test traces does not depend on which tests its worker ran before."""
-    from jcpl_jax import program_cache
+    from jcpl_jax.running import program_cache
 
     program_cache.disable()
     yield

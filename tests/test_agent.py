@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jcpl_jax import agent as agent_lib
-from jcpl_jax import methods
-from jcpl_jax.buffer import Transition
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax.algorithm import methods
+from jcpl_jax.algorithm.buffer import Transition
 from jcpl_jax.config import EncoderConfig, SACConfig
 from jcpl_jax.contexts import context_set
 
@@ -84,7 +84,7 @@ def test_the_actor_loss_reaches_the_encoder_through_the_critics_input_only_where
     key = jax.random.PRNGKey(2)
 
     def oracle(encoder_params, through_critic=through_critic):
-        from jcpl_jax import networks
+        from jcpl_jax.algorithm import networks
 
         latent = AGENT.latent(encoder_params, lists, valid)
         s_pi = AGENT.augment(batch.obs, batch.context, latent, method)
@@ -109,7 +109,7 @@ def test_the_latent_is_the_mean_of_each_transitions_mlp_embedding(hidden_sizes):
     """Oracle: psi written out with matrix products on concat(s, a, s'), the mean over the list,
     0 for a list not valid (its context has no transitions yet); values and gradients with the same
     parameters."""
-    from jcpl_jax import networks
+    from jcpl_jax.algorithm import networks
 
     encoder = networks.ContextEncoder(hidden_sizes, 2)
     _, lists, _ = _data(jax.random.PRNGKey(5))
@@ -199,7 +199,7 @@ def test_a_specialised_method_encodes_only_where_it_must_with_actor_steps_in_a_c
     """With the actor steps behind a `lax.cond` (a traced `actor_step`), a specialised method's
     flags stay static inside the branch: hidden never runs the encoder, jcpl's actor steps reuse the
     critic loss's latent."""
-    from jcpl_jax import networks
+    from jcpl_jax.algorithm import networks
 
     calls = []
     latent = networks.ContextEncoder.latent

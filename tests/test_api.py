@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import jcpl_jax
-from jcpl_jax import envs, evaluation
+from jcpl_jax import envs
+from jcpl_jax.algorithm import evaluation
 
 CONFIG = jcpl_jax.RunConfig(env="pendulum", steps=600, log_every=100, eval_episodes=2,
                             sac=jcpl_jax.SACConfig(batch_size=16, learning_starts=200, hidden_sizes=(16, 16)),

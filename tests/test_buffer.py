@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from jcpl_jax import buffer as replay
-from jcpl_jax.buffer import Transition
+from jcpl_jax.algorithm import buffer as replay
+from jcpl_jax.algorithm.buffer import Transition
 
 
 def _example():

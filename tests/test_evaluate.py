@@ -4,10 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax import envs, evaluation, methods, networks, programs
+from jcpl_jax import envs
+from jcpl_jax.algorithm import evaluation, methods, networks
+from jcpl_jax.running import programs
 
-from jcpl_jax import evaluate_runs
-from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.running import evaluate_runs
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
 CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
@@ -18,7 +21,7 @@ CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
 def _trained():
     trainer = programs.Trainer(CONFIG)
     sweep = sweep_lib.for_trainer(CONFIG, ["jcpl"], [0, 1], trainer)
-    return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False).state
+    return trainer, sweep, driver.run_sweep(trainer, sweep, progress=False).state
 
 
 TRAINER, SWEEP, STATE = _trained()
@@ -97,7 +100,7 @@ def test_random_reference_rows_of_the_sweeps_evaluation_equal_the_reference_alon
 
 def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
     """scores.npz carries each Ant episode's mean forward velocity (m/s), to tell walking from standing."""
-    from jcpl_jax import agent as agent_lib
+    from jcpl_jax.algorithm import agent as agent_lib
 
     env = envs.make("ant")
     agent = agent_lib.AgentDef.for_env(env, CONFIG.sac, CONFIG.encoder)

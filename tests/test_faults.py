@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from jcpl_jax import results
+from jcpl_jax.running import run_folder as results
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "2", "--steps", "1200", "--learning-starts", "400",

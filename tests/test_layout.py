@@ -77,3 +77,53 @@ def test_every_module_imports_alone():
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
                           cwd=os.path.join(PACKAGE, ".."))
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+
+
+# The wings, bottom to top: a module imports only modules of its own wing or of wings below it.
+WINGS = [
+    ("ground", {"jcpl_jax.config", "jcpl_jax.contexts", "jcpl_jax.files", "jcpl_jax.faults"}),
+    ("envs", "jcpl_jax.envs"),
+    ("algorithm", "jcpl_jax.algorithm"),
+    ("measures", "jcpl_jax.measures"),
+    ("running", "jcpl_jax.running"),
+    ("commands and API", {"jcpl_jax.api", "jcpl_jax.cli"} | COMMANDS),
+]
+
+
+def _wing(module: str) -> int:
+    for rank, (_, members) in enumerate(WINGS):
+        if module in members if isinstance(members, set) else module == members or module.startswith(members + "."):
+            return rank
+    raise AssertionError(f"{module} belongs to no wing: add it to one in tests/test_layout.py")
+
+
+def test_every_module_imports_only_its_own_wing_and_those_below():
+    modules = _modules()
+    for m, p in modules.items():
+        if m == "jcpl_jax":
+            continue
+        for n in _imports(m, p, modules) - {"jcpl_jax"}:
+            assert _wing(n) <= _wing(m), f"{m} ({WINGS[_wing(m)][0]}) imports {n} ({WINGS[_wing(n)][0]}), a wing above it"
+
+
+def test_no_module_is_over_400_lines():
+    for m, p in _modules().items():
+        assert sum(1 for _ in open(p)) <= 420, f"{m} has grown past ~400 lines: split it by concern"
+
+
+def test_importing_every_module_starts_no_thread_and_no_pool():
+    """No process state at import: every module imported, the process has the threads it had and no
+    module holds an executor or a thread (they are made on first use)."""
+    names = sorted(_modules())
+    script = ("import concurrent.futures, importlib, sys, threading\n"
+              "before = threading.active_count()\n"
+              f"for name in {names!r}:\n"
+              "    importlib.import_module(name)\n"
+              "held = [f'{m}.{k}' for m in list(sys.modules) if m.startswith('jcpl_jax')\n"
+              "        for k, v in vars(sys.modules[m]).items()\n"
+              "        if isinstance(v, (concurrent.futures.Executor, threading.Thread))]\n"
+              "print(threading.active_count() - before, held)\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
+                          cwd=os.path.join(PACKAGE, ".."))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().splitlines()[-1] == "0 []", f"importing the package made process state: {proc.stdout}"

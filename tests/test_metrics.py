@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jcpl_jax import analysis, metrics, references
+from jcpl_jax.measures import analysis, metrics, references
 
 from jcpl_jax import files
 
@@ -202,7 +202,7 @@ def test_random_forest_recovers_an_informative_latent_and_not_noise():
 
 
 def test_claim_verdicts_follow_the_intervals():
-    from jcpl_jax import paper
+    from jcpl_jax.measures import paper
 
     def summary(jcpl, predictive, mse_j, mse_p):
         return {"iqm": {"jcpl": {"all": jcpl}, "predictive": {"all": predictive}},
@@ -220,7 +220,7 @@ def test_claim_verdicts_follow_the_intervals():
 
 
 def test_claim_verdicts_add_the_seed_level_interval_and_name_the_variant():
-    from jcpl_jax import paper
+    from jcpl_jax.measures import paper
 
     s = {"iqm": {"jcpl-critic": {"all": (1.0, 0.95, 1.05)}, "predictive": {"all": (0.8, 0.75, 0.85)}},
          "iqm_seed": {"jcpl-critic": {"all": (1.0, 0.7, 1.2)}, "predictive": {"all": (0.8, 0.6, 0.9)}},
@@ -232,7 +232,7 @@ def test_claim_verdicts_add_the_seed_level_interval_and_name_the_variant():
 
 
 def test_ablation_tables_put_each_variant_beside_its_base_method():
-    from jcpl_jax import paper
+    from jcpl_jax.measures import paper
 
     def entry(v):
         return {"all": (v, v - 0.1, v + 0.1)}
@@ -248,7 +248,7 @@ def test_ablation_tables_put_each_variant_beside_its_base_method():
 
 
 def test_table4_of_a_grid_without_latents_says_so():
-    from jcpl_jax import report
+    from jcpl_jax.measures import report
 
     mse = {"jcpl": {"mean": 0.1234}, "hidden-x": {"mean": 2.0}}
     text = report.table4([{"env": "pendulum", "latent_mse": mse}])
@@ -258,7 +258,8 @@ def test_table4_of_a_grid_without_latents_says_so():
 
 
 def test_divergence_bound_and_first_crossing():
-    from jcpl_jax import divergence, envs
+    from jcpl_jax import envs
+    from jcpl_jax.measures import divergence
 
     pendulum, cartpole = envs.make("pendulum"), envs.make("cartpole")
     # -(pi^2 + 0.1 * 8^2 + 0.001 * 2^2) <= r <= 0; with alpha = 0 the bounds are those over 1 - gamma,
@@ -284,7 +285,7 @@ def test_latent_mse_under_both_protocols():
     """A latent that encodes the context recovers it under either protocol; one that ignores it
     scores about the targets' variance; the authors' per-step latents drop rows after an episode
     ended (NaN)."""
-    from jcpl_jax import analysis
+    from jcpl_jax.measures import analysis
 
     rng = np.random.default_rng(0)
     contexts = np.array([0.1, 0.5, 1.0, 2.0, 5.0])
@@ -319,7 +320,7 @@ def test_latent_mse_under_both_protocols():
 
 
 def test_forest_jobs_share_the_cores_among_the_envs_measured_at_once(monkeypatch):
-    from jcpl_jax import grid
+    from jcpl_jax.running import grid
 
     monkeypatch.setattr("os.cpu_count", lambda: 16)
     assert grid._measure_workers(None) == 4
@@ -334,7 +335,7 @@ def test_each_envs_measures_get_the_cores_the_envs_after_it_leave(monkeypatch):
     three envs measured after it (4 processes), the last env's take every core."""
     import concurrent.futures
 
-    from jcpl_jax import grid, guard
+    from jcpl_jax.running import grid, guard
 
     submitted = []
 
@@ -368,7 +369,7 @@ def test_a_later_envs_compile_counts_only_the_wait_its_preparation_left(monkeypa
     after the env before (here none: each preparation, 0.3 s, ends within the training, 0.6 s)."""
     import time
 
-    from jcpl_jax import grid, guard
+    from jcpl_jax.running import grid, guard
 
     def prepare(job, s):
         time.sleep(0.3)
@@ -412,7 +413,7 @@ def test_agent_bootstrap_keeps_an_agents_contexts_together():
 def test_the_summarys_iqm_measures_split_by_subset_are_those_of_one_bootstrap_over_all():
     # report submits one bootstrap per measure and subset (the measures' critical path): each subset
     # seeds its own draws, so the pieces are the whole call's numbers, labels and order
-    from jcpl_jax import report
+    from jcpl_jax.measures import report
 
     rng = np.random.default_rng(0)
     returns = {l: rng.normal(size=(3, 5, 4)) + i for i, l in enumerate(("hidden", "jcpl", "default"))}

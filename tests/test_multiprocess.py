@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jcpl_jax import results
+from jcpl_jax.running import run_folder as results
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "4", "--steps", "1200", "--learning-starts", "400",
@@ -193,7 +193,7 @@ def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(tmp
 
 
 def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(monkeypatch, tmp_path, capsys):
-    from jcpl_jax import guard, parallel
+    from jcpl_jax.running import guard, parallel
 
     clock, exits = [100.0], []
     monkeypatch.setattr(guard.time, "monotonic", lambda: clock[0])

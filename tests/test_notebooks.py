@@ -7,7 +7,7 @@ import shutil
 import nbformat
 import pytest
 
-from jcpl_jax import report
+from jcpl_jax.measures import report
 
 HERE = os.path.dirname(__file__)
 NOTEBOOKS = os.path.join(HERE, "..", "notebooks")

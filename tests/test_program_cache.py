@@ -10,8 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from jcpl_jax import program_cache, programs
-from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.running import program_cache, programs
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
 
@@ -38,7 +39,7 @@ def _sweep(config, seeds=(0, 1)):
     sweep = sweep_lib.make_sweep(config, ["jcpl"], list(seeds))
     trainer = programs.Trainer(config, static_method=sweep_lib.specialised(sweep))  # as `train` builds it
     sweep = sweep_lib.for_trainer(config, ["jcpl"], list(seeds), trainer)
-    result = sweep_lib.run_sweep(trainer, sweep, progress=False, eval_episodes=config.eval_episodes)
+    result = driver.run_sweep(trainer, sweep, progress=False, eval_episodes=config.eval_episodes)
     scores = trainer.compiled_evaluator(config.eval_episodes, sweep.runs + sweep.padding)
     return trainer, result, scores
 

@@ -11,11 +11,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jcpl_jax import programs, results, train
+from jcpl_jax import train
+from jcpl_jax.running import programs, run_folder as results
 
 from jcpl_jax import files
-from jcpl_jax import sweep as sweep_lib
-from jcpl_jax.checkpoint import Checkpointer
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import resume
+from jcpl_jax.running import driver
+from jcpl_jax.running.checkpoint import Checkpointer
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
 TINY = ["--steps", "1200", "--learning-starts", "400", "--hidden-sizes", "32", "32", "--batch-size", "32",
@@ -23,8 +26,8 @@ TINY = ["--steps", "1200", "--learning-starts", "400", "--hidden-sizes", "32", "
 
 
 def _final(run_dir):
-    trainer, sweep, _ = sweep_lib.load_run(str(run_dir))
-    state = sweep_lib.restore_state(trainer, sweep, str(run_dir))
+    trainer, sweep, _ = resume.load_run(str(run_dir))
+    state = resume.restore_state(trainer, sweep, str(run_dir))
     curves = dict(np.load(run_dir / "curves.npz"))
     scores = dict(np.load(run_dir / "scores.npz"))
     return state, curves, scores
@@ -87,8 +90,8 @@ def test_a_sweep_checkpoint_is_a_few_packed_arrays_and_refuses_another_layout(un
     step = max(Checkpointer(str(uninterrupted / "checkpoint")).all_steps())
     with open(uninterrupted / "checkpoint" / str(step) / "state" / "_METADATA") as f:
         arrays = json.load(f)["tree_metadata"]
-    trainer, sweep, _ = sweep_lib.load_run(str(uninterrupted))
-    leaves = jax.tree.leaves(sweep_lib.restore_state(trainer, sweep, str(uninterrupted)))
+    trainer, sweep, _ = resume.load_run(str(uninterrupted))
+    leaves = jax.tree.leaves(resume.restore_state(trainer, sweep, str(uninterrupted)))
     assert len(leaves) > 100 and len(arrays) == len({(x.dtype, x.shape[0]) for x in leaves}) <= 6, sorted(arrays)
 
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
@@ -157,7 +160,7 @@ def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):
     sweep.methods = bad.replace(context_scale=bad.context_scale.at[1].set(jnp.nan))
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
     with pytest.raises(sweep_lib.NonFiniteError) as err:
-        sweep_lib.run_sweep(programs.Trainer(config), sweep, progress=False, checkpointer=checkpointer,
+        driver.run_sweep(programs.Trainer(config), sweep, progress=False, checkpointer=checkpointer,
                             checkpoint_every=100)
     msg = str(err.value)
     assert "1 of 3 runs" in msg and "run 1 (method explicit, seed 1)" in msg and "by env step 500" in msg
@@ -176,7 +179,7 @@ def test_a_recorded_non_finite_run_trains_on_without_touching_the_others(tmp_pat
     sweep = sweep_lib.make_sweep(config, ["explicit"], [0, 1, 2])
     sweep.methods = sweep.methods.replace(context_scale=sweep.methods.context_scale.at[1].set(jnp.nan))
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
-    bad = sweep_lib.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer, checkpoint_every=100,
+    bad = driver.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer, checkpoint_every=100,
                               nonfinite_mode="record")
     err = capsys.readouterr().err
     assert "warning: non-finite values by env step 500 in run 1 (method explicit, seed 1)" in err
@@ -184,19 +187,19 @@ def test_a_recorded_non_finite_run_trains_on_without_touching_the_others(tmp_pat
     # the first learning iteration (warm-up 400 steps of 5 envs: iteration 80) ends at env step 405
     np.testing.assert_array_equal(bad.nonfinite_at, [-1, 405, -1])
     assert not np.isfinite(bad.metrics.update.critic_loss[1, -1])
-    good = sweep_lib.run_sweep(trainer, clean, progress=False, nonfinite_mode="record")
+    good = driver.run_sweep(trainer, clean, progress=False, nonfinite_mode="record")
     np.testing.assert_array_equal(good.nonfinite_at, [-1, -1, -1])
     for x, y in zip(jax.tree.leaves(good.metrics), jax.tree.leaves(bad.metrics)):
         np.testing.assert_array_equal(np.asarray(x)[[0, 2]], np.asarray(y)[[0, 2]])
     for x, y in zip(jax.tree.leaves(good.state.agent.params), jax.tree.leaves(bad.state.agent.params)):
         np.testing.assert_array_equal(np.asarray(x)[[0, 2]], np.asarray(y)[[0, 2]])
     middle = min(s for s in checkpointer.all_steps() if s > 0)  # learning iterations done, after the NaN
-    resumed = sweep_lib.run_sweep(trainer, sweep, progress=False, nonfinite_mode="record",
-                                  start=sweep_lib.restore_checkpoint(trainer, sweep, checkpointer, middle))
+    resumed = driver.run_sweep(trainer, sweep, progress=False, nonfinite_mode="record",
+                                  start=resume.restore_checkpoint(trainer, sweep, checkpointer, middle))
     np.testing.assert_array_equal(resumed.nonfinite_at, bad.nonfinite_at)
     assert "warning: non-finite" not in capsys.readouterr().err  # recorded already, in the checkpoint's records
     with pytest.raises(ValueError, match="nonfinite_mode must be one of stop, record, got 'skip'"):
-        sweep_lib.run_sweep(trainer, sweep, progress=False, nonfinite_mode="skip")
+        driver.run_sweep(trainer, sweep, progress=False, nonfinite_mode="skip")
 
 
 def test_train_records_a_non_finite_seed_only_when_asked(tmp_path, monkeypatch, capsys):
@@ -227,7 +230,7 @@ def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
     checkpointer.save(0, state, records, {"learn_iters_done": 0, "labels": sweep.labels, "seeds": sweep.seeds,
                                           "padding": 0})
-    restored = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
+    restored = resume.restore_checkpoint(trainer, sweep, checkpointer)
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored.state)):
         assert a.shape == b.shape
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -238,7 +241,7 @@ def test_a_second_signal_stops_at_once_but_one_delivered_twice_does_not(monkeypa
     """In the polled learning phase a first signal waits for the chunk's checkpoint and a second one
     stops at once (raised here: the API's mode); the same signal again within REPEAT_S (`timeout`
     signals its child, then the child's process group) is one request and counts once."""
-    from jcpl_jax import guard
+    from jcpl_jax.running import guard
 
     monkeypatch.setattr(guard, "REPEAT_S", 0.2)
     g = guard.RunGuard(hard_exit=False)  # not entered: the handler called as the main thread would
@@ -256,7 +259,7 @@ def test_a_stopping_signal_lets_no_new_write_start_before_the_watchdog_wakes(mon
     """A SIGTERM while scores.npz is written: the main thread must not go on to write the rest and
     mark the run finished before the watchdog thread marks it failed (seen once in CI). A first
     signal in the polled learning phase stops nothing: the driver checkpoints at the chunk's end."""
-    from jcpl_jax import guard
+    from jcpl_jax.running import guard
 
     monkeypatch.setattr(results, "_STOPPING", [False])
     g = guard.RunGuard()  # not entered: no watchdog, the handler called as the main thread would

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jcpl_jax import agent as agent_lib
-from jcpl_jax import envs, evaluation, methods, rendering
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax import envs
+from jcpl_jax.algorithm import evaluation, methods
+from jcpl_jax.measures import frames as rendering
 from jcpl_jax.config import EncoderConfig, SACConfig
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
@@ -81,7 +83,7 @@ ANT_SCRIPT = r'''
 import numpy as np, sys
 sys.path.insert(0, "tests")
 import conftest  # the worker's compilation cache, where the viewer test above left this clip's program
-from jcpl_jax import rendering
+from jcpl_jax.measures import frames as rendering
 problem = rendering.gl_problem()
 if problem:
     print("NO-GL", problem); sys.exit(0)

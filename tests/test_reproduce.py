@@ -10,7 +10,8 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from jcpl_jax import evaluation, metrics
+from jcpl_jax.algorithm import evaluation
+from jcpl_jax.measures import metrics
 
 HERE = os.path.dirname(__file__)
 TINY = ["--seeds", "2", "--steps", "2100", "--learning-starts", "500", "--episodes", "3",
@@ -72,15 +73,15 @@ def test_every_file_is_written(grid):
 
 
 def test_the_final_checkpoint_written_behind_the_evaluation_is_on_disk_and_restores(grid):
-    from jcpl_jax import sweep as sweep_lib
-    from jcpl_jax.checkpoint import Checkpointer
+    from jcpl_jax.running import resume
+    from jcpl_jax.running.checkpoint import Checkpointer
 
     train = grid / "pendulum" / "train"
-    trainer, sweep, _ = sweep_lib.load_run(str(train))
+    trainer, sweep, _ = resume.load_run(str(train))
     checkpointer = Checkpointer(str(train / "checkpoint"))
     assert checkpointer.latest_step() == trainer.budget.learn_iters
     assert not [p for p in (train / "checkpoint").iterdir() if "tmp" in p.name]  # no write left unfinished
-    resumed = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer)
+    resumed = resume.restore_checkpoint(trainer, sweep, checkpointer)
     assert resumed.learn_iters_done == trainer.budget.learn_iters
 
 
@@ -121,7 +122,7 @@ def test_ant_draws_its_forward_velocity_per_mass_and_a_classic_env_does_not():
     masses, each point the mean over agents of their mean forward velocity (`summary.json`'s
     `forward_velocity_mean`); a classic env has no velocity and draws none (pendulum's figures:
     `test_figures_are_non_empty_images`)."""
-    from jcpl_jax import report
+    from jcpl_jax.measures import report
     from jcpl_jax import files
 
     committed = os.path.join(HERE, "..", "results", "paper")
@@ -260,7 +261,7 @@ def test_measures_in_a_pool_of_processes_are_those_of_one_process(grid, tmp_path
     the summary and figures of the grid's own measures (one process on this 2-core machine)."""
     import shutil
 
-    from jcpl_jax import report
+    from jcpl_jax.measures import report
 
     env = tmp_path / "pendulum"
     shutil.copytree(grid / "pendulum", env)
@@ -280,7 +281,7 @@ def test_the_summary_holds_the_performance_profiles_and_an_older_summary_draws_t
     figure drawn from them is the one a summary without them (written before) computes afresh."""
     import shutil
 
-    from jcpl_jax import report
+    from jcpl_jax.measures import report
 
     summary = json.loads((grid / "pendulum" / "summary.json").read_text())
     profile = summary["performance_profile"]
@@ -319,7 +320,7 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
     (strict / "summary.json").write_text(json.dumps({"normalisation": {"min_span_fraction": 0.5}}))
     out = _run_script("score_run.py", [str(env / "train"), "--references", str(strict), "--reps", "200"],
                       monkeypatch, capsys)
-    from jcpl_jax import references, report
+    from jcpl_jax.measures import references, report
 
     scores = np.load(env / "train" / "scores.npz")
     labels = scores["methods"].astype(str)
@@ -359,7 +360,7 @@ def nonfinite_grid(tmp_path_factory):
 
 
 def test_a_grid_leaves_its_non_finite_runs_out_of_every_measure_by_name(nonfinite_grid):
-    from jcpl_jax import references, report
+    from jcpl_jax.measures import references, report
 
     env = nonfinite_grid
     assert (env / "train" / "status").read_text().startswith("finished")
@@ -493,7 +494,7 @@ def test_measure_workers_run_below_the_training_process():
     import concurrent.futures
     import multiprocessing
 
-    from jcpl_jax import grid as grid_lib
+    from jcpl_jax.running import grid as grid_lib
 
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                                 initializer=grid_lib._worker_init) as pool:

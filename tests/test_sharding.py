@@ -9,10 +9,12 @@ import sys
 
 SCRIPT = r'''
 import json, jax, numpy as np
-from jcpl_jax import evaluation, programs, sweep as sweep_lib
-from jcpl_jax import evaluate_runs
+from jcpl_jax.algorithm import evaluation
+from jcpl_jax.running import programs, sweep as sweep_lib
+from jcpl_jax.running import driver
+from jcpl_jax.running import evaluate_runs
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
-from jcpl_jax.parallel import RunsAxis
+from jcpl_jax.running.parallel import RunsAxis
 
 assert len(jax.devices()) == 4, jax.devices()
 config = RunConfig(env="pendulum", steps=500, log_every=100,
@@ -23,7 +25,7 @@ out = {}
 for name, axis in (("one", RunsAxis(jax.devices()[:1])), ("four", RunsAxis())):
     trainer = programs.Trainer(config, runs_axis=axis)
     sweep = sweep_lib.for_trainer(config, labels, seeds, trainer)
-    result = sweep_lib.run_sweep(trainer, sweep, progress=False)
+    result = driver.run_sweep(trainer, sweep, progress=False)
     ev = evaluate_runs.evaluate_sweep(trainer, result.state, sweep, 2)
     params = np.asarray(result.state.agent.params.critic["params"]["VmapMLP_0"]["Dense_0"]["kernel"])
     shards = len(result.state.agent.params.log_alpha.sharding.device_set)

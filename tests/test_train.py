@@ -7,8 +7,14 @@ import jax
 import numpy as np
 import pytest
 
-from jcpl_jax import envs, metrics, programs, train
-from jcpl_jax import sweep as sweep_lib
+from jcpl_jax import envs, train
+from jcpl_jax.measures import metrics
+from jcpl_jax.running import programs
+
+from jcpl_jax.algorithm import loop
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import resume
+from jcpl_jax.running import driver
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 
 TINY = RunConfig(env="pendulum", method="jcpl", steps=500, log_every=100,
@@ -27,14 +33,14 @@ def _run(config, names, seeds, static=True):
         _TRAINERS[key] = programs.Trainer(config, static_method=method)
     trainer = _TRAINERS[key]
     sweep = sweep_lib.for_trainer(config, names, seeds, trainer)
-    return trainer, sweep, sweep_lib.run_sweep(trainer, sweep, progress=False)
+    return trainer, sweep, driver.run_sweep(trainer, sweep, progress=False)
 
 
 def test_budget_matches_the_paper():
-    b = programs.make_budget(RunConfig(env="pendulum"), envs.make("pendulum").contexts)
+    b = loop.make_budget(RunConfig(env="pendulum"), envs.make("pendulum").contexts)
     assert (b.num_envs, b.num_partitions, b.warmup_iters, b.learn_iters) == (5, 5, 1000, 5000)
     assert b.env_steps == 30_000 and b.updates == 25_000 and b.capacity == 6000
-    b = programs.make_budget(RunConfig(env="ant"), envs.make("ant").contexts)
+    b = loop.make_budget(RunConfig(env="ant"), envs.make("ant").contexts)
     assert b.num_envs == 6 and b.warmup_iters == 834 and b.env_steps == 30_000
 
 
@@ -68,7 +74,7 @@ def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
     # the iteration is traced once, in the loop (its metrics' buffers are built, not traced for)
     # and the env step once, for both programs (`start_compiling` traces it before they do)
     assert trainer.traces == {"warmup": 1, "learn_chunk": 1, "learn_iteration": 1, "env_step": 1}
-    one = jax.eval_shape(jax.vmap(lambda s: trainer._learn_iteration(s, np.int32(0))[1]), result.state)
+    one = jax.eval_shape(jax.vmap(lambda s: trainer.loop.learn_iteration(s, np.int32(0))[1]), result.state)
     _, chunk = jax.eval_shape(trainer.learn_chunk, result.state, np.int32(0), np.int32(1))
     assert jax.tree.map(lambda x: (x.shape[2:], x.dtype), chunk) == jax.tree.map(lambda x: (x.shape[1:], x.dtype), one)
     # under vmap a batched predicate would have become a select of both branches; and the actor
@@ -90,7 +96,7 @@ def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
         method = sweep_lib.specialised(sweep_lib.make_sweep(config, ["jcpl"], [0]))
         trainer = programs.Trainer(config, static_method=method)
         sweep = sweep_lib.for_trainer(config, ["jcpl"], [0, 1], trainer)
-        result = sweep_lib.run_sweep(trainer, sweep, progress=False)
+        result = driver.run_sweep(trainer, sweep, progress=False)
         jaxpr = str(jax.make_jaxpr(trainer.learn_chunk)(result.state, np.int32(0), np.int32(1)))
         return trainer, result, jaxpr.count("cond[")
 
@@ -108,7 +114,7 @@ def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
 def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
     """xla_options: the trainer's compile path turns XLA's YNNPACK fusions off on the CPU (measured
     faster), and JCPL_XLA_DEFAULTS=1 gives XLA's defaults back."""
-    from jcpl_jax import xla_options
+    from jcpl_jax.running import xla_options
 
     f = jax.jit(lambda a, b: jax.nn.relu(a @ b + 1.0))
     a = np.ones((256, 256), np.float32)
@@ -126,7 +132,7 @@ def test_threefry_kernel_only_in_init_and_the_evaluator_and_off_when_asked(monke
     """xla_options.lowering: by default threefry is one GPU kernel in init and the evaluator, never in
     the warm-up and learning chunk (which share the env step's trace); JCPL_THREEFRY_KERNEL=off or
     JCPL_XLA_DEFAULTS=1 keeps XLA's ops everywhere."""
-    from jcpl_jax import xla_options
+    from jcpl_jax.running import xla_options
 
     f = jax.jit(lambda k: jax.random.uniform(k, (8,)))
 
@@ -235,9 +241,9 @@ def test_cli_writes_a_run_folder(tmp_path):
 def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp_path):
     """The paper's predictive identification (section 3.1): psi and D learn the prediction task on
     the warm-up transitions, then stay fixed while the policy learns."""
-    from jcpl_jax import agent as agent_lib
-    from jcpl_jax import buffer as replay
-    from jcpl_jax.checkpoint import Checkpointer
+    from jcpl_jax.algorithm import agent as agent_lib
+    from jcpl_jax.algorithm import buffer as replay
+    from jcpl_jax.running.checkpoint import Checkpointer
 
     config = RunConfig(**{**TINY.__dict__, "method": "predictive",
                           "encoder": EncoderConfig(context_list_size=4, identification_steps=400)})
@@ -245,8 +251,8 @@ def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp
     trainer, sweep, _ = _run(config, ["predictive"], [0])  # compiles the programs
     fresh = trainer.init(*sweep_lib.init_inputs(trainer, sweep)).agent.params
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
-    result = sweep_lib.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer)
-    after_warmup = sweep_lib.restore_checkpoint(trainer, sweep, checkpointer, step=0)
+    result = driver.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer)
+    after_warmup = resume.restore_checkpoint(trainer, sweep, checkpointer, step=0)
     assert checkpointer.all_steps() == [0, trainer.budget.learn_iters]
     warm, final = after_warmup.state.agent.params, result.state.agent.params
     for name in ("encoder", "predictor"):
@@ -304,7 +310,7 @@ def test_a_stable_run_is_not_flagged(tmp_path):
 
 
 def test_tensorboard_has_one_series_per_run_at_every_chunk(tmp_path):
-    from jcpl_jax import tensorboard
+    from jcpl_jax.running import tensorboard
 
     out = tmp_path / "run"
     argv = ["--steps", "1400", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",

@@ -31,14 +31,18 @@ import time
 
 import numpy as np
 
-from jcpl_jax import faults, guard, nonfinite, parallel, references, report, results, timeline
+from jcpl_jax import faults
+from jcpl_jax.measures import nonfinite, references, report
+from jcpl_jax.running import guard, parallel, run_folder as results, timeline
 
-from jcpl_jax import evaluate_runs
+from jcpl_jax.running import evaluate_runs
 
 from jcpl_jax import files
-from jcpl_jax import sweep as sweep_lib
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import resume
+from jcpl_jax.running import driver
 from jcpl_jax.config import RunConfig
-from jcpl_jax.programs import Trainer
+from jcpl_jax.running.programs import Trainer
 
 DEFAULT_METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
 
@@ -138,11 +142,11 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     the random reference; writes train/ and references/."""
     env, trainer, sweep = job.env, job.trainer, job.sweep
     os.makedirs(job.env_dir, exist_ok=True)
-    checkpointer, start = sweep_lib.open_run_folder(trainer, sweep, job.config, job.train_dir, job.resume)
+    checkpointer, start = resume.open_run_folder(trainer, sweep, job.config, job.train_dir, job.resume)
     g.track(job.train_dir)
     try:
         with timeline.span(f"{env}: train"):  # its compile waits included
-            result = sweep_lib.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
+            result = driver.run_sweep(trainer, sweep, checkpointer=checkpointer, checkpoint_every=s.checkpoint_every,
                                          start=start, stop_on_divergence=s.stop_on_divergence,
                                          nonfinite_mode=s.nonfinite_mode, wait_for_last=False)
         g.set_phase("writing files")

@@ -15,7 +15,7 @@ import shutil
 
 import numpy as np
 
-from jcpl_jax import metrics
+from jcpl_jax.measures import metrics
 
 def path(env_dir: str, kind: str) -> str:
     return os.path.join(env_dir, "references", f"{kind}.npz")

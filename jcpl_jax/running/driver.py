@@ -1,12 +1,12 @@
 """The impure driver of a sweep: progress, checkpoints, exact resume, non-finite and divergence guards.
 
 `run_sweep` owns everything that is not a pure function: it calls the compiled programs of a
-`train.Trainer` chunk by chunk, records per-iteration metrics on the host, checks losses and
+`programs.Trainer` chunk by chunk, records per-iteration metrics on the host, checks losses and
 parameters for NaN/Inf after each chunk (stopping, or recording the run and training on:
-`nonfinite`), saves orbax checkpoints (after the warm-up, every
-`checkpoint_every` env steps and at the end), and, inside the command's `guard.RunGuard`, turns
-SIGINT/SIGTERM in the learning phase into a checkpoint at the next chunk boundary. The programs are deterministic, so a run resumed from any checkpoint ends
-bitwise where the uninterrupted run ends.
+`nonfinite`), saves orbax checkpoints (after the warm-up, every `checkpoint_every` env steps and
+at the end), and, inside the command's `guard.RunGuard`, turns SIGINT/SIGTERM in the learning
+phase into a checkpoint at the next chunk boundary. The programs are deterministic, so a run
+resumed from any checkpoint ends bitwise where the uninterrupted run ends.
 """
 
 from __future__ import annotations
@@ -14,101 +14,23 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import os
 import sys
 import time
-from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax import agent as agent_lib
-from jcpl_jax import checkpoint as checkpoint_lib
-from jcpl_jax import divergence, envs, faults, guard, methods, nonfinite, parallel, results, timeline
-from jcpl_jax import files
-from jcpl_jax import metrics as metrics_lib
-from jcpl_jax.checkpoint import Checkpointer
-from jcpl_jax.config import RunConfig
-from jcpl_jax.methods import Method
-from jcpl_jax.programs import Budget, IterationMetrics, RunState, Trainer
-
-
-class NonFiniteError(Exception):
-    """A loss or parameter went NaN/Inf; the last good checkpoint was kept."""
-
-
-class DivergedError(Exception):
-    """A run's Q left its bound and the sweep was asked to stop (`stop_on_divergence`); the last
-    checkpoint before it was kept."""
-
-
-@dataclasses.dataclass
-class Sweep:
-    """What the CLI and the experiments hand to `run_sweep`: one row per run.
-
-    `labels` and `seeds` name the real runs; `methods` and `train_contexts` hold `padding` more
-    rows, copies of the last run, so that the runs axis divides by the device count. Padded runs
-    are computed and never reported.
-    """
-
-    labels: list[str]  # method label of each run
-    seeds: list[int]
-    methods: Method  # stacked, leading axis = runs + padding
-    train_contexts: np.ndarray  # (runs + padding, K)
-    padding: int = 0
-
-    @property
-    def runs(self) -> int:
-        return len(self.seeds)
-
-    def keys(self) -> np.ndarray:
-        """(runs + padding, 2) training keys: PRNGKey(seed) of each run."""
-        seeds = self.seeds + [self.seeds[-1]] * self.padding
-        return np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
-
-    def run_name(self, i: int) -> str:
-        return f"run {i} (method {self.labels[i]}, seed {self.seeds[i]})"
-
-
-def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], multiple_of: int = 1) -> Sweep:
-    """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`),
-    padded to a multiple of `multiple_of` runs (the device count)."""
-    contexts = envs.contexts_of(config.env)
-    names, run_seeds, specs, ctx = [], [], [], []
-    for label in labels:
-        name, options = methods.parse_label(
-            label, encoder_grad=config.encoder_grad, predictive_variant=config.predictive_variant,
-            explicit_context=config.explicit_context)
-        spec = methods.make_method(name, contexts, **options)
-        for seed in seeds:
-            names.append(label)
-            run_seeds.append(int(seed))
-            specs.append(spec)
-            ctx.append(methods.train_contexts(name, contexts))
-    padding = -len(specs) % multiple_of
-    specs += specs[-1:] * padding
-    ctx += ctx[-1:] * padding
-    ctx = np.stack(ctx)
-    ctx[[r for r in faults.runs("nonfinite-run") if r < len(ctx)]] = np.nan  # the reliability tests' NaN
-    return Sweep(names, run_seeds, methods.stack(specs), ctx, padding)
-
-
-def for_trainer(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], trainer: Trainer) -> Sweep:
-    """`make_sweep`, padded for the devices of `trainer`."""
-    return make_sweep(config, labels, seeds, multiple_of=trainer.runs.size)
-
-
-def init_inputs(trainer: Trainer, sweep: Sweep):
-    """The init program's arguments, placed on the trainer's devices."""
-    return trainer.runs.put((sweep.methods, np.asarray(sweep.train_contexts), sweep.keys()))
-
-
-def specialised(sweep: Sweep) -> Method | None:
-    """The sweep's one method, if all its runs share one label (else None: keep it traced)."""
-    if len(set(sweep.labels)) != 1:
-        return None
-    return jax.tree.map(lambda x: x[0], sweep.methods)
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax import faults
+from jcpl_jax.measures import divergence, nonfinite
+from jcpl_jax.running import guard, parallel, timeline
+from jcpl_jax.measures import metrics as metrics_lib
+from jcpl_jax.running.checkpoint import Checkpointer
+from jcpl_jax.algorithm.loop import IterationMetrics
+from jcpl_jax.running.programs import Trainer
+from jcpl_jax.running.sweep import (DivergedError, NonFiniteError, Resumed, Sweep, SweepResult, abstract_records, 
+                            init_inputs)
 
 
 class Progress:
@@ -151,24 +73,6 @@ def _recent_return(metrics: IterationMetrics, upto: int) -> float:
     return float(np.sum(np.where(done, metrics.episode_return[:, t], 0)) / np.sum(done)) if done.any() else float("nan")
 
 
-class Records(NamedTuple):
-    """What a sweep has recorded so far, on the host (and in every checkpoint)."""
-
-    iterations: IterationMetrics  # [runs, iterations, ...] per-iteration metrics
-    identification_loss: np.ndarray  # [runs, identification_steps] two-phase predictive fit (0: other methods)
-
-
-def abstract_records(trainer: Trainer, runs: int) -> Records:
-    """Shapes of a sweep's full records (padding included)."""
-    it, n = trainer.budget.iterations, trainer.budget.num_envs
-    f32 = lambda *shape: jax.ShapeDtypeStruct((runs, it) + shape, jnp.float32)
-    update = agent_lib.UpdateMetrics(*([f32()] * len(agent_lib.UpdateMetrics._fields)))
-    iterations = IterationMetrics(f32(n), jax.ShapeDtypeStruct((runs, it, n), jnp.int32),
-                                  jax.ShapeDtypeStruct((runs, it, n), jnp.bool_), update)
-    steps = trainer.config.encoder.identification_steps
-    return Records(iterations, jax.ShapeDtypeStruct((runs, steps), jnp.float32))
-
-
 def _store(records: IterationMetrics, chunk: IterationMetrics, at: int, n: int) -> None:
     for r, c in zip(jax.tree.leaves(records), jax.tree.leaves(chunk)):
         r[:, at:at + n] = np.asarray(c)[:, :n]
@@ -204,22 +108,6 @@ def check_finite(sweep: Sweep, params_ok: dict, chunk: IterationMetrics, n: int,
     return bad
 
 
-@dataclasses.dataclass
-class SweepResult:
-    state: RunState  # final state of every run, padding included (on device)
-    metrics: IterationMetrics  # host arrays, [runs, iterations, ...], real runs only
-    identification_loss: np.ndarray  # [runs, identification_steps], real runs only
-    diverged_at: np.ndarray  # [runs] env step at which Q first left its bound, -1 if never (divergence)
-    nonfinite_at: np.ndarray  # [runs] env step by which a value went NaN/Inf (`nonfinite`), -1 if never
-    budget: Budget
-    timings: dict  # seconds: compile_warmup, warmup, compile_learn, learn, checkpoint
-    labels: list[str] = dataclasses.field(default_factory=list)  # method label of each run
-    seeds: list[int] = dataclasses.field(default_factory=list)  # seed of each run
-    evaluation: Any = None  # evaluation.Evaluation of the trained runs, where `api.train_sweep` evaluated
-    trainer: Any = dataclasses.field(default=None, repr=False)  # the programs that trained it
-    sweep: Any = dataclasses.field(default=None, repr=False)  # its runs (padding included)
-
-
 def diverged_at(trainer: Trainer, records: IterationMetrics, upto: int) -> np.ndarray:
     """[runs] env step at which each run's Q first left its bound in iterations [0, upto), -1 if never."""
     b = trainer.budget
@@ -228,88 +116,6 @@ def diverged_at(trainer: Trainer, records: IterationMetrics, upto: int) -> np.nd
     first = divergence.first_divergence(u.q[:, :upto], u.alpha[:, :upto], learning, trainer.env,
                                         trainer.config.sac.gamma)
     return np.where(first >= 0, (first + 1) * b.num_envs, -1)
-
-
-@dataclasses.dataclass
-class Resumed:
-    """Where a sweep stands in a checkpoint: state, records and learning iterations done."""
-
-    state: RunState
-    records: Records
-    learn_iters_done: int
-
-
-def restore_error(err: Exception, limit: int = 200) -> str:
-    """One short line for a checkpoint orbax could not restore (its messages can hold the whole
-    state tree); a state of another structure is named as what it most likely is."""
-    first = str(err).splitlines()[0] if str(err) else ""
-    if "Structure mismatch" in first or "not found in metadata" in first:
-        return (f"its state is structured differently from this version's, most likely written by an "
-                f"older jcpl_jax: {first[:limit]}{' ...' if len(first) > limit else ''}")
-    return f"{type(err).__name__}: {first[:limit]}{' ...' if len(first) > limit else ''}"
-
-
-def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer,
-                       step: int | None = None) -> Resumed:
-    """The newest readable checkpoint of `sweep` (falling back to the one before if the newest is
-    damaged), or checkpoint `step` (learning iterations done); raises ValueError if none can be read."""
-    steps = sorted(checkpointer.all_steps(), reverse=True)
-    if step is not None:
-        if step not in steps:
-            raise ValueError(f"{checkpointer.directory} holds no checkpoint {step} (it holds {sorted(steps)})")
-        steps = [step]
-    if not steps:
-        raise ValueError(f"{checkpointer.directory} holds no checkpoint")
-    abstract = trainer.abstract_state(init_inputs(trainer, sweep))
-    errors = []
-    for step in steps:
-        try:
-            state, records, meta = checkpointer.restore(step, abstract,
-                                                        abstract_records(trainer, sweep.runs + sweep.padding))
-            break
-        except Exception as err:  # orbax raises many types for a damaged checkpoint
-            errors.append(f"checkpoint {step} ({restore_error(err)})")
-    else:
-        raise ValueError(f"no checkpoint in {checkpointer.directory} can be restored: {'; '.join(errors)}")
-    for damaged in steps[:len(errors)]:  # newer than the one restored, and unreadable
-        checkpointer.delete(damaged)
-    if errors:
-        print(f"warning: {errors[0]} is damaged and was deleted; resuming from checkpoint {step}", file=sys.stderr)
-    if meta.get("labels") != sweep.labels or meta.get("seeds") != sweep.seeds:
-        raise ValueError(f"the checkpoint in {checkpointer.directory} holds other runs "
-                         f"({meta.get('labels')}, seeds {meta.get('seeds')})")
-    if meta.get("padding", 0) != sweep.padding:
-        raise ValueError(f"the checkpoint in {checkpointer.directory} was written on another number of devices "
-                         f"(padding {meta.get('padding', 0)} runs, now {sweep.padding})")
-    return Resumed(state, jax.tree.map(np.array, records), int(meta["learn_iters_done"]))
-
-
-def open_run_folder(trainer: Trainer, sweep: Sweep, config: RunConfig, out: str,
-                    resume: bool) -> tuple[Checkpointer, Resumed | None]:
-    """A sweep's run folder, ready to train into: a new one prepared (config, status), or with
-    `resume` an existing one cleaned of half-written files and incomplete checkpoints, with where
-    its newest checkpoint stands (None: it holds none yet and starts afresh, saying so)."""
-    ckpt_dir = os.path.join(out, "checkpoint")
-    if not resume:
-        results.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
-        return Checkpointer(ckpt_dir), None
-    if files.writes_enabled():  # process 0 of a job of several
-        files.remove_temporaries(out)
-        removed = checkpoint_lib.remove_incomplete(ckpt_dir)
-        if removed:
-            print(f"removed incomplete checkpoint(s) {', '.join(removed)} of {out}", file=sys.stderr)
-    checkpointer = Checkpointer(ckpt_dir)
-    if checkpointer.all_steps():
-        return checkpointer, restore_checkpoint(trainer, sweep, checkpointer)
-    print(f"{out} holds no complete checkpoint yet: starting it afresh from its saved config", file=sys.stderr)
-    return checkpointer, None
-
-
-def failure_reason(err: BaseException) -> str:
-    """The `failed: ...` status of a run folder whose sweep raised `err`."""
-    if isinstance(err, (NonFiniteError, DivergedError)):
-        return str(err)
-    return parallel.describe_failure(err)
 
 
 def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointer: Checkpointer | None = None,
@@ -431,33 +237,3 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
                 with contextlib.suppress(Exception):
                     checkpointer.wait()
             raise
-
-
-def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:
-    """The config, run labels and seeds a run folder was made with (raises ValueError/FileNotFoundError)."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
-    try:
-        saved = files.read_json(path)
-        return RunConfig.from_dict(saved["config"]), saved["labels"], saved["seeds"]
-    except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{path} is corrupt: {err}") from None
-
-
-def load_run(run_dir: str) -> tuple[Trainer, Sweep, RunConfig]:
-    """The trainer, sweep and config of a run folder (raises ValueError/FileNotFoundError)."""
-    config, labels, seeds = read_run(run_dir)
-    sweep = make_sweep(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)))
-    if sweep.labels != labels or sweep.seeds != seeds:
-        raise ValueError(f"{run_dir}: its runs are not a (label x seed) grid")
-    trainer = Trainer(config, static_method=specialised(sweep))
-    return trainer, for_trainer(config, list(dict.fromkeys(labels)), list(dict.fromkeys(seeds)), trainer), config
-
-
-def restore_state(trainer: Trainer, sweep: Sweep, run_dir: str) -> RunState:
-    """The latest state of a run folder (raises FileNotFoundError or ValueError)."""
-    ckpt_dir = os.path.join(run_dir, "checkpoint")
-    if not os.path.isdir(ckpt_dir):
-        raise FileNotFoundError(f"{run_dir} has no checkpoint (train it first)")
-    return restore_checkpoint(trainer, sweep, Checkpointer(ckpt_dir)).state

@@ -13,7 +13,11 @@ import time
 
 import numpy as np
 
-from jcpl_jax import divergence, files, metrics
+from jcpl_jax import files
+
+
+# ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
+from jcpl_jax.measures import divergence, metrics
 
 
 # ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jcpl_jax.metrics import format_interval
+from jcpl_jax.measures.metrics import format_interval
 
 # Table 2: IQM of normalised scores, (interpolation, extrapolation, all)
 IQM = {
@@ -137,7 +137,7 @@ def comparison_tables(summaries: dict[str, dict]) -> str:
 def ablation_tables(summaries: dict[str, dict]) -> str:
     """One Markdown table per ablation of `reproduce --ablations` that the summaries hold: each
     variant beside its base method, per env (IQM with both CIs, AUC, latent MSE)."""
-    from jcpl_jax.methods import ABLATIONS, VARIANTS
+    from jcpl_jax.algorithm.methods import ABLATIONS, VARIANTS
 
     out = []
     for flag, extra in ABLATIONS.items():

@@ -39,7 +39,7 @@ import sys
 import threading
 import time
 
-from jcpl_jax import results
+from jcpl_jax.running import run_folder as results
 
 from jcpl_jax import files
 
@@ -221,7 +221,7 @@ class RunGuard:
     def _check_peers(self) -> None:
         """Ends the command if a peer of its job has been lost for `LOST_GRACE_S` (see the module
         docstring); nothing outside a job of several processes or once it is being left."""
-        from jcpl_jax import parallel
+        from jcpl_jax.running import parallel
 
         lost = None if parallel.leaving() else parallel.lost_processes()
         if not lost:

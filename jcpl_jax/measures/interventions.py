@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jcpl_jax import metrics
+from jcpl_jax.measures import metrics
 
 CONDITIONS = ("inferred", "own", "swapped", "mean")
 DIFFERENCES = {  # name -> (minuend, subtrahend) of a paired, per-agent difference of mean return
