@@ -38,15 +38,13 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jcpl_jax.algorithm import agent as agent_lib  # noqa: E402
 from jcpl_jax import envs  # noqa: E402
-from jcpl_jax.algorithm import methods  # noqa: E402
-from jcpl_jax.running import programs, xla_options  # noqa: E402
-from jcpl_jax.algorithm import loop
-from jcpl_jax.running import sweep as sweep_lib  # noqa: E402
-from jcpl_jax.running import driver
-from jcpl_jax.algorithm.buffer import Transition  # noqa: E402
 from jcpl_jax.config import RunConfig  # noqa: E402
+from jcpl_jax.algorithm import agent as agent_lib  # noqa: E402
+from jcpl_jax.algorithm import loop, methods  # noqa: E402
+from jcpl_jax.algorithm.buffer import Transition  # noqa: E402
+from jcpl_jax.running import sweep as sweep_lib  # noqa: E402
+from jcpl_jax.running import driver, programs, xla_options  # noqa: E402
 
 
 def _timed(fn, *args, repeats=3):

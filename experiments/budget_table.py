@@ -9,13 +9,13 @@ Normalised scores are relative to each budget's own `default` agent: compare bud
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(__file__))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import _cli  # noqa: E402
-from jcpl_jax import files
+from jcpl_jax import files  # noqa: E402
 
 
 def _ci(v: list[float], digits: int) -> str:
@@ -43,19 +43,21 @@ def table(base: list[dict], other: list[dict], base_name: str, other_name: str) 
 
 
 def main() -> int:
-    def extra(p):
-        p.add_argument("--base", default="results/paper", help="the other budget's results root (default: %(default)s)")
-        p.add_argument("--names", nargs=2, default=("30k", "300k"), metavar=("BASE", "RESULTS"),
-                       help="column headings of the two budgets (default: 30k 300k)")
-
-    args = _cli.parse(__doc__.splitlines()[0], extra)
-    base = []
-    for env in args.envs:
-        path = os.path.join(args.base, env, "summary.json")
-        if not os.path.exists(path):
-            sys.exit(f"no results for {env} under {args.base}/{env}: --base names the other budget's root")
-        base.append(files.read_json(path))
-    print(table(base, _cli.summaries(args), *args.names))
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--results", required=True, help="one budget's results root")
+    p.add_argument("--base", default="results/paper", help="the other budget's results root (default: %(default)s)")
+    p.add_argument("--envs", nargs="+", required=True, help="environments")
+    p.add_argument("--names", nargs=2, default=("30k", "300k"), metavar=("BASE", "RESULTS"),
+                   help="column headings of the two budgets (default: 30k 300k)")
+    args = p.parse_args()
+    loaded = {}
+    for root in (args.base, args.results):
+        for env in args.envs:
+            path = os.path.join(root, env, "summary.json")
+            if not os.path.exists(path):
+                p.error(f"no results for {env} under {root}/{env}")
+            loaded[root, env] = files.read_json(path)
+    print(table([loaded[args.base, e] for e in args.envs], [loaded[args.results, e] for e in args.envs], *args.names))
     return 0
 
 

@@ -17,10 +17,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs  # noqa: E402
+from jcpl_jax import envs, files  # noqa: E402
 from jcpl_jax.measures import metrics, paper, references, report  # noqa: E402
-
-from jcpl_jax import files
 
 
 def first_seeds(env_dir: str, k: int, reps: int) -> dict:

@@ -11,10 +11,8 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs  # noqa: E402
+from jcpl_jax import envs, files  # noqa: E402
 from jcpl_jax.measures import report  # noqa: E402
-
-from jcpl_jax import files
 
 
 def remeasure(root: str, figures: bool) -> list[str]:

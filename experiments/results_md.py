@@ -10,10 +10,8 @@ import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jcpl_jax import envs  # noqa: E402
+from jcpl_jax import envs, files  # noqa: E402
 from jcpl_jax.measures import paper  # noqa: E402
-
-from jcpl_jax import files
 
 
 def main() -> int:

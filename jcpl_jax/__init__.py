@@ -13,6 +13,7 @@ __version__ = "0.2.0"
 
 _EXPORTS = {
     "train_sweep": "jcpl_jax.api", "load_policy": "jcpl_jax.api", "evaluate_sweep": "jcpl_jax.api",
+    "evaluate_interventions": "jcpl_jax.api",
     "reproduce_grid": "jcpl_jax.api", "Policy": "jcpl_jax.api", "Episode": "jcpl_jax.api",
     "SweepResult": "jcpl_jax.running.sweep",
     "RunConfig": "jcpl_jax.config", "SACConfig": "jcpl_jax.config", "EncoderConfig": "jcpl_jax.config",

@@ -27,17 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jcpl_jax.config import RunConfig
 from jcpl_jax.algorithm import evaluation, methods
-from jcpl_jax.running import guard, run_folder as results
-
-from jcpl_jax.running import evaluate_runs
-from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import resume
-from jcpl_jax.running import driver
 from jcpl_jax.algorithm.agent import AgentDef, AgentParams
 from jcpl_jax.algorithm.buffer import Transition
-from jcpl_jax.config import RunConfig
 from jcpl_jax.algorithm.methods import Method
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, evaluate_runs, guard, restore, run_folder
 from jcpl_jax.running.programs import Trainer, validate
 from jcpl_jax.running.sweep import SweepResult
 
@@ -78,7 +74,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
            logger):
     checkpointer, start = None, None
     if out is not None:
-        checkpointer, start = resume.open_run_folder(trainer, sweep, config, out, resume)
+        checkpointer, start = restore.open_run_folder(trainer, sweep, config, out, resume)
         g.track(out)
     if callable(logger) and not hasattr(logger, "chunk"):
         logger = logger()
@@ -89,7 +85,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
                                      eval_episodes=config.eval_episodes, logger=logger)
         if out is not None:
             g.set_phase("writing files")
-            results.write_training(out, config, sweep, result)
+            run_folder.write_training(out, config, sweep, result)
         if config.eval_episodes:
             g.set_phase("evaluation")
             result.evaluation = evaluate_runs.evaluate_sweep(trainer, result.state, sweep, config.eval_episodes)
@@ -97,7 +93,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
                 g.set_phase("writing files")
                 evaluate_runs.write_scores(out, config.env, result.evaluation, sweep.labels, sweep.seeds,
                                         config.eval_episodes, config.steps, config.ant_mass)
-                results.add_evaluation(out, result.evaluation, result.nonfinite_at < 0)
+                run_folder.add_evaluation(out, result.evaluation, result.nonfinite_at < 0)
     except guard.Interrupted as err:
         if out is not None:
             g.mark_interrupted(err)
@@ -173,14 +169,14 @@ class Policy(struct.PyTreeNode):
 def load_policy(run_dir: str, method: str | None = None, seed: int | None = None) -> Policy:
     """One trained run of a run folder: `method` (a label) and `seed` pick it (either may be left
     out where the folder holds one). Raises ValueError naming what the folder holds."""
-    trainer, sweep, _ = resume.load_run(run_dir)
+    trainer, sweep, _ = restore.load_run(run_dir)
     runs = [i for i in range(sweep.runs) if (method is None or sweep.labels[i] == method)
             and (seed is None or sweep.seeds[i] == seed)]
     if len(runs) != 1:
         held = ", ".join(f"{l} seed {s}" for l, s in zip(sweep.labels, sweep.seeds))
         raise ValueError(f"{run_dir}: method={method!r}, seed={seed!r} picks {len(runs)} runs; it holds {held}")
     i = runs[0]
-    state = resume.restore_state(trainer, sweep, run_dir)
+    state = restore.restore_state(trainer, sweep, run_dir)
     label, run_seed = sweep.labels[i], sweep.seeds[i]
     name, options = methods.parse_label(label, encoder_grad=trainer.config.encoder_grad,
                                         predictive_variant=trainer.config.predictive_variant,
@@ -211,8 +207,8 @@ def evaluate_interventions(source, episodes: int = 20):
 def _trained(source):
     """(trainer, sweep, final state) of a `SweepResult` or a run folder (its latest checkpoint)."""
     if isinstance(source, (str, os.PathLike)):
-        trainer, sweep, _ = resume.load_run(str(source))
-        return trainer, sweep, resume.restore_state(trainer, sweep, str(source))
+        trainer, sweep, _ = restore.load_run(str(source))
+        return trainer, sweep, restore.restore_state(trainer, sweep, str(source))
     return source.trainer, source.sweep, source.state
 
 

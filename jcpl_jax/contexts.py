@@ -100,8 +100,8 @@ CONTEXT_SETS: dict[str, ContextSet] = {
     "ant": ContextSet(
         env="ant",
         feature="mass_torso",
-        description="torso mass",
-        unit="kg",
+        description="torso mass, CARL's scale (relative: c/10 x the model's 0.48 kg)",
+        unit="",
         default=10.0,
         train=(25.0, 35.0, 45.0, 55.0, 65.0, 75.0),
         eval=(1.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0),

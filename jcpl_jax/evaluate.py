@@ -11,15 +11,13 @@ import os
 import sys
 from typing import Sequence
 
-from jcpl_jax import api, cli, envs
-from jcpl_jax.measures import report
-from jcpl_jax.running import guard, parallel, run_folder as results
-
-from jcpl_jax import files
-from jcpl_jax.measures import interventions as interventions_lib
-from jcpl_jax.running import resume
+from jcpl_jax import api, cli, envs, files
 from jcpl_jax.config import OneLineParser
+from jcpl_jax.measures import interventions as interventions_lib
+from jcpl_jax.measures import report
+from jcpl_jax.running import guard, parallel, restore, run_folder
 from jcpl_jax.running.evaluate_runs import evaluate_random, write_scores
+
 
 PROG = "python -m jcpl_jax.evaluate"
 
@@ -84,10 +82,10 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.run_dir is None:
         parser.error("give a RUN_DIR to re-evaluate, or --random --env ENV")
     try:
-        config, _, _ = resume.read_run(args.run_dir)
-        if results.get_status(args.run_dir) != "finished":
+        config, _, _ = restore.read_run(args.run_dir)
+        if run_folder.get_status(args.run_dir) != "finished":
             raise ValueError(f"{args.run_dir} has not finished training (status: "
-                             f"{results.describe_status(args.run_dir)}); resume it with: "
+                             f"{run_folder.describe_status(args.run_dir)}); resume it with: "
                              f"python -m jcpl_jax.train --resume {args.run_dir}")
         guard.set_phase("evaluation")
         if args.interventions:
@@ -97,7 +95,7 @@ def _main(argv: Sequence[str] | None) -> int:
     except (FileNotFoundError, ValueError) as err:
         parser.error(str(err))
     guard.set_phase("writing files")
-    labels, seeds = resume.read_run(args.run_dir)[1:]
+    labels, seeds = restore.read_run(args.run_dir)[1:]
     try:
         write_scores(args.run_dir, config.env, evaluation, labels, seeds, args.episodes, config.steps,
                      config.ant_mass, interventions=held)

@@ -20,10 +20,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
 from jcpl_jax import api, cli, envs  # noqa: E402
-from jcpl_jax.measures import frames as rendering  # noqa: E402
-from jcpl_jax.running import guard  # noqa: E402
-from jcpl_jax.running import resume
 from jcpl_jax.config import OneLineParser  # noqa: E402
+from jcpl_jax.measures import frames as rendering  # noqa: E402
+from jcpl_jax.running import guard, restore  # noqa: E402
 
 PROG = "python -m jcpl_jax.render"
 
@@ -55,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.episodes <= 0 or args.frames <= 1:
             parser.error("--episodes must be positive and --frames above 1")
         try:
-            config, _, _ = resume.read_run(args.run_dir)
+            config, _, _ = restore.read_run(args.run_dir)
             env = envs.from_config(config)
             contexts = args.compare or [env.contexts.default if args.context is None else args.context]
             for c in contexts:

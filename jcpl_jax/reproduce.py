@@ -18,15 +18,14 @@ import os
 import sys
 import time
 
-from jcpl_jax import cli, envs
+from jcpl_jax import cli, envs, files
+from jcpl_jax.config import add_arguments, from_arguments, OneLineParser, RunConfig
 from jcpl_jax.algorithm import methods
 from jcpl_jax.measures import analysis, nonfinite
-from jcpl_jax.running import grid, guard, parallel, timeline
-
-from jcpl_jax import files
 from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
+from jcpl_jax.running import grid, guard, parallel, timeline
 from jcpl_jax.running.programs import validate
+
 
 PROG = "python -m jcpl_jax.reproduce"
 

@@ -13,15 +13,13 @@ import os
 import sys
 from typing import Sequence
 
-from jcpl_jax import api, cli
+from jcpl_jax import api, cli, files
+from jcpl_jax.config import add_arguments, from_arguments, OneLineParser, RunConfig
 from jcpl_jax.measures import nonfinite
-from jcpl_jax.running import guard, parallel, run_folder as results
-
-from jcpl_jax import files
 from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import resume
-from jcpl_jax.config import OneLineParser, RunConfig, add_arguments, from_arguments
+from jcpl_jax.running import guard, parallel, restore, run_folder
 from jcpl_jax.running.programs import validate
+
 
 PROG = "python -m jcpl_jax.train"
 
@@ -81,7 +79,7 @@ def config_of(parser: OneLineParser, ns: argparse.Namespace, argv: Sequence[str]
     config = from_arguments(RunConfig, ns)
     if ns.resume is not None:
         try:
-            saved, _, _ = resume.read_run(ns.resume)
+            saved, _, _ = restore.read_run(ns.resume)
         except (FileNotFoundError, ValueError) as err:
             parser.error(f"cannot resume: {err}")
         given = _explicit_flags(parser, argv) - {"resume", "checkpoint_every"}
@@ -108,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cli.launch(ns, parser)  # before anything asks JAX for its devices
         config = config_of(parser, ns, argv)
         out = ns.resume or default_out(config)
-        if ns.resume is not None and results.get_status(out) == "finished":
+        if ns.resume is not None and run_folder.get_status(out) == "finished":
             print(f"{PROG}: {out} has already finished; nothing to resume", file=sys.stderr)
             return cli.EXIT_OK
         seeds = list(range(config.seed, config.seed + config.seeds))

@@ -13,8 +13,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # starts (the tests that set XLA_FLAGS for a subprocess add to it): the tests' programs are tiny, so
 # compiling, not running, is most of their time. The programs are the same; XLA optimises their code
 # less: a tiny train's programs (tests/test_api.py's sweep) compile and run in 21 s instead of 33 s,
-# a 15 000-step Pendulum run at the default sizes in 75 s instead of 68 s (2-core CI machine,
-# 2026-12-18; level 0: 14 s and 117 s); the whole suite in 16 min instead of 25-27. Results differ
+# a 15 000-step Pendulum run at the default sizes in 75 s instead of 68 s (2-core CI machine;
+# level 0: 14 s and 117 s); the whole suite in 16 min instead of 25-27. Results differ
 # from level 3's in the last bits (-1538.9626 against -1538.9700 for that sweep's mean return); no
 # test compares across the two.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
@@ -27,7 +27,7 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JCPL_COMPILE_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # The test files in the order the two workers take them, the longest first (one worker's seconds on
-# the 2-core CI machine, 2026-12-18: faults 512, multiprocess 461, train 460, ant 225, notebooks 224
+# the 2-core CI machine: faults 512, multiprocess 461, train 460, ant 225, notebooks 224
 # before it read the committed grid, reproduce 148, api 127, sharding 124; every other file under
 # 120): xdist's own order (`--dist loadfile` sorts files by their number of tests unless
 # `--no-loadscope-reorder`) left the notebooks and sharding files, three tests and ~350 s, to the end

@@ -6,11 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jcpl_jax.config import EncoderConfig, SACConfig
+from jcpl_jax.contexts import context_set
 from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax.algorithm import methods
 from jcpl_jax.algorithm.buffer import Transition
-from jcpl_jax.config import EncoderConfig, SACConfig
-from jcpl_jax.contexts import context_set
 
 CTX = context_set("pendulum")
 AGENT = agent_lib.AgentDef(3, 1, SACConfig(hidden_sizes=(32, 32)), EncoderConfig(context_list_size=5))

@@ -180,13 +180,13 @@ def test_reproduce_rejects(capsys, tmp_path, argv, fragment):
 def test_train_resume_of_a_checkpoint_from_an_older_version(capsys, finished_run, tmp_path):
     """A checkpoint whose state has another structure (here: the replay's field-per-array layout
     before the packed rows) fails with one short line that says so, and is left on disk."""
-    from jcpl_jax.running import resume
+    from jcpl_jax.running import restore
     from jcpl_jax.running.checkpoint import Checkpointer
 
     run = _copy(finished_run, tmp_path, "older-version")
     (run / "status").write_text("failed: killed\n")
-    trainer, sweep, _ = resume.load_run(str(run))
-    resumed = resume.restore_checkpoint(trainer, sweep, Checkpointer(str(run / "checkpoint")))
+    trainer, sweep, _ = restore.load_run(str(run))
+    resumed = restore.restore_checkpoint(trainer, sweep, Checkpointer(str(run / "checkpoint")))
     buffer = resumed.state.buffer
     older = resumed.state.replace(buffer={"data": buffer.data, "count": buffer.count, "position": buffer.position})
     shutil.rmtree(run / "checkpoint")

@@ -5,13 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jcpl_jax import envs
-from jcpl_jax.algorithm import evaluation, methods, networks
-from jcpl_jax.running import programs
-
-from jcpl_jax.running import evaluate_runs
-from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import driver
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+from jcpl_jax.algorithm import evaluation, methods, networks
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, evaluate_runs, programs
+
 
 CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
                    sac=SACConfig(batch_size=16, learning_starts=100, hidden_sizes=(16, 16)),

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from jcpl_jax.running import run_folder as results
+from jcpl_jax.running import run_folder
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "2", "--steps", "1200", "--learning-starts", "400",
@@ -60,7 +60,7 @@ def _leftovers(run):
 def _interrupt_and_resume(reference, tmp_path, point, sig):
     run = tmp_path / "run"
     proc = _train(TINY + ["--out", str(run)], fault=f"{point}:{sig}")
-    status = results.read_status(str(run))
+    status = run_folder.read_status(str(run))
     if sig.startswith("SIGTERM"):
         assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-2000:]
         assert status["state"] == "failed", status
@@ -69,15 +69,15 @@ def _interrupt_and_resume(reference, tmp_path, point, sig):
         assert not [f for f in _leftovers(run) if f.startswith(".tmp-")]  # every file written whole
     else:
         assert proc.returncode == -signal.SIGKILL
-        assert status["state"] == "running" and results.is_stale(str(run))
-        assert results.describe_status(str(run)).startswith("stale (last heartbeat")
+        assert status["state"] == "running" and run_folder.is_stale(str(run))
+        assert run_folder.describe_status(str(run)).startswith("stale (last heartbeat")
     ckpt = run / "checkpoint"
     saved = ckpt.exists() and any(p.name.isdigit() for p in ckpt.iterdir())  # a complete checkpoint
     resumed = _train(["--resume", str(run)])
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     afresh = "holds no complete checkpoint yet: starting it afresh" in resumed.stderr
     assert afresh == (not saved), resumed.stderr[-2000:]
-    assert results.get_status(str(run)) == "finished"
+    assert run_folder.get_status(str(run)) == "finished"
     assert _leftovers(run) == []
     ours, theirs = _outputs(run), _outputs(reference)
     assert ours.keys() == theirs.keys()
@@ -88,8 +88,8 @@ def _interrupt_and_resume(reference, tmp_path, point, sig):
 
 SLOW = ["compile", "warmup", "checkpoint-write", "evaluation", "file-write:summary.json"]
 # SIGTERM at the chunk is delivered twice: `timeout` sends its signal to the child and then to the
-# child's process group, so the driver gets one request twice (on the 2026-12-20 H200 a 10x-budget
-# Ant grid then stopped at once and its resume lost 17 000 steps). The repeat must not count as the
+# child's process group, so the driver gets one request twice (a 10x-budget Ant grid on an H200
+# once stopped at once from it and its resume lost 17 000 steps). The repeat must not count as the
 # second signal that stops at once; a single delivery is the other points' SIGTERM.
 FAST = [("chunk", "SIGTERMx2"), ("chunk", "SIGKILL"), ("checkpoint-write#2", "SIGTERM"),
         ("checkpoint-write#2", "SIGKILL"), ("file-write:scores.npz", "SIGTERM"), ("file-write:scores.npz", "SIGKILL")]
@@ -131,7 +131,7 @@ def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path,
     assert first.returncode == 1, first.stderr[-2000:]
     lines = [l for l in first.stderr.splitlines() if "error" in l]
     assert len(lines) == 1 and f"writing results to {run} failed" in lines[0] and "Traceback" not in first.stderr
-    status = results.read_status(str(run))
+    status = run_folder.read_status(str(run))
     assert status["state"] == "failed" and os.strerror(getattr(errno, errno_name)) in status["reason"]
     assert "0" in [p.name for p in (run / "checkpoint").iterdir()]  # the warm-up's checkpoint is kept
     if errno_name != "ENOSPC":
@@ -159,7 +159,7 @@ def test_reproduce_resumes_a_stale_grid_and_evaluate_names_it(tmp_path):
     killed = reproduce(tmp_path / "killed", fault="chunk#3:SIGKILL")
     assert killed.returncode == -signal.SIGKILL
     train = tmp_path / "killed" / "pendulum" / "train"
-    assert results.is_stale(str(train))
+    assert run_folder.is_stale(str(train))
     evaluate = subprocess.run([sys.executable, "-m", "jcpl_jax.evaluate", str(train)], capture_output=True,
                               text=True, timeout=300, cwd=ROOT)
     assert evaluate.returncode == 2 and "status: stale (last heartbeat" in evaluate.stderr

@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import envs
+from jcpl_jax.config import RunConfig
+from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax.algorithm import evaluation, methods
 from jcpl_jax.measures import interventions, metrics
-from jcpl_jax.config import RunConfig
 
 
 @pytest.fixture(scope="module")

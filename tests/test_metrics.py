@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jcpl_jax.measures import analysis, metrics, references
-
 from jcpl_jax import files
+from jcpl_jax.measures import analysis, metrics, references
 
 
 def test_iqm_matches_a_trimmed_mean():

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jcpl_jax.running import run_folder as results
+from jcpl_jax import files
+from jcpl_jax.running import run_folder
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "4", "--steps", "1200", "--learning-starts", "400",
@@ -145,7 +146,7 @@ def test_two_processes_give_each_run_what_one_process_gives(reference, job_cache
     assert len(list((job_cache / "programs").glob("*.pkl"))) == 8
     assert "final return" in err0 and "final return" not in err1  # process 0 alone reports and writes
     assert "[pendulum jcpl]" not in err1  # ... and shows the progress
-    assert results.get_status(str(out)) == "finished" and (out / "checkpoint").is_dir()
+    assert run_folder.get_status(str(out)) == "finished" and (out / "checkpoint").is_dir()
     _assert_bitwise(_arrays(out), _arrays(reference))  # against 1 device: test_sharding, in one process
 
 
@@ -161,11 +162,11 @@ def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, job_cach
     errors = [l for l in err0.splitlines() if "error" in l.lower() and "Gloo" not in l[:6]]
     assert errors[-1].startswith("python -m jcpl_jax.train: error: lost process 1 of the 2-process job")
     assert "Traceback" not in err0 and "Check failure" not in err0
-    status = results.read_status(str(out))
+    status = run_folder.read_status(str(out))
     assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
     resumed = _wait(_launch("train", ["--resume", str(out)], cache=job_cache))
     assert all(rc == 0 for rc, _ in resumed), resumed[0][1][-2000:] + resumed[1][1][-2000:]
-    assert results.get_status(str(out)) == "finished"
+    assert run_folder.get_status(str(out)) == "finished"
     _assert_bitwise(_arrays(out), _arrays(reference))
 
 
@@ -183,12 +184,12 @@ def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(tmp
     assert waited < 150, f"process 0 took {waited:.0f} s to stop"
     assert err0.strip().splitlines()[-1] == ("python -m jcpl_jax.train: error: lost process 1 of the 2-process "
                                              "job (noticed at warm-up, where this process waited for it)")
-    status = results.read_status(str(out))
+    status = run_folder.read_status(str(out))
     assert status["state"] == "failed" and status["reason"].startswith("lost process 1 of the 2-process job")
     assert status["reason"].endswith(f"resume with: python -m jcpl_jax.train --resume {out}")
     # process 1 dies just after `manager.save` returns, so orbax's commit of that checkpoint races the
     # kill: left as a temporary folder (which a resume deletes) or, where the commit won, complete
-    # (4 of 16 runs on the 2-core CPU, 2026-12-22, with either form of `agent.update`); never anything else
+    # (4 of 16 runs on the 2-core CPU); never anything else
     assert [p.name for p in (out / "checkpoint").iterdir()] in (["0.orbax-checkpoint-tmp"], ["0"])
 
 
@@ -198,8 +199,8 @@ def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(
     clock, exits = [100.0], []
     monkeypatch.setattr(guard.time, "monotonic", lambda: clock[0])
     monkeypatch.setattr(guard.os, "_exit", exits.append)
-    monkeypatch.setattr(results, "stop_writes", lambda wait=True: None)  # process-wide: not in a test
-    monkeypatch.setattr(results, "enable_final_writes", lambda: None)
+    monkeypatch.setattr(files, "stop_writes", lambda wait=True: None)  # process-wide: not in a test
+    monkeypatch.setattr(files, "enable_final_writes", lambda: None)
     monkeypatch.setattr(parallel, "lost_processes", lambda: [1])
     monkeypatch.setattr(parallel, "lost_message", lambda lost, detail: f"lost process {lost[0]} ({detail})")
     g = guard.RunGuard(prog="jcpl")  # not entered: no threads, its checks called by hand
@@ -208,7 +209,7 @@ def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(
     g._check_peers()
     clock[0] += 2 * guard.LOST_GRACE_S
     g._check_peers()
-    assert exits == [] and results.get_status(str(tmp_path)) == "running"
+    assert exits == [] and run_folder.get_status(str(tmp_path)) == "running"
     parallel._LEAVING[0] = False
     g.set_phase("learning")
     g._check_peers()  # first seen lost
@@ -218,7 +219,7 @@ def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(
     clock[0] += 1
     g._check_peers()
     assert exits == [1]
-    assert results.read_status(str(tmp_path))["reason"] == (
+    assert run_folder.read_status(str(tmp_path))["reason"] == (
         f"lost process 1 (noticed at learning, where this process waited for it); "
         f"resume with: python -m jcpl_jax.train --resume {tmp_path}")
     assert capsys.readouterr().err == "jcpl: error: lost process 1 (noticed at learning, where this process waited for it)\n"

@@ -12,7 +12,7 @@ from jcpl_jax.measures import report
 HERE = os.path.dirname(__file__)
 NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
 TINY = {"JCPL_NOTEBOOK_STEPS": "1500", "JCPL_NOTEBOOK_SEEDS": "2", "JCPL_NOTEBOOK_EPISODES": "2",
-        "JCPL_NOTEBOOK_HIDDEN": "32,32"}  # 32-wide nets: the quickstart test 128 s -> 76 s on 2 cores (2026-12-21)
+        "JCPL_NOTEBOOK_HIDDEN": "32,32"}  # 32-wide nets: the quickstart test 128 s -> 76 s on 2 cores
 GRID = os.path.join(HERE, "..", "results", "paper")
 NAMES = sorted(f for f in os.listdir(NOTEBOOKS) if f.endswith(".ipynb"))
 

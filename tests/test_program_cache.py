@@ -10,10 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from jcpl_jax.running import program_cache, programs
-from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import driver
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, program_cache, programs
 
 
 # sizes no other test uses, so that JAX's persistent cache, shared by the tests, does not hold these

@@ -11,23 +11,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jcpl_jax import train
-from jcpl_jax.running import programs, run_folder as results
-
-from jcpl_jax import files
-from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import resume
-from jcpl_jax.running import driver
-from jcpl_jax.running.checkpoint import Checkpointer
+from jcpl_jax import files, train
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, programs, restore, run_folder
+from jcpl_jax.running.checkpoint import Checkpointer
+
 
 TINY = ["--steps", "1200", "--learning-starts", "400", "--hidden-sizes", "32", "32", "--batch-size", "32",
         "--log-every", "100", "--checkpoint-every", "100", "--eval-episodes", "2", "--seeds", "2"]
 
 
 def _final(run_dir):
-    trainer, sweep, _ = resume.load_run(str(run_dir))
-    state = resume.restore_state(trainer, sweep, str(run_dir))
+    trainer, sweep, _ = restore.load_run(str(run_dir))
+    state = restore.restore_state(trainer, sweep, str(run_dir))
     curves = dict(np.load(run_dir / "curves.npz"))
     scores = dict(np.load(run_dir / "scores.npz"))
     return state, curves, scores
@@ -53,7 +50,7 @@ def uninterrupted(tmp_path_factory):
 def test_checkpoints_keep_the_last_two_and_the_run_is_finished(uninterrupted):
     steps = Checkpointer(str(uninterrupted / "checkpoint")).all_steps()
     assert steps == [140, 160]  # learning iterations done; the final one last
-    assert results.get_status(str(uninterrupted)) == "finished"
+    assert run_folder.get_status(str(uninterrupted)) == "finished"
 
 
 def test_a_checkpoint_written_in_the_background_holds_what_it_was_given(tmp_path):
@@ -90,8 +87,8 @@ def test_a_sweep_checkpoint_is_a_few_packed_arrays_and_refuses_another_layout(un
     step = max(Checkpointer(str(uninterrupted / "checkpoint")).all_steps())
     with open(uninterrupted / "checkpoint" / str(step) / "state" / "_METADATA") as f:
         arrays = json.load(f)["tree_metadata"]
-    trainer, sweep, _ = resume.load_run(str(uninterrupted))
-    leaves = jax.tree.leaves(resume.restore_state(trainer, sweep, str(uninterrupted)))
+    trainer, sweep, _ = restore.load_run(str(uninterrupted))
+    leaves = jax.tree.leaves(restore.restore_state(trainer, sweep, str(uninterrupted)))
     assert len(leaves) > 100 and len(arrays) == len({(x.dtype, x.shape[0]) for x in leaves}) <= 6, sorted(arrays)
 
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
@@ -195,7 +192,7 @@ def test_a_recorded_non_finite_run_trains_on_without_touching_the_others(tmp_pat
         np.testing.assert_array_equal(np.asarray(x)[[0, 2]], np.asarray(y)[[0, 2]])
     middle = min(s for s in checkpointer.all_steps() if s > 0)  # learning iterations done, after the NaN
     resumed = driver.run_sweep(trainer, sweep, progress=False, nonfinite_mode="record",
-                                  start=resume.restore_checkpoint(trainer, sweep, checkpointer, middle))
+                                  start=restore.restore_checkpoint(trainer, sweep, checkpointer, middle))
     np.testing.assert_array_equal(resumed.nonfinite_at, bad.nonfinite_at)
     assert "warning: non-finite" not in capsys.readouterr().err  # recorded already, in the checkpoint's records
     with pytest.raises(ValueError, match="nonfinite_mode must be one of stop, record, got 'skip'"):
@@ -230,7 +227,7 @@ def test_an_ant_sweep_round_trips_through_a_checkpoint(tmp_path):
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
     checkpointer.save(0, state, records, {"learn_iters_done": 0, "labels": sweep.labels, "seeds": sweep.seeds,
                                           "padding": 0})
-    restored = resume.restore_checkpoint(trainer, sweep, checkpointer)
+    restored = restore.restore_checkpoint(trainer, sweep, checkpointer)
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored.state)):
         assert a.shape == b.shape
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -261,7 +258,7 @@ def test_a_stopping_signal_lets_no_new_write_start_before_the_watchdog_wakes(mon
     signal in the polled learning phase stops nothing: the driver checkpoints at the chunk's end."""
     from jcpl_jax.running import guard
 
-    monkeypatch.setattr(results, "_STOPPING", [False])
+    monkeypatch.setattr(files, "_STOPPING", [False])
     g = guard.RunGuard()  # not entered: no watchdog, the handler called as the main thread would
     g.phase = phase
     g.received = signal.SIGTERM  # the watchdog may read the signal's byte before the handler runs

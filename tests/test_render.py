@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import envs
+from jcpl_jax.config import EncoderConfig, SACConfig
+from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax.algorithm import evaluation, methods
 from jcpl_jax.measures import frames as rendering
-from jcpl_jax.config import EncoderConfig, SACConfig
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 GL_ENV = {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "EGL_PLATFORM": "surfaceless"}

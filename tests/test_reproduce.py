@@ -73,15 +73,15 @@ def test_every_file_is_written(grid):
 
 
 def test_the_final_checkpoint_written_behind_the_evaluation_is_on_disk_and_restores(grid):
-    from jcpl_jax.running import resume
+    from jcpl_jax.running import restore
     from jcpl_jax.running.checkpoint import Checkpointer
 
     train = grid / "pendulum" / "train"
-    trainer, sweep, _ = resume.load_run(str(train))
+    trainer, sweep, _ = restore.load_run(str(train))
     checkpointer = Checkpointer(str(train / "checkpoint"))
     assert checkpointer.latest_step() == trainer.budget.learn_iters
     assert not [p for p in (train / "checkpoint").iterdir() if "tmp" in p.name]  # no write left unfinished
-    resumed = resume.restore_checkpoint(trainer, sweep, checkpointer)
+    resumed = restore.restore_checkpoint(trainer, sweep, checkpointer)
     assert resumed.learn_iters_done == trainer.budget.learn_iters
 
 
@@ -151,20 +151,19 @@ def test_a_different_config_is_not_silently_reused(grid, capsys):
     assert code == 2 and "was made with another config (sac)" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("script", sorted(f for f in os.listdir(os.path.join(HERE, "..", "experiments"))
-                                          if f.startswith(("table", "fig_"))))
-def test_each_table_and_figure_script_runs_from_disk(grid, script, monkeypatch, capsys):
-    import runpy
-    import sys
-
-    monkeypatch.setattr(sys, "argv", [script, "--results", str(grid), "--envs", "pendulum"])
-    monkeypatch.syspath_prepend(os.path.join(HERE, "..", "experiments"))
-    runpy.run_path(os.path.join(HERE, "..", "experiments", script), run_name="__main__")
+@pytest.mark.parametrize("name", ["table1", "table2", "table4", "claims", "interventions"] +
+                         [n for n in FIGURES if n != "interventions"] + ["velocity"])
+def test_each_table_and_figure_of_the_paper_script_runs_from_disk(grid, name, capsys):
+    paper_script = _experiment("paper")
+    assert paper_script.main([name, "--results", str(grid), "--envs", "pendulum"]) == 0
     out, err = capsys.readouterr()
-    if script.startswith("table"):
+    if name.startswith("table"):
         assert out.startswith("**Table") and "| pendulum |" in out
-    elif script == "fig_velocity.py":  # Ant's figure: test_ant_draws_its_forward_velocity_per_mass_...
-        assert out == "" and "pendulum: no forward velocity to draw" in err
+    elif name in ("claims", "interventions"):
+        assert "| pendulum |" in out and ("**reproduced**" in out or "**inconclusive**" in out or
+                                          "**contradicted**" in out or name == "interventions")
+    elif name == "velocity":  # Ant's figure: test_ant_draws_its_forward_velocity_per_mass_...
+        assert out == "" and "pendulum: no velocity figure" in err
     else:
         paths = out.split()
         assert paths and all(os.path.getsize(p) > 1000 for p in paths)
@@ -188,12 +187,21 @@ def test_results_md_sets_our_tables_beside_the_papers_with_a_verdict_per_claim(g
     assert "seed level:" in out and "### Ablations" not in out  # no --ablations in this grid
 
 
-def test_replicate_cis_of_a_grid_with_itself_always_overlap(grid, monkeypatch, capsys):
-    out = _run_script("replicate_cis.py", [str(grid), str(grid)], monkeypatch, capsys)
-    inside, overlap = out.strip().splitlines()[-2:]
-    assert inside.endswith("paper 5/5, seed, stratified 5/5, seed, agents 5/5")
-    assert overlap.endswith("paper 5/5, seed, stratified 5/5, seed, agents 5/5")
-    assert out.count("| pendulum |") == 5 and "**out**" not in out
+def test_replicate_cis_flag_a_replicate_outside_the_intervals(grid, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    other = tmp_path / "replicate"
+    shutil.copytree(grid, other)
+    path = other / "pendulum" / "train" / "scores.npz"
+    scores = dict(np.load(path))
+    scores["returns"] = np.where((scores["methods"] == "jcpl")[:, None, None], scores["returns"] + 1e4,
+                                 scores["returns"])  # the replicate's jcpl far above every interval of the grid
+    np.savez(path, **scores)
+    out = _run_script("replicate_cis.py", [str(grid), str(other)], monkeypatch, capsys)
+    assert out.count("| pendulum |") == 5 and "**out**" in out
+    jcpl = [line for line in out.splitlines() if line.startswith("| pendulum | jcpl |")][0]
+    assert "**out**" in jcpl and not any("**out**" in line for line in out.splitlines()
+                                         if line.startswith("| pendulum | hidden |"))
 
 
 def test_ci_widths_on_all_seeds_are_the_summarys_and_one_seed_has_none(grid, monkeypatch, capsys):
@@ -221,8 +229,8 @@ def test_budget_table_sets_each_methods_two_budgets_side_by_side(grid, tmp_path,
     import runpy
     import sys
 
-    out = _run_script("budget_table.py", ["--base", str(grid), "--results", str(grid), "--names", "a", "b"],
-                      monkeypatch, capsys)
+    out = _run_script("budget_table.py", ["--base", str(grid), "--results", str(grid), "--names", "a", "b",
+                                          "--envs", "pendulum"], monkeypatch, capsys)
     summary = json.load(open(grid / "pendulum" / "summary.json"))
     rows = {line.split(" | ")[1]: line.split(" | ")[2:] for line in out.splitlines() if line.startswith("| pendulum | ")}
     assert sorted(rows) == sorted(summary["iqm_seed"]) and "| a: normalised |" in out and "| b: normalised |" in out
@@ -232,9 +240,11 @@ def test_budget_table_sets_each_methods_two_budgets_side_by_side(grid, tmp_path,
         assert cells[0] == cells[3] == f"{point:.3f} [{lo:.3f}, {hi:.3f}]"  # the same grid on both sides
         assert cells[1] == f"{raw[0]:.1f}" and cells[4] == f"{raw[0]:.1f} [{raw[1]:.1f}, {raw[2]:.1f}]"
         assert cells[6].rstrip(" |") == f"0/{summary['seeds'][method]}"
-    monkeypatch.setattr(sys, "argv", ["budget_table.py", "--base", str(tmp_path), "--results", str(grid)])
-    with pytest.raises(SystemExit, match="--base names the other budget's root"):
+    monkeypatch.setattr(sys, "argv", ["budget_table.py", "--base", str(tmp_path), "--results", str(grid),
+                                      "--envs", "pendulum"])
+    with pytest.raises(SystemExit):
         runpy.run_path(os.path.join(HERE, "..", "experiments", "budget_table.py"), run_name="__main__")
+    assert f"no results for pendulum under {tmp_path}" in capsys.readouterr().err
 
 
 def test_remeasure_recomputes_the_summaries_and_keeps_the_figures(grid, tmp_path, monkeypatch, capsys):
@@ -410,53 +420,6 @@ def test_score_run_leaves_the_non_finite_runs_out_as_the_grid_does(nonfinite_gri
         assert f"| {method} | normalised, seed-level CI | " + " | ".join(cells) + " |" in out, method
 
 
-def test_hlo_ops_counts_what_one_iteration_of_the_outer_loop_runs():
-    import jax
-    import jax.numpy as jnp
-
-    hlo_ops = _experiment("hlo_ops")
-
-    def chunk(x, n):  # an outer loop of dynamic length holding one branch and one inner loop
-        def body(i, x):
-            x = jax.lax.cond(i % 2 == 0, jnp.sin, jnp.cos, x)
-            return jax.lax.fori_loop(0, n, lambda j, y: y * 1.5 + j, x)
-        return jax.lax.fori_loop(0, n, body, x)
-
-    text = jax.jit(chunk).lower(jnp.ones(3), 4).compile().as_text()
-    counts, copies = hlo_ops.iteration_ops(text)
-    assert counts["conditional"] == 1 and counts["while"] == 1  # the inner loop, counted once
-    assert counts["fusion"] >= 3 and len(copies) == counts["copy"]
-    with pytest.raises(ValueError, match="no loop"):
-        hlo_ops.iteration_ops(jax.jit(jnp.sin).lower(jnp.ones(3)).compile().as_text())
-    # launches weighted by how often they run: an inner loop of 5 known trips runs its body 5 times
-    # per outer iteration, so the estimate grows by ~4 bodies' worth from 1 trip to 5 (a branch at share 1/2)
-    def weighted(trips):
-        def chunk(x, n):
-            def body(i, x):
-                x = jax.lax.cond(i % 2 == 0, jnp.sin, jnp.cos, x)
-                return jax.lax.fori_loop(0, trips, lambda j, y: jnp.tanh(y * 1.5 + j), x, unroll=False)
-            return jax.lax.fori_loop(0, n, body, x)
-        text = jax.jit(chunk).lower(jnp.ones(3), 4).compile().as_text()
-        return hlo_ops.launches_per_iteration(text, actor_share=0.5)
-    one, five = weighted(1), weighted(5)
-    assert five["unknown_trip"] == 0 and five["launches"] - one["launches"] >= 4
-
-
-def test_compile_times_phases_are_xla_events_of_the_compile():
-    import jax
-    import jax.numpy as jnp
-
-    compile_times = _experiment("compile_times")
-    program = jax.jit(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: jnp.tanh(y @ y), x))
-    compiler = compile_times.Compiler(phases=True)
-    seconds = compiler(program, jnp.ones((8, 8)))
-    phases = compiler.phases
-    assert seconds > 0 and phases and not any(name.startswith(("$", "ThreadpoolListener")) for name in phases)
-    # the backend's compile is one of the events, and no event outlasts the timed lower + compile
-    assert any("Compile" in name for name in phases) and max(phases.values()) <= seconds
-    assert compile_times.Compiler()(program, jnp.ones((4, 4))) > 0  # no profile without phases
-
-
 def test_benchmark_on_a_cpu_says_it_skips_the_kernel_count_and_still_times_the_update(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert _experiment("benchmark").main(["--env", "pendulum", "--seeds", "1", "--updates", "4", "--methods", "hidden",
@@ -469,25 +432,6 @@ def test_benchmark_on_a_cpu_says_it_skips_the_kernel_count_and_still_times_the_u
     ratio = float(row.split("|")[8])
     (trained,) = json.load(open(out))["training"]
     assert ratio > 0 and round(trained["ratio_to_update_ceiling"], 2) == ratio and "kernels_per_update" not in trained
-
-
-def test_same_bits_finds_a_setting_that_changes_a_run_and_passes_one_that_does_not(monkeypatch, capsys):
-    """experiments/same_bits.py: on the CPU the threefry kernel is no change at all (a GPU lowering);
-    one flipped bit, another shape or a missing array is a difference."""
-    same_bits = _experiment("same_bits")
-    tiny = ["--steps", "400", "--learning-starts", "200", "--seeds", "1", "--eval-episodes", "1"]
-    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")  # the first pass unsets it, the second sets it
-    assert same_bits.main(["JCPL_THREEFRY_KERNEL=off", *tiny]) == 0
-    assert "the same to the bit" in capsys.readouterr().out
-    a = {"x": np.float32([1.0, 2.0]), "n": np.int32([3])}
-    assert same_bits.differences(a, dict(a)) == {}
-    flipped = {**a, "x": np.float32([1.0, np.nextafter(np.float32(2.0), np.float32(3.0))])}
-    assert same_bits.differences(a, flipped) == {"x": pytest.approx(2.4e-7, rel=0.01)}
-    assert same_bits.differences(a, {**a, "n": np.int32([3, 3])}) == {"n": np.inf}
-    with pytest.raises(ValueError, match="different arrays"):
-        same_bits.differences(a, {"x": a["x"]})
-    with pytest.raises(SystemExit):
-        same_bits.main(["JCPL_THREEFRY_KERNEL"])
 
 
 def test_measure_workers_run_below_the_training_process():
@@ -559,3 +503,37 @@ def test_each_peer_measurement_runs_in_a_fresh_process_and_a_failed_one_is_named
     assert len(pids) == 1 and int(pids[0]) != os.getpid()
     with pytest.raises(RuntimeError, match="the rejax measurement at S = 2 failed"):
         benchmark._peer_fresh("rejax", 2, 13, 10)
+
+
+def test_each_claim_is_decided_by_the_ci_of_its_difference(grid):
+    from jcpl_jax.measures import claims
+
+    rows = claims.all_claims(str(grid), reps=200)
+    names = [r["claim"] for r in rows]
+    for subset in metrics.SUBSETS:
+        assert f"pendulum: jcpl > predictive (Table 2, {subset})" in names
+    assert "pendulum: jcpl > hidden (Table 1, AUC)" in names and any("matches explicit" in n for n in names)
+    for r in rows:
+        point, low, high = r["difference"]
+        assert low <= point <= high and r["verdict"] == metrics.verdict(r["difference"], r["margin"])
+        assert (r["margin"] is not None) == ("matches" in r["claim"])
+    assert claims.table(rows).count("\n") == len(rows) + 1
+
+
+def test_seed_groups_pool_into_one_grids_measures(grid, tmp_path):
+    from jcpl_jax.running import groups
+
+    second = tmp_path / "second"
+    assert _experiment("reproduce").main(["--envs", "pendulum", "--out", str(second), "--first-seed", "2"] + TINY) == 0
+    scores = np.load(second / "pendulum" / "train" / "scores.npz")
+    assert sorted(set(scores["seeds"].tolist())) == [2, 3]  # the group's own seeds
+    pooled = tmp_path / "pooled"
+    (summary,) = groups.merge([str(grid), str(second)], str(pooled), reps=200)
+    assert summary["seeds"] == {m: 4 for m in ("hidden", "explicit", "predictive", "jcpl", "default")}
+    merged = np.load(pooled / "pendulum" / "train" / "scores.npz")
+    first = np.load(grid / "pendulum" / "train" / "scores.npz")
+    np.testing.assert_array_equal(merged["returns"][:10], first["returns"])
+    assert merged["returns_own"].shape == (20, 10, 3) and (pooled / "summary.md").is_file()
+    assert np.load(pooled / "pendulum" / "references" / "random.npz")["returns"].shape[0] == 4
+    with pytest.raises(ValueError, match="more than once"):
+        groups.merge([str(grid), str(grid)], str(tmp_path / "twice"), reps=200)

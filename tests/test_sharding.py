@@ -9,11 +9,10 @@ import sys
 
 SCRIPT = r'''
 import json, jax, numpy as np
-from jcpl_jax.algorithm import evaluation
-from jcpl_jax.running import programs, sweep as sweep_lib
-from jcpl_jax.running import driver
-from jcpl_jax.running import evaluate_runs
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+from jcpl_jax.algorithm import evaluation
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, evaluate_runs, programs
 from jcpl_jax.running.parallel import RunsAxis
 
 assert len(jax.devices()) == 4, jax.devices()
@@ -62,8 +61,8 @@ def test_four_devices_match_one():
     # apart (measured: 2 of 6 runs by ~1e-3 of the kernels' scale after 300 updates); 200
     # stochastic evaluation steps carry that into the returns (measured ~8e-3 of their scale).
     # The drift reaches the critic losses too: on a Zen 5 EPYC (AVX-512) at the tests' XLA level 1
-    # the two runs' losses differ by up to 2.0e-4 of their scale, the other four by <= 3.5e-7
-    # (2026-12-19). A run given another run's data or key differs by the scale itself.
+    # the two runs' losses differ by up to 2.0e-4 of their scale, the other four by <= 3.5e-7.
+    # A run given another run's data or key differs by the scale itself.
     assert r["critic_diff_median_run"] <= 1e-5 * max(1.0, r["critic_scale"]), r
     assert r["critic_diff"] <= 2e-3 * max(1.0, r["critic_scale"]), r
     assert r["kernel_diff_median_run"] <= 1e-5, r

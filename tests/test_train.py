@@ -8,14 +8,12 @@ import numpy as np
 import pytest
 
 from jcpl_jax import envs, train
-from jcpl_jax.measures import metrics
-from jcpl_jax.running import programs
-
-from jcpl_jax.algorithm import loop
-from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import resume
-from jcpl_jax.running import driver
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
+from jcpl_jax.algorithm import loop
+from jcpl_jax.measures import metrics
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, programs, restore
+
 
 TINY = RunConfig(env="pendulum", method="jcpl", steps=500, log_every=100,
                  sac=SACConfig(batch_size=16, learning_starts=200, hidden_sizes=(16, 16)),
@@ -88,8 +86,8 @@ def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
     """MountainCar's 6 updates per iteration (policy frequency 2) take their actor steps at places
     known when tracing: the learning chunk has no `cond`, and its runs are those of a `lax.cond`
     per update (the layout CartPole's and Pendulum's 5 updates keep): to the bit at XLA's default
-    optimisation level (2026-12-18, 3000 steps of Pendulum and MountainCar, every curve, score and
-    latent), to the last bits of a metric here (the tests compile at level 1)."""
+    optimisation level (3000 steps of Pendulum and MountainCar: every curve, score and latent), to
+    the last bits of a metric here (the tests compile at level 1)."""
     config = RunConfig(**{**TINY.__dict__, "env": "mountaincar", "steps": 600, "log_every": 120})
 
     def train():
@@ -102,7 +100,7 @@ def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
 
     trainer, grouped, conds = train()
     assert trainer.budget.updates_per_iter == 6 and conds == 0
-    monkeypatch.setattr(programs, "GROUPED_UPDATES", False)
+    monkeypatch.setattr(loop, "GROUPED_UPDATES", False)
     _, per_update, conds = train()
     assert conds == 1
     # every iteration took 3 updates' actor steps, 2 each (the policy frequency)
@@ -159,7 +157,7 @@ def test_threefry_kernel_only_in_init_and_the_evaluator_and_off_when_asked(monke
     trainer = programs.Trainer(TINY, static_method=sweep_lib.specialised(sweep_lib.make_sweep(TINY, ["jcpl"], [0])))
     sweep = sweep_lib.for_trainer(TINY, ["jcpl"], [0], trainer)
     [future.result() for future in trainer.start_compiling(sweep_lib.init_inputs(trainer, sweep), 1).values()]
-    assert seen == {"_init": True, "_warmup": False, "_learn_chunk": False, "evaluate": True}
+    assert seen == {"init": True, "warmup": False, "learn_chunk": False, "evaluate": True}
     assert trainer.traces["env_step"] == 1  # the warm-up and the learning chunk share one trace
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "all")
     with pytest.raises(ValueError, match="JCPL_THREEFRY_KERNEL.*'all'"):
@@ -179,7 +177,7 @@ def test_episodes_and_curves_have_the_right_shape():
 def test_sac_learns_pendulum_at_the_default_context():
     """15 000 steps (5 000 of them random) of SAC at l = 1 m leave a policy that swings up and holds
     (random actions score ~-1200). 64x64 networks, not the defaults' 256x256: on the 2-core CPU
-    (2026-12-21, idle) the defaults took 144 s to a final return of -131.5, these 37 s to -132.5,
+    the defaults took 144 s to a final return of -131.5, these 37 s to -132.5,
     -132.5 and -135.0 for seeds 0, 1, 2; 10 000 steps still gave -98 to -172."""
     config = RunConfig(env="pendulum", method="default", steps=15_000, eval_episodes=0,
                        sac=SACConfig(hidden_sizes=(64, 64)))
@@ -252,7 +250,7 @@ def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp
     fresh = trainer.init(*sweep_lib.init_inputs(trainer, sweep)).agent.params
     checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
     result = driver.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer)
-    after_warmup = resume.restore_checkpoint(trainer, sweep, checkpointer, step=0)
+    after_warmup = restore.restore_checkpoint(trainer, sweep, checkpointer, step=0)
     assert checkpointer.all_steps() == [0, trainer.budget.learn_iters]
     warm, final = after_warmup.state.agent.params, result.state.agent.params
     for name in ("encoder", "predictor"):

@@ -39,10 +39,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from jcpl_jax.config import EncoderConfig, SACConfig
 from jcpl_jax.algorithm import networks
 from jcpl_jax.algorithm.buffer import Transition
-from jcpl_jax.config import EncoderConfig, SACConfig
-from jcpl_jax.algorithm.methods import Method, gate, is_off
+from jcpl_jax.algorithm.methods import gate, is_off, Method
 
 
 @struct.dataclass

@@ -12,7 +12,7 @@ are always `[0, count[k])`.
 - `sample_context`: h transitions of a given partition per batch element (Algorithm 1's context
   lists), uniform with replacement: one gather of shape [B, h].
 One packed row instead of a field each: on a GPU each gather or scatter is a kernel launch of
-its own, and an update is launch-bound (experiments/PERF_NOTES.md). Fields are float32 or bool,
+its own, and an update is launch-bound (docs/performance.md). Fields are float32 or bool,
 both exact in float32. No Python loops, no host round-trips, static shapes; vmap over seeds from
 outside.
 """

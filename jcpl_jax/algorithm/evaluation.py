@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import envs
+from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax.algorithm import methods
-from jcpl_jax.algorithm.methods import Method, is_off
+from jcpl_jax.algorithm.methods import is_off, Method
 
 EVAL_STREAM = 0x5EED_E7A1  # folded into a run's seed: evaluation never reuses training randomness
 

@@ -27,15 +27,15 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jcpl_jax.algorithm import agent as agent_lib
-from jcpl_jax.algorithm import buffer as replay
 from jcpl_jax import envs
-from jcpl_jax.algorithm import methods
-from jcpl_jax.algorithm.buffer import ReplayBuffer, Transition
 from jcpl_jax.config import RunConfig
 from jcpl_jax.contexts import ContextSet
 from jcpl_jax.envs.base import EnvState
-from jcpl_jax.algorithm.methods import Method, is_off
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax.algorithm import buffer as replay
+from jcpl_jax.algorithm import methods
+from jcpl_jax.algorithm.buffer import ReplayBuffer, Transition
+from jcpl_jax.algorithm.methods import is_off, Method
 
 # Lay each iteration's updates out in static groups where their actor steps allow it
 # (`Loop._grouped_updates`); False keeps a `lax.cond` per update everywhere: the same results to

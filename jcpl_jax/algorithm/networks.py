@@ -92,8 +92,8 @@ class SmallDense(nn.Dense):
 
     Why: the encoder's layers (Pendulum 7 x 8, 8 x 4, 4 x 2) on a GPU are each a GEMM launch per
     pass, and an update is launch-bound; as multiply-sums XLA fuses them with their bias, ReLU and
-    input gather. The deviceless H100 HLO of jcpl's learning loop (Pendulum, S = 10): 134.2 -> 126.6
-    fused kernels per update (PERF_NOTES, 2026-12-22). Wider layers keep the GEMM: the multiply-sum
+    input gather (the deviceless H100 HLO of jcpl's learning loop, Pendulum, S = 10: 134.2 -> 126.6
+    fused kernels per update). Wider layers keep the GEMM: the multiply-sum
     would form (rows, in, out) products.
     """
 

@@ -62,8 +62,8 @@ def _fit(tasks: list[tuple], jobs: int = 1, pool=None) -> np.ndarray:
 
     jobs > 1 fits them in that many processes: the same numbers, since each forest is one thread
     with its own random_state. At 100 seeds an env's 1000 forest fits (2 methods x 5 folds) were
-    ~230 s of the 280 s its measures took on one process of the 2-core CPU (2026-12-15; mostly
-    sklearn's per-tree Python overhead on 200-row forests). Every label's seeds go to one pool
+    ~230 s of the 280 s its measures took on one process of the 2-core CPU (mostly sklearn's
+    per-tree Python overhead on 200-row forests). Every label's seeds go to one pool
     (`latent_mse_by_label`): a pool per label spawned its processes again each time, and 10 seeds
     left cores idle on a 16-core host. `pool`: a `process_pool` of the caller's to fit them in
     instead (`report.env_report` shares one with the bootstraps and figures)."""

@@ -8,7 +8,7 @@ over C_eval). If the policy uses a latent that carries the context, `swapped` fa
 if the latent carries nothing the policy uses, they tie. Two measures of the latent itself, from
 the latents at the ordinary evaluation's episode ends: its `spread` (the share of its variance that
 lies between contexts: 0 when it is the same at every context, 1 when it differs only between
-them) and a linear probe's cross-validated R^2 of the context from it.
+them) and a linear (ridge) probe's cross-validated R^2 of the context from it.
 """
 
 from __future__ import annotations
@@ -37,11 +37,17 @@ def latent_spread(latents: np.ndarray) -> np.ndarray:
 
 
 def probe_r2(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: int = 0) -> np.ndarray:
-    """[seeds] cross-validated R^2 of a linear regression of the context value from the latent at
-    each eval episode's end (out-of-fold predictions of `folds` shuffled folds; 1 - SSE / SST, so
-    below 0 where the probe predicts worse than the contexts' mean). NaN for a constant latent."""
-    from sklearn.linear_model import LinearRegression
-    from sklearn.model_selection import KFold, cross_val_predict
+    """[seeds] cross-validated R^2 of a linear probe of the context value from the latent at each
+    eval episode's end: ridge regression on the latent's dimensions standardised (its strength
+    chosen by leave-one-out within each training fold), out-of-fold predictions of `folds`
+    shuffled folds clipped to the training contexts' range, 1 - SSE / SST (below 0 where the probe
+    predicts worse than the contexts' mean). Dimensions that barely move are left out and the rest
+    standardised under a ridge, so that a latent which barely varies gives a probe near 0, not the
+    exploding coefficients of least squares on it. NaN for a constant latent (`hidden`'s zeros)."""
+    from sklearn.linear_model import RidgeCV
+    from sklearn.model_selection import KFold
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
 
     z = np.asarray(latents, np.float64)
     seeds, c, e = z.shape[:3]
@@ -49,9 +55,18 @@ def probe_r2(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: in
     out = np.full(seeds, np.nan)
     for s in range(seeds):
         x = z[s].reshape(c * e, -1)
-        if not np.isfinite(x).all() or x.var(0).sum() <= 1e-12:
+        if not np.isfinite(x).all():
             continue
-        pred = cross_val_predict(LinearRegression(), x, y, cv=KFold(folds, shuffle=True, random_state=seed))
+        std = x.std(0)
+        x = x[:, std > max(1e-6 * std.max(), 1e-9)]  # a dimension that barely moves carries nothing to probe
+        if x.shape[1] == 0:
+            continue
+        pred = np.empty_like(y)
+        for train, test in KFold(folds, shuffle=True, random_state=seed).split(x):
+            probe = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15))).fit(x[train], y[train])
+            # inside the training contexts' range: an outlying latent (an episode that ended at its
+            # first steps) must not extrapolate the probe to contexts that do not exist
+            pred[test] = np.clip(probe.predict(x[test]), y[train].min(), y[train].max())
         out[s] = 1.0 - np.sum((y - pred) ** 2) / np.sum((y - y.mean()) ** 2)
     return out
 

@@ -181,6 +181,20 @@ def mean_interval(values: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[
     return float(v.mean()), float(low), float(high)
 
 
+def mean_difference(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """mean(a) - mean(b) of two methods' per-agent values a [Na], b [Nb] (NaNs left out), with its
+    95% percentile-bootstrap CI, each method's agents redrawn independently (AUC, latent MSE)."""
+    a, b = (np.asarray(x, np.float64) for x in (a, b))
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if a.size == 0 or b.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    generator = np.random.default_rng(seed)
+    da = a[generator.integers(a.size, size=(reps, a.size), dtype=np.int64)].mean(1)
+    db = b[generator.integers(b.size, size=(reps, b.size), dtype=np.int64)].mean(1)
+    low, high = _percentile_interval((da - db)[:, None])[:, 0]
+    return float(a.mean() - b.mean()), float(low), float(high)
+
+
 def verdict(interval, margin: float | None = None) -> str:
     """The verdict on a claim from the CI (point, low, high) of its difference, oriented so that
     the paper's direction is positive. A claim "a beats b": reproduced if the CI excludes 0 above,

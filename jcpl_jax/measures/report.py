@@ -17,11 +17,10 @@ import os
 
 import numpy as np
 
-from jcpl_jax import envs
+from jcpl_jax import envs, files
+from jcpl_jax.measures import interventions as interventions_lib
 from jcpl_jax.measures import analysis, metrics, nonfinite, plots, references
 
-from jcpl_jax import files
-from jcpl_jax.measures import interventions as interventions_lib
 
 PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
 

@@ -11,7 +11,7 @@ leaves the previous checkpoint intact.
 Each tree is saved packed: its leaves, each flattened to [leading axis, -1], concatenated along
 the second axis per (dtype, leading size), so a sweep's ~120 state leaves are 3-4 arrays of
 [runs, n] with the runs axis's sharding. Orbax's cost is per array (~10 ms each for a tiny state on
-the 2-core CPU, 2026-12-22: a 150-leaf save took 1.3-1.7 s against 0.15 s for one array), and
+the 2-core CPU: a 150-leaf save took 1.3-1.7 s against 0.15 s for one array), and
 packing also drops the zero-size leaves orbax refuses (MJX's `Data.act` of a model without
 activations is (N, 0)). `meta["layout"]` fingerprints the leaves' paths, shapes and dtypes: a
 checkpoint of another layout (an older version's) is refused by name, never unpacked wrongly.
@@ -30,9 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jcpl_jax import faults
-
-from jcpl_jax import files
+from jcpl_jax import faults, files
 
 
 LAYOUT_KEY = "layout"

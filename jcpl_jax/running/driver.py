@@ -21,13 +21,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import faults
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax.algorithm.loop import IterationMetrics
+from jcpl_jax.measures import metrics as metrics_lib
 from jcpl_jax.measures import divergence, nonfinite
 from jcpl_jax.running import guard, parallel, timeline
-from jcpl_jax.measures import metrics as metrics_lib
 from jcpl_jax.running.checkpoint import Checkpointer
-from jcpl_jax.algorithm.loop import IterationMetrics
 from jcpl_jax.running.programs import Trainer
 from jcpl_jax.running.sweep import (DivergedError, NonFiniteError, Resumed, Sweep, SweepResult, abstract_records, 
                             init_inputs)

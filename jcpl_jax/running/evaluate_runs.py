@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import contexts as contexts_lib
 from jcpl_jax import envs, faults, files
+from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax.algorithm import methods
-from jcpl_jax.algorithm.evaluation import Evaluation, eval_keys, held_latents, make_evaluator
+from jcpl_jax.algorithm.evaluation import eval_keys, Evaluation, held_latents, make_evaluator
 
 
 def eval_rows(rows: int, random_rows: int, devices: int) -> int:

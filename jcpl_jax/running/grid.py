@@ -31,18 +31,13 @@ import time
 
 import numpy as np
 
-from jcpl_jax import faults
-from jcpl_jax.measures import nonfinite, references, report
-from jcpl_jax.running import guard, parallel, run_folder as results, timeline
-
-from jcpl_jax.running import evaluate_runs
-
-from jcpl_jax import files
-from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import resume
-from jcpl_jax.running import driver
+from jcpl_jax import faults, files
 from jcpl_jax.config import RunConfig
+from jcpl_jax.measures import nonfinite, references, report
+from jcpl_jax.running import sweep as sweep_lib
+from jcpl_jax.running import driver, evaluate_runs, guard, parallel, restore, run_folder, timeline
 from jcpl_jax.running.programs import Trainer
+
 
 DEFAULT_METHODS = ("hidden", "explicit", "predictive", "jcpl", "default")
 
@@ -101,19 +96,19 @@ def plan(env: str, config: RunConfig, s: GridSettings) -> EnvJob:
     """What is on disk for `env` and what must run; raises GridError when the folder is in the way."""
     env_dir = os.path.join(s.out, env)
     job = EnvJob(env, config, env_dir, os.path.join(env_dir, "train"))
-    status = results.get_status(job.train_dir)
+    status = run_folder.get_status(job.train_dir)
     if status is not None and not s.force:
         run_seeds = [seed for _ in s.labels for seed in s.seed_list]  # labels outermost, as make_sweep
         differs = same_config(job.train_dir, config, _labels(s), run_seeds)
         if differs:
             raise GridError(f"{job.train_dir} was made with another config ({differs}); pass --force to redo it, "
                             f"or choose another --out")
-        if status == "running" and not results.is_stale(job.train_dir):
-            info = results.read_status(job.train_dir)
+        if status == "running" and not run_folder.is_stale(job.train_dir):
+            info = run_folder.read_status(job.train_dir)
             raise GridError(f"{job.train_dir} is being trained by another live process (pid {info.get('pid')} on "
                             f"{info.get('host')}); wait for it or stop it first")
         if status == "running":
-            print(f"{env}: {results.describe_status(job.train_dir)}: resuming it", file=sys.stderr)
+            print(f"{env}: {run_folder.describe_status(job.train_dir)}: resuming it", file=sys.stderr)
     job.resume = status in ("running", "failed") and not s.force
     if s.force or status != "finished":
         job.trainer = Trainer(config)  # method traced: one program for every method of the sweep
@@ -142,7 +137,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
     the random reference; writes train/ and references/."""
     env, trainer, sweep = job.env, job.trainer, job.sweep
     os.makedirs(job.env_dir, exist_ok=True)
-    checkpointer, start = resume.open_run_folder(trainer, sweep, job.config, job.train_dir, job.resume)
+    checkpointer, start = restore.open_run_folder(trainer, sweep, job.config, job.train_dir, job.resume)
     g.track(job.train_dir)
     try:
         with timeline.span(f"{env}: train"):  # its compile waits included
@@ -150,7 +145,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
                                          start=start, stop_on_divergence=s.stop_on_divergence,
                                          nonfinite_mode=s.nonfinite_mode, wait_for_last=False)
         g.set_phase("writing files")
-        results.write_training(job.train_dir, job.config, sweep, result)
+        run_folder.write_training(job.train_dir, job.config, sweep, result)
         t = result.timings
         timings[f"{env}: compile (waited for)"] = prepare_wait + t.get("compile_warmup", 0) + t["compile_learn"]
         timings[f"{env}: train"] = t.get("warmup", 0) + t["learn"]
@@ -164,7 +159,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         g.set_phase("writing files")
         evaluate_runs.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
                                 job.config.ant_mass, interventions=held)
-        results.add_evaluation(job.train_dir, trained, result.nonfinite_at < 0)
+        run_folder.add_evaluation(job.train_dir, trained, result.nonfinite_at < 0)
         rand_dir = os.path.join(job.env_dir, "random")
         if parallel.is_writer():
             os.makedirs(rand_dir, exist_ok=True)
@@ -217,7 +212,7 @@ def _worker_init() -> None:
     os.environ["JAX_PLATFORMS"] = "cpu"  # a measures worker never touches the accelerator
     # Below the training process: its GPU loop is launch-bound, so a host core taken by a bootstrap
     # or a forest slows it (MountainCar trained at 14-18k env steps/s beside the measures of the
-    # envs before it, 38k alone: H100 grid of 2026-12-13). The forests' processes inherit this.
+    # envs before it, 38k alone, on an H100). The forests' processes inherit this.
     os.nice(10)
 
 

@@ -19,7 +19,7 @@ anything is compiled. It owns the `status` file of each run folder it tracks:
   raised as `Interrupted` in the main thread instead, at the next bytecode.
 - **Heartbeat.** A thread rewrites each running folder's status every `HEARTBEAT_S` seconds with
   host, pid, phase and time, so a run killed by SIGKILL (which no handler sees) is recognisable:
-  `results.describe_status` reports it as `stale (last heartbeat ...)`.
+  `run_folder.describe_status` reports it as `stale (last heartbeat ...)`.
 - **Lost peers.** In a job of several processes a lost process normally makes this one's next
   collective fail, and the command ends with a `failed: lost process ...` status. But an orbax
   checkpoint's barriers do not fail: they wait 300 s for the lost peer. So the heartbeat thread also
@@ -39,9 +39,9 @@ import sys
 import threading
 import time
 
-from jcpl_jax.running import run_folder as results
-
 from jcpl_jax import files
+from jcpl_jax.running import run_folder
+
 
 HEARTBEAT_S = 10.0
 POLLED_PHASES = ("learning",)  # the driver handles a first signal itself, at a chunk boundary
@@ -243,7 +243,7 @@ class RunGuard:
 
     def _write(self, folder: str, state: str, reason: str = "") -> None:
         try:
-            results.set_status(folder, state, reason, heartbeat={
+            run_folder.set_status(folder, state, reason, heartbeat={
                 "host": socket.gethostname(), "pid": os.getpid(), "phase": self.phase,
                 "heartbeat": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         except OSError:

@@ -2,7 +2,7 @@
 skips tracing and lowering it as well as compiling it.
 
 JAX's persistent compilation cache skips only XLA's compile: its key is the lowered module, so
-every process still traces and lowers each program first. On the 2-core CPU (2026-12-22) that was
+every process still traces and lowers each program first. On the 2-core CPU that was
 most of a tiny train's programs' host time: the learning chunk traced in 3.0 s, lowered in 1.2 s
 and loaded from JAX's cache in 0.8 s; its serialized executable loads in 0.5 s. A resume, the
 next seed of a sweep, or a test's subprocess builds the same programs again.
@@ -16,11 +16,11 @@ make a stale entry wrong, so the key errs towards misses. Entries are pickles (t
 bytes and its argument/result trees): the cache folder must be as trusted as the code.
 
 On the CPU only an executable this process compiled is stored: one that JAX's cache gave back
-serializes without all of its code there (JAX 0.10, 2026-12-22: its next load failed at dispatch,
-"Function divide_sqrt_fusion.1 not found"), so a program JAX's cache holds is stored the first time
-a process really compiles it, which after an edit of jcpl_jax that left its HLO alone is never.
-On GPUs such an executable serializes whole (`experiments/serialize_check.py`, one H100 with JAX
-0.11.2, 2026-12-23) and is stored too: after an upgrade the program cache fills again from JAX's.
+serializes without all of its code there (its next load fails at dispatch: "Function
+divide_sqrt_fusion.1 not found"), so a program JAX's cache holds is stored the first time a
+process really compiles it, which after an edit of jcpl_jax that left its HLO alone is never.
+On GPUs such an executable serializes whole (`tools/serialize_check.py`, an H100 with JAX 0.11.2)
+and is stored too: after an upgrade the program cache fills again from JAX's.
 
 Off unless `enable`d (the commands do it beside JAX's cache, in <compile cache>/programs, and
 `--no-compile-cache` turns both off). In a job of several processes each process keeps entries of
@@ -147,9 +147,8 @@ def _stable(x) -> str:
 
 def _structure(treedef) -> str:
     """`str(treedef)` with each node's static data through `_stable`: an Ant state's treedef
-    printed MJX's wrappers by address, so its programs' keys changed with every process and
-    trace, and no process ever found Ant's learning chunk or warm-up in the cache (H100 warm grid,
-    2026-12-22: both built again in 8-11 s beside MountainCar's training)."""
+    prints MJX's wrappers by address, so with `str` its programs' keys would change with every
+    process and trace, and no process would find Ant's learning chunk or warm-up in the cache."""
     data = treedef.node_data()
     if data is None:
         return "*"

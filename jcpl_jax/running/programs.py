@@ -18,13 +18,13 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import envs
-from jcpl_jax.algorithm import methods
-from jcpl_jax.running import program_cache, timeline, xla_options
 from jcpl_jax.config import RunConfig
-from jcpl_jax.algorithm.loop import Budget, Loop, RunState, make_budget
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax.algorithm import methods
+from jcpl_jax.algorithm.loop import Budget, Loop, make_budget, RunState
 from jcpl_jax.algorithm.methods import Method
+from jcpl_jax.running import program_cache, timeline, xla_options
 from jcpl_jax.running.parallel import RunsAxis
 
 

@@ -14,10 +14,10 @@ import time
 import numpy as np
 
 from jcpl_jax import files
+from jcpl_jax.measures import divergence, metrics
 
 
 # ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
-from jcpl_jax.measures import divergence, metrics
 
 
 # ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------

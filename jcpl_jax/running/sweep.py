@@ -15,14 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax.algorithm import agent as agent_lib
 from jcpl_jax import envs, faults
-from jcpl_jax.algorithm import methods
-from jcpl_jax.running import parallel
 from jcpl_jax.config import RunConfig
-from jcpl_jax.algorithm.methods import Method
-from jcpl_jax.running.programs import Trainer
+from jcpl_jax.algorithm import agent as agent_lib
+from jcpl_jax.algorithm import methods
 from jcpl_jax.algorithm.loop import Budget, IterationMetrics, RunState
+from jcpl_jax.algorithm.methods import Method
+from jcpl_jax.running import parallel
+from jcpl_jax.running.programs import Trainer
 
 
 class NonFiniteError(Exception):

@@ -3,13 +3,13 @@
 - CPU: XLA's YNNPACK fusions off (`xla_cpu_experimental_ynn_fusion_type` empty). One run's update
   is a chain of small matmuls (batch 256, 256-wide MLPs, an 8-4 encoder); with those fusions, JAX
   0.10.2's default, `python -m jcpl_jax.train --env pendulum` took 171 s twice on the 2-core
-  machine, with these options 152 s and 157 s (alternating pairs, 2026-12-13; PERF_NOTES.md).
+  machine, with these options 152 s and 157 s (alternating pairs).
 - GPU: XLA's defaults. Command buffers around the learning loop (`WHILE`) measured slower on an
-  H100 (PERF_NOTES, fifth session).
+  H100 (docs/performance.md).
 - GPU, by default: the programs that run once (`Trainer`: init and the evaluator) lowered with JAX's
   threefry as one kernel per call (`jax_threefry_gpu_kernel_lowering`), the others with XLA's ops
   (in the learning chunk the kernel added ~24 launches to each update and cut jcpl's update rate
-  24 916 -> 19 626/s). Measured on an H200 (2026-12-20, `experiments/device_runs.sh threefry`):
+  24 916 -> 19 626/s). Measured on an H200 (`tools/device_runs.sh threefry`):
   every bit the same; cold compile of jcpl's programs Pendulum 22.1 -> 16.6 s (init 4.6 -> 1.0,
   evaluator 3.4 -> 1.7), Ant 58.5 -> 48.6 s; JCPL_THREEFRY_KERNEL=off keeps XLA's ops everywhere.
   A lowering option, not an XLA one: it changes the program JAX hands XLA, and only for GPUs.
@@ -61,7 +61,7 @@ def compile_nice() -> int:
     """The nice value the compile threads take (`programs`): JCPL_COMPILE_NICE, 0 (unset) to 19.
 
     For an A/B of the cold grid on a GPU, where env k+1's compiles run while env k trains and
-    MountainCar trained 51.0 s beside Ant's compiles against 32.9 s warm (H100, 2026-12-22): a
+    MountainCar trained 51.0 s beside Ant's compiles against 32.9 s warm on an H100: a
     higher value leaves the host cores to the thread that launches the learning loop's kernels.
     Threads that XLA starts from its own pools keep their priority."""
     value = os.environ.get("JCPL_COMPILE_NICE", "") or "0"
