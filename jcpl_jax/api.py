@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import sys
 from typing import Any, Sequence
 
 import jax
@@ -33,7 +34,7 @@ from jcpl_jax.algorithm.agent import AgentDef, AgentParams
 from jcpl_jax.algorithm.buffer import Transition
 from jcpl_jax.algorithm.methods import Method
 from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import driver, evaluate_runs, guard, restore, run_folder
+from jcpl_jax.running import driver, evaluate_runs, folder_lock, guard, restore, run_folder
 from jcpl_jax.running.programs import Trainer, validate
 from jcpl_jax.running.sweep import SweepResult
 
@@ -45,16 +46,24 @@ def make_trainer(config: RunConfig, methods_: Sequence[str], seeds: Sequence[int
     return trainer, sweep_lib.for_trainer(config, list(methods_), list(seeds), trainer)
 
 
+class RunFolderExists(ValueError):
+    """`train_sweep` was pointed at a folder that holds a run, and asked neither to resume it nor to
+    overwrite it."""
+
+
 def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: Sequence[int] | None = None, *,
-                out: str | None = None, checkpoint_every: int = 0, resume: bool = False, progress: bool = True,
-                stop_on_divergence: bool = False, nonfinite_mode: str = "stop", logger=None) -> SweepResult:
+                out: str | None = None, checkpoint_every: int = 0, resume: bool = False, overwrite: bool = False,
+                progress: bool = True, stop_on_divergence: bool = False, nonfinite_mode: str = "stop",
+                logger=None) -> SweepResult:
     """Trains `methods` (labels; default: the config's) x `seeds` (default: the config's) and, if
     `config.eval_episodes`, evaluates them zero-shot (`result.evaluation`).
 
     out: a run folder to write (and, with `resume`, to continue from its latest checkpoint; a
     folder without a complete checkpoint starts afresh from its saved config). None keeps
-    everything in memory. logger: a sink of per-chunk scalars (`tensorboard.SweepLogger`), or a
-    function that makes one, called once the run folder is ready (so a failed resume writes
+    everything in memory. A folder that holds a run is never written over: without `resume` it
+    raises RunFolderExists, or with `overwrite` the old run is moved aside first (to
+    `<out>.replaced-<time>`). The folder is locked for the whole call (`folder_lock`: one writer).
+    logger: a sink of per-chunk scalars (`tensorboard.SweepLogger`), or a function that makes one, called once the run folder is ready (so a failed resume writes
     nothing); train_sweep closes it. nonfinite_mode: `stop` at a NaN/Inf, or `record` the run and
     train on (`nonfinite`; `result.nonfinite_at`). Raises ValueError for a bad config,
     `guard.Interrupted`, `sweep.NonFiniteError` or `sweep.DivergedError` when training stops early
@@ -64,8 +73,16 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
     seeds = list(range(config.seed, config.seed + config.seeds) if seeds is None else seeds)
     config = dataclasses.replace(config, seeds=len(seeds))
     validate(config)
+    if out is not None and not resume:
+        with folder_lock.held(out):  # FolderBusy while another process writes into it
+            if run_folder.holds_run(out):
+                if not overwrite:
+                    raise RunFolderExists(f"{out} holds a run ({run_folder.describe_status(out)}): continue it "
+                                          f"with --resume {out}, or replace it with --overwrite")
+                aside = run_folder.move_aside(out)
+                print(f"moved the run that was in {out} aside to {aside}", file=sys.stderr)
     trainer, sweep = make_trainer(config, labels, seeds)
-    with _guard() as g:
+    with _guard() as g, (contextlib.nullcontext() if out is None else folder_lock.held(out)):
         return _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence,
                       nonfinite_mode, logger)
 

@@ -15,7 +15,7 @@ from jcpl_jax import api, cli, envs, files
 from jcpl_jax.config import OneLineParser
 from jcpl_jax.measures import interventions as interventions_lib
 from jcpl_jax.measures import report
-from jcpl_jax.running import guard, parallel, restore, run_folder
+from jcpl_jax.running import folder_lock, guard, parallel, restore, run_folder
 from jcpl_jax.running.evaluate_runs import evaluate_random, write_scores
 
 
@@ -81,12 +81,22 @@ def _main(argv: Sequence[str] | None) -> int:
         return 0
     if args.run_dir is None:
         parser.error("give a RUN_DIR to re-evaluate, or --random --env ENV")
+    if not os.path.isdir(args.run_dir):
+        parser.error(f"{args.run_dir} is not a run folder (no such folder)")
+    try:
+        with folder_lock.held(args.run_dir):  # the scores are written into it: one writer at a time
+            return _evaluate_run(args, parser)
+    except folder_lock.FolderBusy as err:
+        return cli.fail(PROG, str(err), cli.EXIT_USAGE)
+
+
+def _evaluate_run(args, parser) -> int:
     try:
         config, _, _ = restore.read_run(args.run_dir)
         if run_folder.get_status(args.run_dir) != "finished":
-            raise ValueError(f"{args.run_dir} has not finished training (status: "
-                             f"{run_folder.describe_status(args.run_dir)}); resume it with: "
-                             f"python -m jcpl_jax.train --resume {args.run_dir}")
+            status = run_folder.describe_status(args.run_dir)
+            then = "" if "resume with" in status else f"; resume it with: python -m jcpl_jax.train --resume {args.run_dir}"
+            raise ValueError(f"{args.run_dir} has not finished training (status: {status}){then}")
         guard.set_phase("evaluation")
         if args.interventions:
             evaluation, held = api.evaluate_interventions(args.run_dir, args.episodes)

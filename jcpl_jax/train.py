@@ -17,7 +17,7 @@ from jcpl_jax import api, cli, files
 from jcpl_jax.config import add_arguments, from_arguments, OneLineParser, RunConfig
 from jcpl_jax.measures import nonfinite
 from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import guard, parallel, restore, run_folder
+from jcpl_jax.running import folder_lock, guard, parallel, restore, run_folder
 from jcpl_jax.running.programs import validate
 
 
@@ -46,6 +46,9 @@ def _parser() -> OneLineParser:
                             "(default: %(default)s)")
     group.add_argument("--resume", default=None, metavar="DIR",
                        help="continue the run in DIR from its latest checkpoint; flags given must match its config")
+    group.add_argument("--overwrite", action="store_true",
+                       help="if the output folder holds a run, move it aside (to <out>.replaced-<time>) and start "
+                            "afresh; without it such a folder is refused")
     group.add_argument("--stop-on-divergence", action="store_true", dest="stop_on_divergence",
                        help="stop (exit status 4, last checkpoint kept) when a run's Q leaves the bound its rewards "
                             "allow; by default diverged runs are flagged in the progress line and summary.json "
@@ -104,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser = _parser()
         ns = parser.parse_args(argv)
         cli.launch(ns, parser)  # before anything asks JAX for its devices
+        if ns.resume is not None and ns.overwrite:
+            parser.error("--resume continues a run and --overwrite replaces it: give one of them")
         config = config_of(parser, ns, argv)
         out = ns.resume or default_out(config)
         if ns.resume is not None and run_folder.get_status(out) == "finished":
@@ -121,12 +126,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(str(err))
         try:
             api.train_sweep(config, [config.method], seeds, out=out, checkpoint_every=ns.checkpoint_every,
-                                     resume=ns.resume is not None, stop_on_divergence=ns.stop_on_divergence,
+                                     resume=ns.resume is not None, overwrite=ns.overwrite,
+                                     stop_on_divergence=ns.stop_on_divergence,
                                      nonfinite_mode=ns.nonfinite,
                                      logger=lambda: cli.make_logger(ns, out, [config.method] * len(seeds), seeds,
                                                                     config))
         except (guard.Interrupted, sweep_lib.NonFiniteError, sweep_lib.DivergedError) as err:
             return cli.stopped(PROG, err, f"resume with: {resume_command(out)}")
+        except (api.RunFolderExists, folder_lock.FolderBusy) as err:
+            return cli.fail(PROG, str(err), cli.EXIT_USAGE)
         except OSError as err:
             return cli.fail(PROG, f"writing results to {out} failed: {err.strerror or err}", cli.EXIT_FAILED)
         except ValueError as err:

@@ -195,5 +195,14 @@ def test_train_resume_of_a_checkpoint_from_an_older_version(capsys, finished_run
               {"learn_iters_done": resumed.learn_iters_done, "labels": sweep.labels, "seeds": sweep.seeds,
                "padding": sweep.padding})
     ckpt.close()
-    line = _expect_failure(capsys, "train", ["--resume", str(run)], "structured differently", untouched=run)
-    assert "older jcpl_jax" in line and len(line) < 600
+    import json
+
+    import jcpl_jax
+
+    saved = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**saved, "jcpl_jax": "0.1.0"}))  # as an older version wrote it
+    line = _expect_failure(capsys, "train", ["--resume", str(run)], "written by jcpl_jax 0.1.0", untouched=run)
+    assert f"this is jcpl_jax {jcpl_jax.__version__}" in line and len(line) < 600
+    (run / "config.json").write_text(json.dumps(saved))  # this version's folder: the state's structure is named
+    line = _expect_failure(capsys, "train", ["--resume", str(run)], "structured differently from this config's",
+                           untouched=run)

@@ -35,7 +35,7 @@ from jcpl_jax import faults, files
 from jcpl_jax.config import RunConfig
 from jcpl_jax.measures import nonfinite, references, report
 from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import driver, evaluate_runs, guard, parallel, restore, run_folder, timeline
+from jcpl_jax.running import driver, evaluate_runs, folder_lock, guard, parallel, restore, run_folder, timeline
 from jcpl_jax.running.programs import Trainer
 
 
@@ -231,7 +231,17 @@ def _forest_jobs(workers: int, envs: int) -> int:
 
 
 def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) -> tuple[list[dict], dict]:
-    """Every env of `configs`, pipelined (see the module docstring); returns (summaries, timings)."""
+    """Every env of `configs`, pipelined (see the module docstring); returns (summaries, timings).
+    The results root is locked for the whole grid (`folder_lock`): a second grid into it is refused
+    with GridError naming the first."""
+    try:
+        with folder_lock.held(s.out):
+            return _run_grid(configs, s, g)
+    except folder_lock.FolderBusy as err:
+        raise GridError(str(err)) from None
+
+
+def _run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) -> tuple[list[dict], dict]:
     timings: dict[str, float] = {}
     jobs = [plan(env, config, s) for env, config in configs.items()]  # GridError before anything runs
     prep = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jcpl-prepare")

@@ -9,7 +9,7 @@ import sys
 import jax
 import numpy as np
 
-from jcpl_jax import files
+from jcpl_jax import __version__, files
 from jcpl_jax.config import RunConfig
 from jcpl_jax.algorithm.loop import RunState
 from jcpl_jax.running import checkpoint as checkpoint_lib
@@ -19,14 +19,27 @@ from jcpl_jax.running.programs import Trainer
 from jcpl_jax.running.sweep import abstract_records, for_trainer, init_inputs, make_sweep, Resumed, specialised, Sweep
 
 
-def restore_error(err: Exception, limit: int = 200) -> str:
+def written_by(run_dir: str) -> str | None:
+    """The jcpl_jax version a run folder's config.json records (None: written before it did)."""
+    try:
+        return files.read_json(os.path.join(run_dir, "config.json")).get("jcpl_jax")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def restore_error(err: Exception, limit: int = 200, run_dir: str | None = None) -> str:
     """One short line for a checkpoint orbax could not restore (its messages can hold the whole
-    state tree); a state of another structure is named as what it most likely is."""
+    state tree); a state of another structure is named as what it is: another version's (both
+    versions named) or, from this version, another config's."""
     first = str(err).splitlines()[0] if str(err) else ""
+    detail = f"{first[:limit]}{' ...' if len(first) > limit else ''}"
     if "Structure mismatch" in first or "not found in metadata" in first:
-        return (f"its state is structured differently from this version's, most likely written by an "
-                f"older jcpl_jax: {first[:limit]}{' ...' if len(first) > limit else ''}")
-    return f"{type(err).__name__}: {first[:limit]}{' ...' if len(first) > limit else ''}"
+        version = None if run_dir is None else written_by(run_dir)
+        if version == __version__:
+            return f"its state is structured differently from this config's (written by this version): {detail}"
+        by = "an older jcpl_jax (one that did not record its version)" if version is None else f"jcpl_jax {version}"
+        return f"its state was written by {by}, and this is jcpl_jax {__version__}: {detail}"
+    return f"{type(err).__name__}: {detail}"
 
 
 def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer,
@@ -48,7 +61,7 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
                                                         abstract_records(trainer, sweep.runs + sweep.padding))
             break
         except Exception as err:  # orbax raises many types for a damaged checkpoint
-            errors.append(f"checkpoint {step} ({restore_error(err)})")
+            errors.append(f"checkpoint {step} ({restore_error(err, run_dir=os.path.dirname(checkpointer.directory))})")
     else:
         raise ValueError(f"no checkpoint in {checkpointer.directory} can be restored: {'; '.join(errors)}")
     for damaged in steps[:len(errors)]:  # newer than the one restored, and unreadable

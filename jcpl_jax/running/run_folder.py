@@ -13,14 +13,27 @@ import time
 
 import numpy as np
 
-from jcpl_jax import files
+from jcpl_jax import __version__, files
 from jcpl_jax.measures import divergence, metrics
 
 
-# ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
+RUN_FILES = ("config.json", "status", "checkpoint", "summary.json", "scores.npz", "curves.npz")
 
 
-# ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
+def holds_run(out: str) -> bool:
+    """Whether `out` holds (part of) a run: finished, failed or interrupted."""
+    return any(os.path.exists(os.path.join(out, f)) for f in RUN_FILES)
+
+
+def move_aside(out: str) -> str:
+    """Renames the run folder `out` to `out.replaced-<time>` (one atomic rename); returns the new name."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    aside = f"{os.path.normpath(out)}.replaced-{stamp}"
+    n = 1
+    while os.path.exists(aside):
+        aside, n = f"{os.path.normpath(out)}.replaced-{stamp}-{n}", n + 1
+    os.rename(out, aside)
+    return aside
 
 
 STATUSES = ("running", "finished", "failed")
@@ -112,7 +125,7 @@ def prepare_run_dir(out: str, config, labels, seeds) -> None:
     files.check_writable(out)
     files.write_json(os.path.join(out, "config.json"),
                {"config": config.to_dict(), "labels": list(labels), "seeds": list(seeds),
-                "jax": jax.__version__, "backend": jax.default_backend()})
+                "jax": jax.__version__, "backend": jax.default_backend(), "jcpl_jax": __version__})
 
 
 def write_training(out: str, config, sweep, result) -> dict:

@@ -1,0 +1,150 @@
+"""No command damages a run folder it was not asked to continue: the same train command twice, other
+flags into a finished run, --overwrite, two writers at once, a dead holder's lock, another host's."""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from jcpl_jax import api, evaluate, reproduce, train
+from jcpl_jax.running import folder_lock, run_folder
+
+ARGS = ["--env", "pendulum", "--steps", "600", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes",
+        "16", "16", "--log-every", "200", "--seeds", "1", "--eval-episodes", "1", "--no-tensorboard"]
+FILES = ("status", "config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz")
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished") / "run"
+    assert train.main(ARGS + ["--out", str(out)]) == 0
+    return out
+
+
+def _copy(src, tmp_path, name="run"):
+    dst = tmp_path / name
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _bytes(folder) -> dict:
+    return {f: (folder / f).read_bytes() for f in FILES}
+
+
+def _one_line_error(capsys) -> str:
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    return err[0]
+
+
+@pytest.mark.parametrize("extra", [[], ["--steps", "800"]], ids=["same flags", "other flags"])
+def test_train_into_a_finished_run_refuses_and_changes_nothing(finished, tmp_path, capsys, extra):
+    run = _copy(finished, tmp_path)
+    before = _bytes(run)
+    capsys.readouterr()
+    assert train.main(ARGS + ["--out", str(run)] + extra) == 2
+    line = _one_line_error(capsys)
+    assert f"{run} holds a run (finished)" in line and f"--resume {run}" in line and "--overwrite" in line
+    assert _bytes(run) == before  # status, config, scores: byte for byte
+    assert sorted(os.listdir(run)) == sorted(os.listdir(finished))
+
+
+def test_the_api_refuses_a_folder_that_holds_a_run(finished, tmp_path):
+    run = _copy(finished, tmp_path)
+    config, _, _ = __import__("jcpl_jax.running.restore", fromlist=["read_run"]).read_run(str(run))
+    with pytest.raises(api.RunFolderExists, match="holds a run"):
+        api.train_sweep(config, out=str(run))
+
+
+def test_overwrite_moves_the_old_run_aside_whole_and_says_so(finished, tmp_path, capsys):
+    run = _copy(finished, tmp_path)
+    before = _bytes(run)
+    capsys.readouterr()
+    assert train.main(ARGS + ["--out", str(run), "--overwrite", "--seed", "3"]) == 0
+    err = capsys.readouterr().err
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.replaced-")]
+    assert len(aside) == 1 and f"moved the run that was in {run} aside to {aside[0]}" in err
+    assert _bytes(aside[0]) == before  # the old run, whole
+    assert run_folder.get_status(str(run)) == "finished"
+    assert json.loads((run / "config.json").read_text())["seeds"] == [3]
+    with pytest.raises(SystemExit) as exit_info:  # a usage error: argparse's exit
+        train.main(ARGS + ["--out", str(run), "--resume", str(run), "--overwrite"])
+    assert exit_info.value.code == 2 and "give one of them" in capsys.readouterr().err
+
+
+def _holder(folder, tmp_path):
+    """A process of its own holding `folder`'s lock until killed."""
+    ready = tmp_path / f"ready-{folder.name}"
+    code = ("import sys, time\nfrom jcpl_jax.running import folder_lock\n"
+            f"with folder_lock.held({str(folder)!r}, 'the test holder'):\n"
+            f"    open({str(ready)!r}, 'w').close()\n    time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 60
+    while not ready.exists():
+        assert proc.poll() is None and time.time() < deadline, "the holder did not take the lock"
+        time.sleep(0.1)
+    return proc
+
+
+def test_a_second_writer_is_refused_naming_the_holder(finished, tmp_path, capsys):
+    run = _copy(finished, tmp_path)
+    (run / "status").write_text("failed: interrupted by SIGTERM at learning\n")  # resumable, were it free
+    before = _bytes(run)
+    proc = _holder(run, tmp_path)
+    try:
+        capsys.readouterr()
+        for command, argv in ((train, ["--resume", str(run)]), (train, ARGS + ["--out", str(run), "--overwrite"]),
+                              (evaluate, [str(run)])):
+            assert command.main(argv) == 2
+            line = _one_line_error(capsys)
+            assert f"is being written by pid {proc.pid} on {socket.gethostname()} (the test holder" in line, line
+        proc.kill()
+        proc.wait()
+        root = tmp_path / "grid"
+        root.mkdir()
+        proc = _holder(root, tmp_path)  # a grid into a results root another process writes
+        assert reproduce.main(["--envs", "pendulum", "--out", str(root), "--steps", "600", "--learning-starts", "200",
+                               "--seeds", "1"]) == 2
+        assert f"is being written by pid {proc.pid}" in _one_line_error(capsys)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert _bytes(run) == before
+
+
+def test_a_dead_holders_lock_is_taken_over_and_the_takeover_said(tmp_path, capsys):
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = {"pid": int(gone.stdout), "host": socket.gethostname(), "command": "python -m jcpl_jax.train ...",
+            "since": "2026-01-01T00:00:00+0000"}
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / folder_lock.LOCK).write_text(json.dumps(dead))
+    with folder_lock.held(str(folder), "the new holder"):
+        assert json.loads((folder / folder_lock.LOCK).read_text())["pid"] == os.getpid()
+    assert f"took over the lock of {folder} from pid {dead['pid']}" in capsys.readouterr().err
+    assert (folder / folder_lock.LOCK).read_text() == ""  # released cleanly: nothing to take over next time
+    with folder_lock.held(str(folder)):
+        pass
+    assert "took over" not in capsys.readouterr().err
+
+
+def test_another_hosts_lock_holds_while_its_heartbeat_is_fresh(tmp_path, capsys):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    remote = {"pid": 4242, "host": "elsewhere", "command": "python -m jcpl_jax.train ...", "since": "now"}
+    (folder / folder_lock.LOCK).write_text(json.dumps(remote))
+    run_folder.set_status(str(folder), "running", heartbeat={"host": "elsewhere", "pid": 4242,
+                                                              "heartbeat": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    with pytest.raises(folder_lock.FolderBusy, match="pid 4242 on elsewhere"):
+        with folder_lock.held(str(folder)):
+            pass
+    run_folder.set_status(str(folder), "running", heartbeat={"host": "elsewhere", "pid": 4242,
+                                                              "heartbeat": "2020-01-01T00:00:00+0000"})
+    with folder_lock.held(str(folder)):  # its heartbeat is stale: taken over
+        pass
+    assert "took over the lock" in capsys.readouterr().err
