@@ -42,7 +42,7 @@ from flax import struct
 from jcpl_jax.config import EncoderConfig, SACConfig
 from jcpl_jax.algorithm import networks
 from jcpl_jax.algorithm.buffer import Transition
-from jcpl_jax.algorithm.methods import gate, is_off, Method
+from jcpl_jax.algorithm.methods import choose, gate, is_off, Method, select
 
 
 @struct.dataclass
@@ -220,11 +220,8 @@ def make_losses(agent: AgentDef) -> Losses:
         loss's latent), as a specialised program does (see `make_update`)."""
         if latent is None:
             fresh = agent.latent_for(encoder_params, lists, valid, method)
-            flag = method.actor_trains_encoder
-            if shared is not None and not isinstance(flag, float):
-                latent = flag * fresh + (1.0 - flag) * jax.lax.stop_gradient(shared)
-            else:
-                latent = gate(fresh, flag)
+            constant = jax.lax.stop_gradient(fresh if shared is None else shared)
+            latent = select(method.actor_trains_encoder, fresh, constant)
         s = agent.augment(batch.obs, batch.context, latent, method)
         action, logp = agent.policy(actor_params, s, key)
         # the critic's copy of the latent passes the actor loss's gradient only where the method says
@@ -266,11 +263,7 @@ def _gated_step(opts, name, flag, opt_state: AgentOptState, params, grads):
     """An optimiser step that happens only where `flag` is 1 (skipped if statically 0)."""
     if is_off(flag):
         return params, opt_state
-    new_params, new_opt = _step(opts, name, opt_state, params, grads)
-    if isinstance(flag, float):
-        return new_params, new_opt
-    keep = lambda new, old: jnp.where(flag > 0, new, old)
-    return jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_opt, opt_state)
+    return choose(flag, _step(opts, name, opt_state, params, grads), (params, opt_state))
 
 
 def make_identify(agent: AgentDef) -> Callable:

@@ -147,16 +147,37 @@ def specialise(method: Method) -> Method:
     return jax.tree.map(float, method)
 
 
+# ---- flags, static or traced: the one place that tells them apart -----------------------------
+# A flag is a Python float in a specialised method (known when tracing: what it turns off is not
+# computed) and a () float32 array in a traced one (one program for every method). The three
+# operations below give both the same values; nothing else in the package looks at a flag's type.
+
+def _static(flag) -> float | None:
+    return flag if isinstance(flag, float) else None
+
+
 def is_off(flag) -> bool:
     """True when `flag` is statically 0 (a specialised method), so its work can be skipped."""
-    return isinstance(flag, float) and flag == 0.0
+    return _static(flag) == 0.0
+
+
+def select(flag, on: jax.Array, off: jax.Array) -> jax.Array:
+    """`on` where `flag` is 1, `off` where it is 0, as arithmetic: flag * on + (1 - flag) * off
+    (exact for flag in {0, 1}; the gradient reaches each side only where its weight is 1)."""
+    static = _static(flag)
+    if static is not None:
+        return on if static else off
+    return flag * on + (1.0 - flag) * off
+
+
+def choose(flag, on, off):
+    """The pytree `on` where `flag` is 1, else `off` (a select, for optimiser states and parameters)."""
+    static = _static(flag)
+    if static is not None:
+        return on if static else off
+    return jax.tree.map(lambda a, b: jnp.where(flag > 0, a, b), on, off)
 
 
 def gate(x: jax.Array, flag) -> jax.Array:
-    """`x` in value; its gradient is passed through only where `flag` is 1.
-
-    flag * x + (1 - flag) * stop_gradient(x) equals x exactly for flag in {0, 1}.
-    """
-    if isinstance(flag, float):
-        return x if flag else jax.lax.stop_gradient(x)
-    return flag * x + (1.0 - flag) * jax.lax.stop_gradient(x)
+    """`x` in value; its gradient is passed through only where `flag` is 1."""
+    return select(flag, x, jax.lax.stop_gradient(x))
