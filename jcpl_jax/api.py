@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jcpl_jax import files
 from jcpl_jax.config import RunConfig
 from jcpl_jax.algorithm import evaluation, methods
 from jcpl_jax.algorithm.agent import AgentDef, AgentParams
@@ -123,6 +124,7 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
         if logger is not None:
             logger.close()
     if out is not None:
+        files.write_manifest(out)  # last: the checksums its readers verify
         g.finish(out)
     return result
 

@@ -107,9 +107,11 @@ def _evaluate_run(args, parser) -> int:
     guard.set_phase("writing files")
     labels, seeds = restore.read_run(args.run_dir)[1:]
     try:
+        files.drop_manifest(args.run_dir)
         write_scores(args.run_dir, config.env, evaluation, labels, seeds, args.episodes, config.steps,
                      config.ant_mass, interventions=held)
         measured = report.run_interventions(args.run_dir) if held is not None and parallel.is_writer() else None
+        files.write_manifest(args.run_dir)
     except OSError as err:
         parser.exit(1, f"{parser.prog}: error: cannot write scores into {args.run_dir}: {err.strerror or err}\n")
     if parallel.is_writer():

@@ -1,5 +1,6 @@
-"""Files on disk, each written atomically (a temporary name, then a rename), and the critical
-sections a stopping command waits for: the ground floor every wing that writes files stands on.
+"""Files on disk, each written atomically (a temporary name, then a rename), the critical sections
+a stopping command waits for, and each folder's manifest of checksums that its readers verify:
+the ground floor every wing that writes or reads results stands on.
 
 `disable_writes` makes every writer a no-op (the processes of a multi-host job other than process 0).
 """
@@ -135,3 +136,57 @@ def check_writable(folder: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=".write-test-", dir=folder)
     os.close(fd)
     os.unlink(tmp)
+
+
+# ---- the manifest: every results file's checksum, written last -----------------------------------
+
+MANIFEST = "manifest.json"
+CHECKED = ("config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz", "tables.md",
+           os.path.join("references", "random.npz"), os.path.join("references", "default.npz"))
+
+
+class DamagedFile(ValueError):
+    """A results file whose bytes are not those its folder's manifest recorded."""
+
+
+def _sha256(path: str) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def drop_manifest(out: str) -> None:
+    """Before a command rewrites results files: a folder mid-rewrite has no manifest (not a stale one)."""
+    if writes_enabled() and os.path.exists(os.path.join(out, MANIFEST)):
+        os.unlink(os.path.join(out, MANIFEST))
+
+
+def write_manifest(out: str) -> dict:
+    """<out>/manifest.json: the sha256 of every results file the folder holds (CHECKED), written
+    atomically after them; returns it."""
+    held = {name: _sha256(os.path.join(out, name)) for name in CHECKED if os.path.isfile(os.path.join(out, name))}
+    manifest = {"algorithm": "sha256", "files": held}
+    write_json(os.path.join(out, MANIFEST), manifest)
+    return manifest
+
+
+def verify(out: str) -> None:
+    """Raises DamagedFile naming the first results file of `out` that is missing or whose bytes
+    differ from the manifest's record (a folder without a manifest, older or mid-rewrite, passes)."""
+    path = os.path.join(out, MANIFEST)
+    if not os.path.exists(path):
+        return
+    try:
+        recorded = read_json(path)["files"]
+    except (ValueError, KeyError, TypeError):
+        raise DamagedFile(f"{path} is damaged: it is not the manifest this package writes") from None
+    for name, digest in recorded.items():
+        where = os.path.join(out, name)
+        if not os.path.isfile(where):
+            raise DamagedFile(f"{where} is missing: {MANIFEST} records it")
+        if _sha256(where) != digest:
+            raise DamagedFile(f"{where} is damaged: its bytes are not those {MANIFEST} recorded when it was written")

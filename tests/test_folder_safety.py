@@ -148,3 +148,50 @@ def test_another_hosts_lock_holds_while_its_heartbeat_is_fresh(tmp_path, capsys)
     with folder_lock.held(str(folder)):  # its heartbeat is stale: taken over
         pass
     assert "took over the lock" in capsys.readouterr().err
+
+
+def _flip(path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_a_finished_run_carries_a_manifest_of_its_results_files(finished):
+    manifest = json.loads((finished / "manifest.json").read_text())
+    assert set(manifest["files"]) == {"config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz"}
+
+
+@pytest.mark.parametrize("name", ["config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz"])
+@pytest.mark.parametrize("damage", ["flipped", "truncated"])
+def test_every_reader_names_a_damaged_results_file_and_changes_nothing(finished, tmp_path, capsys, name, damage):
+    run = _copy(finished, tmp_path)
+    path = run / name
+    _flip(path) if damage == "flipped" else path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 3])
+    before = {f: (run / f).read_bytes() for f in FILES}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main([str(run)])
+    assert exit_info.value.code == 2
+    line = _one_line_error(capsys)
+    assert f"{path} is damaged" in line, line
+    with pytest.raises(ValueError, match=f"{path} is damaged"):
+        api.load_policy(str(run))
+    assert {f: (run / f).read_bytes() for f in FILES} == before and sorted(os.listdir(run)) == sorted(os.listdir(finished))
+
+
+def test_a_damaged_checkpoint_is_refused_by_readers_and_nothing_older_is_evaluated(finished, tmp_path, capsys):
+    run = _copy(finished, tmp_path)
+    newest = max((run / "checkpoint").iterdir(), key=lambda p: int(p.name) if p.name.isdigit() else -1)
+    for f in newest.rglob("*"):
+        if f.is_file() and f.stat().st_size > 64:
+            _flip(f)
+    steps = sorted(os.listdir(run / "checkpoint"))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main([str(run)])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"the newest checkpoint of {run / 'checkpoint'} is damaged: checkpoint {newest.name}" in line, line
+    assert sorted(os.listdir(run / "checkpoint")) == steps  # nothing deleted
+    with pytest.raises(ValueError, match="an older one is not evaluated in its place"):
+        api.load_policy(str(run))

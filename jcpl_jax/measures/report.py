@@ -35,6 +35,8 @@ def load_env(env_dir: str) -> dict:
     """The sweep's scores, latents and curves, grouped by method label; the runs that went
     non-finite in training (`nonfinite`) left out, and named in `nonfinite` (label -> seeds)."""
     train_dir = os.path.join(env_dir, "train")
+    files.verify(train_dir)  # DamagedFile naming a results file whose bytes changed since written
+    files.verify(env_dir)
     with np.load(os.path.join(train_dir, "scores.npz")) as f:
         scores = {k: f[k] for k in f.files}
         ant_mass = references.ant_mass(f)
@@ -167,6 +169,7 @@ def env_report(env_dir: str, reps: int = 2000, figures: bool = True,
 def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float, latent_protocol: str,
                 pool) -> dict:
     d = load_env(env_dir)
+    files.drop_manifest(env_dir)  # rewritten below; its workers read the folder meanwhile
     env, contexts, interp = d["env"], d["contexts"], d["interpolation"].astype(bool)
     rand, default = _references(d, env_dir)
     subsets = metrics.subset_masks(interp)
@@ -207,6 +210,7 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
     if figures:
         summary["figures"] = make_figures(env_dir, d=d, summary=summary, pool=pool)
         files.write_json(os.path.join(env_dir, "summary.json"), summary)
+    files.write_manifest(env_dir)
     return summary
 
 

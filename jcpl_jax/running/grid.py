@@ -179,6 +179,7 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
         _settle(checkpointer)
         g.finish(job.train_dir, "failed", sweep_lib.failure_reason(err))
         raise
+    files.write_manifest(job.train_dir)
     g.finish(job.train_dir)
 
 
@@ -204,7 +205,7 @@ def measures(env_dir: str, reps: int, latent_protocol: str, jobs: int = 1) -> tu
     references.save(env_dir, "default", os.path.join(train_dir, "scores.npz"), rows=is_default)
     if not os.path.exists(references.path(env_dir, "random")):
         raise GridError(f"{env_dir} has no random reference: run again with --force")
-    summary = report.env_report(env_dir, reps=reps, latent_protocol=latent_protocol, jobs=jobs)
+    summary = report.env_report(env_dir, reps=reps, latent_protocol=latent_protocol, jobs=jobs)  # with its manifest
     return summary, time.perf_counter() - t0
 
 

@@ -71,6 +71,7 @@ def pool_env(groups: list[str], out: str, env: str) -> str:
                       "diverged": [r for s in summaries for r in s.get("diverged", [])],
                       "nonfinite": [r for s in summaries for r in s.get("nonfinite", [])]})
     run_folder.set_status(train, "finished")
+    files.write_manifest(train)
     return env_dir
 
 

@@ -43,10 +43,15 @@ def restore_error(err: Exception, limit: int = 200, run_dir: str | None = None) 
 
 
 def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointer,
-                       step: int | None = None) -> Resumed:
-    """The newest readable checkpoint of `sweep` (falling back to the one before if the newest is
-    damaged), or checkpoint `step` (learning iterations done); raises ValueError if none can be read."""
+                       step: int | None = None, fall_back: bool = True) -> Resumed:
+    """The newest readable checkpoint of `sweep`, or checkpoint `step` (learning iterations done);
+    raises ValueError if none can be read. `fall_back` (a resume): a damaged newest checkpoint is
+    deleted, with a warning that says how much training the one before repeats; without it (a
+    reader: evaluate, render, load_policy) a damaged newest checkpoint is refused by name and
+    nothing is deleted, so that an older state is never evaluated in its place."""
     steps = sorted(checkpointer.all_steps(), reverse=True)
+    if not fall_back:
+        steps = steps[:1]
     if step is not None:
         if step not in steps:
             raise ValueError(f"{checkpointer.directory} holds no checkpoint {step} (it holds {sorted(steps)})")
@@ -63,11 +68,16 @@ def restore_checkpoint(trainer: Trainer, sweep: Sweep, checkpointer: Checkpointe
         except Exception as err:  # orbax raises many types for a damaged checkpoint
             errors.append(f"checkpoint {step} ({restore_error(err, run_dir=os.path.dirname(checkpointer.directory))})")
     else:
+        if not fall_back and errors:
+            raise ValueError(f"the newest checkpoint of {checkpointer.directory} is damaged: {errors[0]}; an older "
+                             f"one is not evaluated in its place")
         raise ValueError(f"no checkpoint in {checkpointer.directory} can be restored: {'; '.join(errors)}")
     for damaged in steps[:len(errors)]:  # newer than the one restored, and unreadable
         checkpointer.delete(damaged)
     if errors:
-        print(f"warning: {errors[0]} is damaged and was deleted; resuming from checkpoint {step}", file=sys.stderr)
+        repeated = (steps[0] - step) * trainer.budget.num_envs
+        print(f"warning: {errors[0]} is damaged and was deleted; resuming from checkpoint {step}, which repeats "
+              f"{repeated} env steps of training", file=sys.stderr)
     if meta.get("labels") != sweep.labels or meta.get("seeds") != sweep.seeds:
         raise ValueError(f"the checkpoint in {checkpointer.directory} holds other runs "
                          f"({meta.get('labels')}, seeds {meta.get('seeds')})")
@@ -86,6 +96,7 @@ def open_run_folder(trainer: Trainer, sweep: Sweep, config: RunConfig, out: str,
     if not resume:
         run_folder.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
         return Checkpointer(ckpt_dir), None
+    files.drop_manifest(out)  # its files are about to be rewritten
     if files.writes_enabled():  # process 0 of a job of several
         files.remove_temporaries(out)
         removed = checkpoint_lib.remove_incomplete(ckpt_dir)
@@ -103,6 +114,7 @@ def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
+    files.verify(run_dir)  # DamagedFile (a ValueError) naming a results file whose bytes changed
     try:
         saved = files.read_json(path)
         return RunConfig.from_dict(saved["config"]), saved["labels"], saved["seeds"]
@@ -125,4 +137,4 @@ def restore_state(trainer: Trainer, sweep: Sweep, run_dir: str) -> RunState:
     ckpt_dir = os.path.join(run_dir, "checkpoint")
     if not os.path.isdir(ckpt_dir):
         raise FileNotFoundError(f"{run_dir} has no checkpoint (train it first)")
-    return restore_checkpoint(trainer, sweep, Checkpointer(ckpt_dir)).state
+    return restore_checkpoint(trainer, sweep, Checkpointer(ckpt_dir), fall_back=False).state
