@@ -160,7 +160,7 @@ def test_each_table_and_figure_of_the_paper_script_runs_from_disk(grid, name, ca
     if name.startswith("table"):
         assert out.startswith("**Table") and "| pendulum |" in out
     elif name in ("claims", "interventions"):
-        assert "| pendulum |" in out and ("**reproduced**" in out or "**inconclusive**" in out or
+        assert ("| pendulum: " if name == "claims" else "| pendulum |") in out and ("**reproduced**" in out or "**inconclusive**" in out or
                                           "**contradicted**" in out or name == "interventions")
     elif name == "velocity":  # Ant's figure: test_ant_draws_its_forward_velocity_per_mass_...
         assert out == "" and "pendulum: no velocity figure" in err

@@ -225,7 +225,7 @@ def test_cli_writes_a_run_folder(tmp_path):
     argv = ["--steps", "500", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
             "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "0"]
     assert train.main(argv) == 0
-    assert sorted(os.listdir(out)) == [".lock", "checkpoint", "config.json", "curves.npz", "status", "summary.json",
+    assert sorted(os.listdir(out)) == [".lock", "checkpoint", "config.json", "curves.npz", "manifest.json", "status", "summary.json",
                                        "tensorboard"]
     assert (out / "status").read_text().splitlines()[0] == "finished"
     config = json.load(open(out / "config.json"))

@@ -29,8 +29,8 @@ from jcpl_jax.measures import divergence, nonfinite
 from jcpl_jax.running import guard, parallel, timeline
 from jcpl_jax.running.checkpoint import Checkpointer
 from jcpl_jax.running.programs import Trainer
-from jcpl_jax.running.sweep import (DivergedError, NonFiniteError, Resumed, Sweep, SweepResult, abstract_records, 
-                            init_inputs)
+from jcpl_jax.running.sweep import (abstract_records, DivergedError, init_inputs, NonFiniteError, Records, Resumed, Sweep,
+                                    SweepResult)
 
 
 class Progress:
@@ -144,96 +144,137 @@ def run_sweep(trainer: Trainer, sweep: Sweep, progress: bool = True, checkpointe
     if nonfinite_mode not in nonfinite.MODES:
         raise ValueError(f"nonfinite_mode must be one of {', '.join(nonfinite.MODES)}, got {nonfinite_mode!r}")
     b = trainer.budget
-    bar = Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs,
-                   progress and parallel.is_writer())  # one progress line per job, process 0's
-    timings = {"checkpoint": 0.0}
-    every = math.ceil(checkpoint_every / b.num_envs) if checkpoint_every > 0 else 0
-
-    def save(done: int, state, records, wait: bool = True):
-        """wait=False: the write goes on behind the next learning chunk (`Checkpointer.save`)."""
-        if checkpointer is not None:
-            t0 = time.perf_counter()
-            checkpointer.save(done, state, records, {"learn_iters_done": done, "labels": sweep.labels,
-                                                     "seeds": sweep.seeds, "padding": sweep.padding}, wait=wait)
-            timings["checkpoint"] += time.perf_counter() - t0
-
-    def train(g: guard.RunGuard) -> SweepResult:
-        inputs = init_inputs(trainer, sweep)
-        programs = trainer.start_compiling(inputs, eval_episodes, eval_rows)
-        if start is not None:
-            state, records, done = start.state, start.records, start.learn_iters_done
-        else:
-            records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype),
-                                   abstract_records(trainer, sweep.runs + sweep.padding))
-            t0 = time.perf_counter()
-            g.set_phase("compilation")
-            faults.point("compile")
-            init, warm = programs["init"].result(), programs["warmup"].result()
-            timings["compile_warmup"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            g.set_phase("warm-up")
-            state = init(*inputs)
-            faults.point("warmup")
-            state, (m, identification_loss) = warm(state)
-            _store(records.iterations, trainer.runs.host(m), 0, b.warmup_iters)
-            records.identification_loss[:] = trainer.runs.host(identification_loss)
-            timings["warmup"] = time.perf_counter() - t0
-            done = 0
-            save(0, state, records, wait=False)
-        # runs recorded as non-finite so far (record mode): a resumed sweep finds them in its records;
-        # a fresh one names them after its first learning chunk (checked as in the stop mode)
-        recorded = set() if start is None else set(np.flatnonzero(nonfinite.first_nonfinite(
-            records.iterations, b.warmup_iters + done, b.num_envs)[:sweep.runs] >= 0).tolist())
-        bar.show((b.warmup_iters + done) * b.num_envs, _recent_return(records.iterations, b.warmup_iters + done), 0.0)
-
-        t0 = time.perf_counter()
-        g.set_phase("compilation")
-        learn = programs["learn_chunk"].result()
-        timings["compile_learn"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        with g.polling("learning"):
-            for first in range(done, b.learn_iters, b.chunk_iters):
-                faults.point("chunk")
-                n = min(b.chunk_iters, b.learn_iters - first)
-                t_chunk = time.perf_counter()
-                state, m = learn(state, jnp.int32(first), jnp.int32(n))
-                m = trainer.runs.host(m)
-                timeline.add(f"{trainer.config.env}: learning chunk", t_chunk, time.perf_counter(), env_steps=n * b.num_envs)
-                at = b.warmup_iters + first
-                _store(records.iterations, m, at, n)
-                steps = (at + n) * b.num_envs
-                # before saving: in the stop mode the last checkpoint stays a good one
-                recorded |= set(check_finite(sweep, trainer.runs.host(_finite_params(state.agent.params)), m, n,
-                                             steps, recorded if nonfinite_mode == "record" else None))
-                flagged = diverged_at(trainer, records.iterations, at + n)[:sweep.runs]
-                if stop_on_divergence and (flagged >= 0).any():
-                    which = "; ".join(f"{sweep.run_name(int(r))} at env step {flagged[r]}"
-                                      for r in np.flatnonzero(flagged >= 0))
-                    raise DivergedError(f"Q left the bound its rewards allow in {(flagged >= 0).sum()} of "
-                                        f"{sweep.runs} runs: {which}")
-                finished = first + n == b.learn_iters
-                if finished or g.received or (every and (first + n) // every > first // every):
-                    save(first + n, state, records, wait=(finished and wait_for_last) or bool(g.received))
-                bar.show(steps, _recent_return(records.iterations, at + n), metrics_lib.finite_mean(np.asarray(m.update.critic_loss)[:, :n]),
-                         final=finished, diverged=int((flagged >= 0).sum()), nonfinite=len(recorded))
-                if logger is not None:
-                    logger.chunk(steps, jax.tree.map(lambda x: x[:sweep.runs], m), n, bar.rate)
-                if g.received and not finished:
-                    raise guard.Interrupted(g.received, "learning", steps)
-        timings["learn"] = time.perf_counter() - t0
-        real = jax.tree.map(lambda r: r[:sweep.runs], records)  # padded runs dropped
-        bad_at = nonfinite.first_nonfinite(real.iterations, b.iterations, b.num_envs)
-        bad_at[[r for r in recorded if bad_at[r] < 0]] = b.env_steps  # only the final parameters went bad
-        return SweepResult(state, real.iterations, real.identification_loss,
-                           diverged_at(trainer, real.iterations, b.iterations), bad_at, b, timings,
-                           list(sweep.labels), list(sweep.seeds), trainer=trainer, sweep=sweep)
-
+    run = _Run(trainer, sweep, checkpointer, nonfinite_mode, stop_on_divergence, wait_for_last, logger,
+               every=math.ceil(checkpoint_every / b.num_envs) if checkpoint_every > 0 else 0,
+               bar=Progress(f"{trainer.config.env} {'+'.join(dict.fromkeys(sweep.labels))}", b.env_steps, sweep.runs,
+                            progress and parallel.is_writer()))  # one progress line per job, process 0's
     g = guard.active()
     with contextlib.nullcontext(g) if g is not None else guard.RunGuard(hard_exit=False) as g:
         try:
-            return train(g)
+            inputs = init_inputs(trainer, sweep)
+            programs = trainer.start_compiling(inputs, eval_episodes, eval_rows)
+            _begin(run, programs, inputs, start, g)
+            _learn(run, programs, g)
+            return _result(run)
         except BaseException:
             if checkpointer is not None:  # the last periodic checkpoint, still being written, is a good one
                 with contextlib.suppress(Exception):
                     checkpointer.wait()
             raise
+
+
+@dataclasses.dataclass
+class _Run:
+    """What `run_sweep` carries from one piece to the next: the sweep's programs and options, and
+    where it stands (`state` on the device, `records` on the host, learning iterations `done`)."""
+
+    trainer: Trainer
+    sweep: Sweep
+    checkpointer: Checkpointer | None
+    nonfinite_mode: str
+    stop_on_divergence: bool
+    wait_for_last: bool
+    logger: object
+    every: int  # learning iterations between periodic checkpoints (0: none)
+    bar: Progress
+    state: object = None  # RunState of every run (padding included)
+    records: Records | None = None
+    done: int = 0
+    recorded: set = dataclasses.field(default_factory=set)  # runs the `record` mode holds as non-finite
+    timings: dict = dataclasses.field(default_factory=lambda: {"checkpoint": 0.0})
+
+
+def _save(run: _Run, done: int, wait: bool = True) -> None:
+    """A checkpoint at `done` learning iterations; wait=False: written behind the next learning
+    chunk (`Checkpointer.save`)."""
+    if run.checkpointer is None:
+        return
+    t0 = time.perf_counter()
+    sweep = run.sweep
+    run.checkpointer.save(done, run.state, run.records, {"learn_iters_done": done, "labels": sweep.labels,
+                                                         "seeds": sweep.seeds, "padding": sweep.padding}, wait=wait)
+    run.timings["checkpoint"] += time.perf_counter() - t0
+
+
+def _begin(run: _Run, programs: dict, inputs, start: Resumed | None, g: guard.RunGuard) -> None:
+    """Where training starts: the checkpoint `start`, or init and the warm-up (checkpointed)."""
+    trainer, b = run.trainer, run.trainer.budget
+    if start is not None:
+        run.state, run.records, run.done = start.state, start.records, start.learn_iters_done
+    else:
+        run.records = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype),
+                                   abstract_records(trainer, run.sweep.runs + run.sweep.padding))
+        t0 = time.perf_counter()
+        g.set_phase("compilation")
+        faults.point("compile")
+        init, warm = programs["init"].result(), programs["warmup"].result()
+        run.timings["compile_warmup"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        g.set_phase("warm-up")
+        run.state = init(*inputs)
+        faults.point("warmup")
+        run.state, (m, identification_loss) = warm(run.state)
+        _store(run.records.iterations, trainer.runs.host(m), 0, b.warmup_iters)
+        run.records.identification_loss[:] = trainer.runs.host(identification_loss)
+        run.timings["warmup"] = time.perf_counter() - t0
+        _save(run, 0, wait=False)
+    # runs recorded as non-finite so far (record mode): a resumed sweep finds them in its records;
+    # a fresh one names them after its first learning chunk (checked as in the stop mode)
+    if start is not None:
+        run.recorded = set(np.flatnonzero(nonfinite.first_nonfinite(
+            run.records.iterations, b.warmup_iters + run.done, b.num_envs)[:run.sweep.runs] >= 0).tolist())
+    upto = b.warmup_iters + run.done
+    run.bar.show(upto * b.num_envs, _recent_return(run.records.iterations, upto), 0.0)
+
+
+def _learn(run: _Run, programs: dict, g: guard.RunGuard) -> None:
+    """The learning iterations left, chunk by chunk: each chunk's records checked (non-finite,
+    divergence), checkpointed where due or asked for by a signal, shown and logged."""
+    trainer, sweep, b = run.trainer, run.sweep, run.trainer.budget
+    t0 = time.perf_counter()
+    g.set_phase("compilation")
+    learn = programs["learn_chunk"].result()
+    run.timings["compile_learn"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with g.polling("learning"):
+        for first in range(run.done, b.learn_iters, b.chunk_iters):
+            faults.point("chunk")
+            n = min(b.chunk_iters, b.learn_iters - first)
+            t_chunk = time.perf_counter()
+            run.state, m = learn(run.state, jnp.int32(first), jnp.int32(n))
+            m = trainer.runs.host(m)
+            timeline.add(f"{trainer.config.env}: learning chunk", t_chunk, time.perf_counter(), env_steps=n * b.num_envs)
+            at = b.warmup_iters + first
+            _store(run.records.iterations, m, at, n)
+            steps = (at + n) * b.num_envs
+            # before saving: in the stop mode the last checkpoint stays a good one
+            run.recorded |= set(check_finite(sweep, trainer.runs.host(_finite_params(run.state.agent.params)), m, n,
+                                             steps, run.recorded if run.nonfinite_mode == "record" else None))
+            flagged = diverged_at(trainer, run.records.iterations, at + n)[:sweep.runs]
+            if run.stop_on_divergence and (flagged >= 0).any():
+                which = "; ".join(f"{sweep.run_name(int(r))} at env step {flagged[r]}"
+                                  for r in np.flatnonzero(flagged >= 0))
+                raise DivergedError(f"Q left the bound its rewards allow in {(flagged >= 0).sum()} of "
+                                    f"{sweep.runs} runs: {which}")
+            finished = first + n == b.learn_iters
+            if finished or g.received or (run.every and (first + n) // run.every > first // run.every):
+                _save(run, first + n, wait=(finished and run.wait_for_last) or bool(g.received))
+            run.bar.show(steps, _recent_return(run.records.iterations, at + n),
+                         metrics_lib.finite_mean(np.asarray(m.update.critic_loss)[:, :n]),
+                         final=finished, diverged=int((flagged >= 0).sum()), nonfinite=len(run.recorded))
+            if run.logger is not None:
+                run.logger.chunk(steps, jax.tree.map(lambda x: x[:sweep.runs], m), n, run.bar.rate)
+            if g.received and not finished:
+                raise guard.Interrupted(g.received, "learning", steps)
+    run.timings["learn"] = time.perf_counter() - t0
+
+
+def _result(run: _Run) -> SweepResult:
+    """The finished sweep's result: its real runs' records (padding dropped) and flags."""
+    trainer, sweep, b = run.trainer, run.sweep, run.trainer.budget
+    real = jax.tree.map(lambda r: r[:sweep.runs], run.records)
+    bad_at = nonfinite.first_nonfinite(real.iterations, b.iterations, b.num_envs)
+    bad_at[[r for r in run.recorded if bad_at[r] < 0]] = b.env_steps  # only the final parameters went bad
+    return SweepResult(run.state, real.iterations, real.identification_loss,
+                       diverged_at(trainer, real.iterations, b.iterations), bad_at, b, run.timings,
+                       list(sweep.labels), list(sweep.seeds), trainer=trainer, sweep=sweep)
