@@ -9,7 +9,7 @@ The names below are imported on first use (JAX and flax load only when something
 
 import importlib
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 _EXPORTS = {
     "train_sweep": "jcpl_jax.api", "load_policy": "jcpl_jax.api", "evaluate_sweep": "jcpl_jax.api",

@@ -174,9 +174,10 @@ def write_manifest(out: str) -> dict:
     return manifest
 
 
-def verify(out: str) -> None:
-    """Raises DamagedFile naming the first results file of `out` that is missing or whose bytes
-    differ from the manifest's record (a folder without a manifest, older or mid-rewrite, passes)."""
+def verify(out: str, names=None) -> None:
+    """Raises DamagedFile naming the first results file of `out` (of `names`, the files the caller
+    reads; default all) that is missing or whose bytes differ from the manifest's record (a
+    folder without a manifest, older or mid-rewrite, passes)."""
     path = os.path.join(out, MANIFEST)
     if not os.path.exists(path):
         return
@@ -185,6 +186,8 @@ def verify(out: str) -> None:
     except (ValueError, KeyError, TypeError):
         raise DamagedFile(f"{path} is damaged: it is not the manifest this package writes") from None
     for name, digest in recorded.items():
+        if names is not None and name not in names:
+            continue
         where = os.path.join(out, name)
         if not os.path.isfile(where):
             raise DamagedFile(f"{where} is missing: {MANIFEST} records it")

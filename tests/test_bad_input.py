@@ -24,8 +24,10 @@ MAINS = {"train": train.main, "evaluate": evaluate.main, "reproduce": _reproduce
 
 
 def _snapshot(folder):
+    """Every results file's modification time (the writers' lock, `.lock`, is no result: each
+    command that checks a folder takes it)."""
     return {os.path.join(d, f): os.stat(os.path.join(d, f)).st_mtime_ns
-            for d, _, files in os.walk(folder) for f in files}
+            for d, _, files in os.walk(folder) for f in files if f != ".lock"}
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +111,8 @@ def test_a_bad_compile_nice_is_named_before_anything_runs(capsys, monkeypatch, t
 def test_train_resume_of_a_corrupt_config(capsys, finished_run, tmp_path):
     run = _copy(finished_run, tmp_path, "corrupt-config")
     (run / "config.json").write_text("{not json")
+    _expect_failure(capsys, "train", ["--resume", str(run)], "config.json is damaged", untouched=run)
+    (run / "manifest.json").unlink()  # a folder without checksums (an older version's): the parse says it
     _expect_failure(capsys, "train", ["--resume", str(run)], "config.json is corrupt", untouched=run)
 
 
@@ -146,12 +150,14 @@ def test_evaluate_rejects(capsys, argv, fragment):
 def test_evaluate_corrupt_run_folders(capsys, finished_run, tmp_path):
     run = _copy(finished_run, tmp_path, "bad-config")
     (run / "config.json").write_text("[]")
+    _expect_failure(capsys, "evaluate", [str(run)], "config.json is damaged", untouched=run)
+    (run / "manifest.json").unlink()
     _expect_failure(capsys, "evaluate", [str(run)], "config.json is corrupt", untouched=run)
     run = _copy(finished_run, tmp_path, "bad-checkpoint")
     for f in (run / "checkpoint").rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
-    _expect_failure(capsys, "evaluate", [str(run)], "can be restored", untouched=run)
+    _expect_failure(capsys, "evaluate", [str(run)], "an older one is not evaluated in its place", untouched=run)
     run = _copy(finished_run, tmp_path, "unfinished")
     (run / "status").write_text("running\n")
     _expect_failure(capsys, "evaluate", [str(run)], "has not finished training", untouched=run)
@@ -200,6 +206,7 @@ def test_train_resume_of_a_checkpoint_from_an_older_version(capsys, finished_run
     import jcpl_jax
 
     saved = json.loads((run / "config.json").read_text())
+    (run / "manifest.json").unlink()  # an older version wrote no checksums
     (run / "config.json").write_text(json.dumps({**saved, "jcpl_jax": "0.1.0"}))  # as an older version wrote it
     line = _expect_failure(capsys, "train", ["--resume", str(run)], "written by jcpl_jax 0.1.0", untouched=run)
     assert f"this is jcpl_jax {jcpl_jax.__version__}" in line and len(line) < 600

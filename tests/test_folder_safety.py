@@ -164,18 +164,27 @@ def test_a_finished_run_carries_a_manifest_of_its_results_files(finished):
 @pytest.mark.parametrize("name", ["config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz"])
 @pytest.mark.parametrize("damage", ["flipped", "truncated"])
 def test_every_reader_names_a_damaged_results_file_and_changes_nothing(finished, tmp_path, capsys, name, damage):
-    run = _copy(finished, tmp_path)
+    """Each reader verifies the files it reads: the report (and the notebooks' and experiments'
+    loaders, through `report.load_env`) every results file; evaluate, resume and load_policy the
+    config (the scores they would rewrite)."""
+    from jcpl_jax.measures import report
+
+    run = _copy(finished, tmp_path / "env", "train")  # as a grid's env folder holds its sweep
     path = run / name
     _flip(path) if damage == "flipped" else path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 3])
     before = {f: (run / f).read_bytes() for f in FILES}
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_info:
-        evaluate.main([str(run)])
-    assert exit_info.value.code == 2
-    line = _one_line_error(capsys)
-    assert f"{path} is damaged" in line, line
     with pytest.raises(ValueError, match=f"{path} is damaged"):
-        api.load_policy(str(run))
+        report.load_env(str(tmp_path / "env"))
+    if name == "config.json":
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exit_info:
+            evaluate.main([str(run)])
+        assert exit_info.value.code == 2 and f"{path} is damaged" in _one_line_error(capsys)
+        with pytest.raises(ValueError, match=f"{path} is damaged"):
+            api.load_policy(str(run))
+        with pytest.raises(SystemExit) as exit_info:
+            train.main(["--resume", str(run)])
+        assert exit_info.value.code == 2 and f"{path} is damaged" in _one_line_error(capsys)
     assert {f: (run / f).read_bytes() for f in FILES} == before and sorted(os.listdir(run)) == sorted(os.listdir(finished))
 
 

@@ -64,18 +64,20 @@ def test_no_module_imports_a_command_line():
         assert not _imports(m, p, modules) & COMMANDS, f"{m} imports a command line"
 
 
+def _python(script: str) -> subprocess.CompletedProcess:
+    """`script` in a fresh interpreter at the repository's root."""
+    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
+                          cwd=os.path.join(PACKAGE, ".."))
+
+
 def test_every_module_imports_alone():
     """Each module first, in one fresh interpreter, forgetting jcpl_jax's modules in between."""
-    names = sorted(_modules())
-    script = (
-        "import importlib, sys\n"
-        f"for name in {names!r}:\n"
-        "    for loaded in [k for k in sys.modules if k == 'jcpl_jax' or k.startswith('jcpl_jax.')]:\n"
-        "        del sys.modules[loaded]\n"
-        "    importlib.import_module(name)\n"
-        "print('ok', len(sys.argv))\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
-                          cwd=os.path.join(PACKAGE, ".."))
+    proc = _python("import importlib, sys\n"
+                   f"for name in {sorted(_modules())!r}:\n"
+                   "    for loaded in [k for k in sys.modules if k == 'jcpl_jax' or k.startswith('jcpl_jax.')]:\n"
+                   "        del sys.modules[loaded]\n"
+                   "    importlib.import_module(name)\n"
+                   "print('ok', len(sys.argv))\n")
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
 
 
@@ -114,16 +116,13 @@ def test_no_module_is_over_400_lines():
 def test_importing_every_module_starts_no_thread_and_no_pool():
     """No process state at import: every module imported, the process has the threads it had and no
     module holds an executor or a thread (they are made on first use)."""
-    names = sorted(_modules())
-    script = ("import concurrent.futures, importlib, sys, threading\n"
-              "before = threading.active_count()\n"
-              f"for name in {names!r}:\n"
-              "    importlib.import_module(name)\n"
-              "held = [f'{m}.{k}' for m in list(sys.modules) if m.startswith('jcpl_jax')\n"
-              "        for k, v in vars(sys.modules[m]).items()\n"
-              "        if isinstance(v, (concurrent.futures.Executor, threading.Thread))]\n"
-              "print(threading.active_count() - before, held)\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
-                          cwd=os.path.join(PACKAGE, ".."))
+    proc = _python("import concurrent.futures, importlib, sys, threading\n"
+                   "before = threading.active_count()\n"
+                   f"for name in {sorted(_modules())!r}:\n"
+                   "    importlib.import_module(name)\n"
+                   "held = [f'{m}.{k}' for m in list(sys.modules) if m.startswith('jcpl_jax')\n"
+                   "        for k, v in vars(sys.modules[m]).items()\n"
+                   "        if isinstance(v, (concurrent.futures.Executor, threading.Thread))]\n"
+                   "print(threading.active_count() - before, held)\n")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.strip().splitlines()[-1] == "0 []", f"importing the package made process state: {proc.stdout}"

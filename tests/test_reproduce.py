@@ -197,6 +197,7 @@ def test_replicate_cis_flag_a_replicate_outside_the_intervals(grid, tmp_path, mo
     scores["returns"] = np.where((scores["methods"] == "jcpl")[:, None, None], scores["returns"] + 1e4,
                                  scores["returns"])  # the replicate's jcpl far above every interval of the grid
     np.savez(path, **scores)
+    (other / "pendulum" / "train" / "manifest.json").unlink()  # a replicate of its own, not a damaged copy
     out = _run_script("replicate_cis.py", [str(grid), str(other)], monkeypatch, capsys)
     assert out.count("| pendulum |") == 5 and "**out**" in out
     jcpl = [line for line in out.splitlines() if line.startswith("| pendulum | jcpl |")][0]

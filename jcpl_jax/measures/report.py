@@ -35,8 +35,9 @@ def load_env(env_dir: str) -> dict:
     """The sweep's scores, latents and curves, grouped by method label; the runs that went
     non-finite in training (`nonfinite`) left out, and named in `nonfinite` (label -> seeds)."""
     train_dir = os.path.join(env_dir, "train")
-    files.verify(train_dir)  # DamagedFile naming a results file whose bytes changed since written
-    files.verify(env_dir)
+    # DamagedFile naming a file it reads whose bytes changed since written
+    files.verify(train_dir, ["config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz"])
+    files.verify(env_dir, [os.path.join("references", "random.npz"), os.path.join("references", "default.npz")])
     with np.load(os.path.join(train_dir, "scores.npz")) as f:
         scores = {k: f[k] for k in f.files}
         ant_mass = references.ant_mass(f)

@@ -96,17 +96,17 @@ def open_run_folder(trainer: Trainer, sweep: Sweep, config: RunConfig, out: str,
     if not resume:
         run_folder.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
         return Checkpointer(ckpt_dir), None
-    files.drop_manifest(out)  # its files are about to be rewritten
     if files.writes_enabled():  # process 0 of a job of several
         files.remove_temporaries(out)
         removed = checkpoint_lib.remove_incomplete(ckpt_dir)
         if removed:
             print(f"removed incomplete checkpoint(s) {', '.join(removed)} of {out}", file=sys.stderr)
     checkpointer = Checkpointer(ckpt_dir)
-    if checkpointer.all_steps():
-        return checkpointer, restore_checkpoint(trainer, sweep, checkpointer)
-    print(f"{out} holds no complete checkpoint yet: starting it afresh from its saved config", file=sys.stderr)
-    return checkpointer, None
+    resumed = restore_checkpoint(trainer, sweep, checkpointer) if checkpointer.all_steps() else None
+    if resumed is None:
+        print(f"{out} holds no complete checkpoint yet: starting it afresh from its saved config", file=sys.stderr)
+    files.drop_manifest(out)  # its files are about to be rewritten (only now: a refused resume changes nothing)
+    return checkpointer, resumed
 
 
 def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:
@@ -114,7 +114,7 @@ def read_run(run_dir: str) -> tuple[RunConfig, list[str], list[int]]:
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{run_dir} is not a run folder (no config.json)")
-    files.verify(run_dir)  # DamagedFile (a ValueError) naming a results file whose bytes changed
+    files.verify(run_dir, ["config.json"])  # DamagedFile (a ValueError) if its bytes changed since written
     try:
         saved = files.read_json(path)
         return RunConfig.from_dict(saved["config"]), saved["labels"], saved["seeds"]
