@@ -157,8 +157,8 @@ def interventions(returns: dict[str, dict[str, np.ndarray]], cs: ContextSet, con
             ax.plot(x, mean, color=c, linestyle=style, label=condition)
             ax.fill_between(x, mean - half, mean + half, color=c, alpha=0.12)
         ax.set_xticks(x, _context_ticks(contexts), fontsize="small")
-        ax.set_xlabel(cs.label)
         ax.set_title(label)
+    fig.supxlabel(f"{cs.label} (grey: interpolation, inside C_train)", fontsize="medium")
     axes[0][0].set_ylabel("zero-shot return (mean over seeds, 95% CI)")
     axes[0][0].legend(fontsize="small", title="latent")
     fig.suptitle(f"{cs.env}: latent interventions (own: the latent it infers here; swapped: the one it infers "
