@@ -30,15 +30,11 @@ def writes_enabled() -> bool:
     return _WRITES["enabled"]
 
 
+# ---- critical sections: writes a signal must not cut (guard.RunGuard waits for them) -------------
+
 _CRITICAL = threading.Condition()
-
-
 _BUSY = [0]  # critical sections in progress
-
-
 _STOPPING = [False]  # the process is exiting: no new critical section starts (but the exiting thread's)
-
-
 _FINAL = threading.local()
 
 

@@ -16,6 +16,7 @@ from jcpl_jax.running import folder_lock, run_folder
 
 ARGS = ["--env", "pendulum", "--steps", "600", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes",
         "16", "16", "--log-every", "200", "--seeds", "1", "--eval-episodes", "1", "--no-tensorboard"]
+LONG_AGO = time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(0))  # a heartbeat far older than any stale limit
 FILES = ("status", "config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz")
 
 
@@ -120,7 +121,7 @@ def test_a_second_writer_is_refused_naming_the_holder(finished, tmp_path, capsys
 def test_a_dead_holders_lock_is_taken_over_and_the_takeover_said(tmp_path, capsys):
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead = {"pid": int(gone.stdout), "host": socket.gethostname(), "command": "python -m jcpl_jax.train ...",
-            "since": "2026-01-01T00:00:00+0000"}
+            "since": LONG_AGO}
     folder = tmp_path / "run"
     folder.mkdir()
     (folder / folder_lock.LOCK).write_text(json.dumps(dead))
@@ -144,7 +145,7 @@ def test_another_hosts_lock_holds_while_its_heartbeat_is_fresh(tmp_path, capsys)
         with folder_lock.held(str(folder)):
             pass
     run_folder.set_status(str(folder), "running", heartbeat={"host": "elsewhere", "pid": 4242,
-                                                              "heartbeat": "2020-01-01T00:00:00+0000"})
+                                                              "heartbeat": LONG_AGO})
     with folder_lock.held(str(folder)):  # its heartbeat is stale: taken over
         pass
     assert "took over the lock" in capsys.readouterr().err

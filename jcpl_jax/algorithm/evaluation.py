@@ -141,21 +141,19 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
     """
     episode = make_episode(env, agent, list_size, static_method, trace, hold_latent=hold_latent)
 
-    def per_run(params, method, contexts, key, random, held):
-        def per_context(i, context, held_here):
+    def per_run(params, method, contexts, key, random, *held):  # held: (C, latent) with hold_latent, else none
+        def per_context(i, context, *held_here):
             keys = jax.vmap(lambda e: episode_key(key, i, e, episodes))(jnp.arange(episodes))
-            return jax.vmap(episode, (None, None, None, 0, None, None))(params, method, context, keys, random,
-                                                                        held_here)
-        return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts, held)
+            return jax.vmap(episode, (None, None, None, 0, None) + (None,) * len(held_here))(
+                params, method, context, keys, random, *held_here)
+        return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts, *held)
 
-    batched = (True, True, False, True, True, True)
+    batched = (True, True, False, True, True) + ((True,) if hold_latent else ())
     over_runs = (runs_axis.map(per_run, batched) if runs_axis is not None
                  else jax.vmap(per_run, in_axes=tuple(0 if b else None for b in batched)))
 
-    def evaluate(params, method, contexts, keys, random, held=None) -> Evaluation:
-        if held is None:  # one zero latent per run and context, unread unless hold_latent
-            held = jnp.zeros(keys.shape[:1] + contexts.shape[:1] + (agent.encoder_cfg.latent_size,), jnp.float32)
-        out = over_runs(params, method, contexts, keys, random, held)
+    def evaluate(params, method, contexts, keys, random, *held) -> Evaluation:
+        out = over_runs(params, method, contexts, keys, random, *held)
         return Evaluation(out[0], out[1], out[2], out[5] if trace else None, out[3], out[4][:, :, 0])
 
     return evaluate
