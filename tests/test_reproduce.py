@@ -6,6 +6,7 @@ import os
 import sys
 import time
 
+import PIL.Image
 import matplotlib.image
 import numpy as np
 import pytest
@@ -115,6 +116,7 @@ def test_figures_are_non_empty_images(grid):
         assert image.shape[0] > 200 and image.shape[1] > 200, name
         assert image[..., :3].std() > 0.05, f"{name} is blank"
         assert pdf.stat().st_size > 5000, name
+        assert PIL.Image.open(png).mode == "P", f"{name}: a palette PNG keeps results folders small"
 
 
 def test_ant_draws_its_forward_velocity_per_mass_and_a_classic_env_does_not():

@@ -8,6 +8,8 @@
 #   ant300k-gN    Ant at 300 000 steps, seeds 4N .. 4N+3: hidden, jcpl, predictive (two-phase),
 #                 predictive-concurrent, explicit-normalised, default
 #   antnull-gN    the null: the same on ant-ignore-context (the physics ignores the mass), jcpl and default
+#   ant300k-F-N, antnull-F-N   the same with N seeds from seed F (a bigger group: agents share a step's
+#                 fixed cost, so 24 agents train in ~1.5x the time of 8)
 set -u
 LIMIT=${LIMIT:-580}
 export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-science PYTHONUNBUFFERED=1
@@ -16,10 +18,15 @@ ANT_METHODS="hidden jcpl predictive predictive-concurrent explicit-normalised de
 for job in ${JOBS:-paper}; do
   case "$job" in
     paper) args=() ;;
-    ant300k-g*) g=${job#ant300k-g}; args=(--envs ant --steps 300000 --checkpoint-every 30000 --seeds 4
-                                          --first-seed $((4 * g)) --methods $ANT_METHODS) ;;
-    antnull-g*) g=${job#antnull-g}; args=(--envs ant-ignore-context --steps 300000 --checkpoint-every 30000
-                                          --seeds 4 --first-seed $((4 * g)) --methods jcpl default) ;;
+    *-g*) g=${job##*-g}; first=$((4 * g)); n=4 ;;
+    *-*-*) n=${job##*-}; first=${job%-*}; first=${first##*-} ;;
+  esac
+  case "$job" in
+    paper) ;;
+    ant300k-*) args=(--envs ant --steps 300000 --checkpoint-every 30000 --seeds "$n"
+                     --first-seed "$first" --methods $ANT_METHODS) ;;
+    antnull-*) args=(--envs ant-ignore-context --steps 300000 --checkpoint-every 30000
+                     --seeds "$n" --first-seed "$first" --methods jcpl default) ;;
     *) echo "unknown job $job"; exit 2 ;;
   esac
   left=$(( LIMIT - SECONDS - 40 ))

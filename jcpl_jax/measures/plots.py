@@ -6,12 +6,14 @@ velocity per mass). Every function returns a Figure; `save` writes it.
 
 from __future__ import annotations
 
+import io
 import os
 
 import matplotlib.pyplot as plt  # headless, matplotlib picks Agg by itself; in a notebook, inline
 import numpy as np
 from matplotlib.colors import LogNorm, Normalize
 from matplotlib.patches import Patch
+from PIL import Image  # matplotlib's own dependency
 
 from jcpl_jax.contexts import ContextSet
 
@@ -25,14 +27,23 @@ def colour(label: str, i: int = 0) -> str:
 
 
 def save(fig, path: str) -> list[str]:
-    """Writes `path`.png and `path`.pdf; returns both paths."""
+    """Writes `path`.png and `path`.pdf; returns both paths.
+
+    The PNG is a 256-colour palette image (about a third of the RGBA bytes, no visible loss for
+    these line and violin plots), so committed results folders stay small; the PDF is vector.
+    """
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    out = []
-    for ext in ("png", "pdf"):
-        out.append(f"{path}.{ext}")
-        fig.savefig(out[-1], dpi=150, bbox_inches="tight")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=150, bbox_inches="tight")
+    fig.savefig(f"{path}.pdf", bbox_inches="tight")
     plt.close(fig)
-    return out
+    palette(Image.open(buf)).save(f"{path}.png", optimize=True)
+    return [f"{path}.png", f"{path}.pdf"]
+
+
+def palette(image):
+    """A PIL image as a 256-colour palette image (median cut on its RGB values)."""
+    return image.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT)
 
 
 def _context_ticks(contexts) -> list[str]:
