@@ -189,12 +189,23 @@ def test_every_reader_names_a_damaged_results_file_and_changes_nothing(finished,
     assert {f: (run / f).read_bytes() for f in FILES} == before and sorted(os.listdir(run)) == sorted(os.listdir(finished))
 
 
-def test_a_damaged_checkpoint_is_refused_by_readers_and_nothing_older_is_evaluated(finished, tmp_path, capsys):
+def _largest_state_array_file(checkpoint):
+    """The file holding most of a checkpoint's state array bytes (orbax's OCDBT data files)."""
+    return max((checkpoint / "state" / "ocdbt.process_0" / "d").iterdir(), key=lambda f: f.stat().st_size)
+
+
+@pytest.mark.parametrize("damage", ["every file", "one array byte"])
+def test_a_damaged_checkpoint_is_refused_by_readers_and_nothing_older_is_evaluated(finished, tmp_path, capsys, damage):
+    """Bytes changed anywhere in the newest checkpoint, also only inside its array data (which orbax
+    reads back without complaint), are refused by name."""
     run = _copy(finished, tmp_path)
     newest = max((run / "checkpoint").iterdir(), key=lambda p: int(p.name) if p.name.isdigit() else -1)
-    for f in newest.rglob("*"):
-        if f.is_file() and f.stat().st_size > 64:
-            _flip(f)
+    if damage == "every file":
+        for f in newest.rglob("*"):
+            if f.is_file() and f.stat().st_size > 64:
+                _flip(f)
+    else:
+        _flip(_largest_state_array_file(newest))
     steps = sorted(os.listdir(run / "checkpoint"))
     capsys.readouterr()
     with pytest.raises(SystemExit) as exit_info:
@@ -202,6 +213,8 @@ def test_a_damaged_checkpoint_is_refused_by_readers_and_nothing_older_is_evaluat
     assert exit_info.value.code == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert f"the newest checkpoint of {run / 'checkpoint'} is damaged: checkpoint {newest.name}" in line, line
+    if damage == "one array byte":
+        assert "fail their checksum" in line, line
     assert sorted(os.listdir(run / "checkpoint")) == steps  # nothing deleted
     with pytest.raises(ValueError, match="an older one is not evaluated in its place"):
         api.load_policy(str(run))

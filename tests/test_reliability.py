@@ -133,18 +133,44 @@ def test_resume_with_another_config_names_the_fields(uninterrupted, capsys):
     assert (uninterrupted / "curves.npz").stat().st_mtime_ns == before
 
 
-def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(uninterrupted, tmp_path, capsys):
+@pytest.mark.parametrize("damage", ["garbage files", "one array byte"])
+def test_a_damaged_newest_checkpoint_falls_back_to_the_one_before(uninterrupted, tmp_path, capsys, damage):
     import shutil
 
     run = tmp_path / "damaged"
     shutil.copytree(uninterrupted, run)
     (run / "status").write_text("running\n")
-    for f in (run / "checkpoint" / "160").rglob("*"):
-        if f.is_file():
-            f.write_bytes(b"garbage")
+    if damage == "garbage files":
+        for f in (run / "checkpoint" / "160").rglob("*"):
+            if f.is_file():
+                f.write_bytes(b"garbage")
+    else:  # inside the array data only, which orbax reads back without complaint
+        data = max((run / "checkpoint" / "160" / "state" / "ocdbt.process_0" / "d").iterdir(),
+                   key=lambda f: f.stat().st_size)
+        raw = bytearray(data.read_bytes())
+        raw[len(raw) // 2] ^= 1
+        data.write_bytes(bytes(raw))
     assert train.main(["--resume", str(run)]) == 0
-    assert "checkpoint 160" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "checkpoint 160" in err and (damage != "one array byte" or "fail their checksum" in err), err
     _assert_bitwise(_final(uninterrupted), _final(run))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "int32", "uint32", "uint8", "int8", "bool", "float16", "bfloat16"])
+def test_a_checkpoint_digest_is_the_same_on_device_and_host_and_sees_any_changed_word(dtype):
+    """`checkpoint.digest` is computed on the device at save and on the host for host arrays; both
+    must agree bit for bit, and changing any one item (here each in turn) must change it."""
+    from jcpl_jax.running import checkpoint
+
+    rng = np.random.default_rng(0)
+    x = np.asarray(jnp.asarray(rng.normal(size=(3, 7)) * 50).astype(dtype))
+    host = [int(v) for v in checkpoint.digest(x, np)]
+    device = [int(v) for v in jax.jit(lambda v: checkpoint.digest(v, jnp))(jnp.asarray(x))]
+    assert host == device
+    for i in range(x.size):
+        y = x.copy().reshape(-1)
+        y.view(np.uint8)[i * y.itemsize] ^= 1  # one bit of item i
+        assert [int(v) for v in checkpoint.digest(y.reshape(x.shape), np)] != host, i
 
 
 def test_non_finite_values_stop_the_sweep_and_name_the_run(tmp_path):

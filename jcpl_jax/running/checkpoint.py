@@ -15,6 +15,11 @@ the 2-core CPU: a 150-leaf save took 1.3-1.7 s against 0.15 s for one array), an
 packing also drops the zero-size leaves orbax refuses (MJX's `Data.act` of a model without
 activations is (N, 0)). `meta["layout"]` fingerprints the leaves' paths, shapes and dtypes: a
 checkpoint of another layout (an older version's) is refused by name, never unpacked wrongly.
+
+`meta["digest"]` holds two 32-bit checksums of every packed array (`digest`), computed where the
+array lives (on the device for the state) at save and again after a restore: orbax reads array
+bytes flipped on disk back without complaint, so a checkpoint whose arrays changed is refused by
+name instead of restored with wrong values.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from jcpl_jax import faults, files
 
 
 LAYOUT_KEY = "layout"
+DIGEST_KEY = "digest"
 
 
 def _lead(shape) -> int:
@@ -95,18 +101,71 @@ def _sharding(leaf):
     return getattr(leaf, "sharding", None)
 
 
+_WEIGHT = 0x9E3779B1  # odd, so every word's weight 2 i K + 1 is odd: one changed word always shows
+
+
+def digest(x, xp) -> tuple:
+    """(sum of words, sum of words x odd position weights), both mod 2^32, of an array's bytes read
+    as uint32 words (1- and 2-byte items widened, 8-byte items split); xp: numpy or jax.numpy,
+    which agree bit for bit. Integer sums do not depend on the order of the reduction, so a sharded
+    array's digest is its host copy's."""
+    unsigned = {1: xp.uint8, 2: xp.uint16, 4: xp.uint32, 8: xp.uint32}[np.dtype(x.dtype).itemsize]
+    if xp is np:
+        words = np.ascontiguousarray(x).view(unsigned).astype(np.uint32).ravel()
+    else:
+        words = (x.astype(jnp.uint8) if x.dtype == jnp.bool_ else jax.lax.bitcast_convert_type(x, unsigned))
+        words = words.astype(jnp.uint32).ravel()
+    i = xp.arange(words.size, dtype=xp.uint32)
+    weights = i * xp.uint32(2 * _WEIGHT % 2**32) + xp.uint32(1)
+    return xp.sum(words, dtype=xp.uint32), xp.sum(words * weights, dtype=xp.uint32)
+
+
+def _digests(packed, xp) -> dict[str, tuple]:
+    return {key: digest(value, xp) for key, value in packed.items()}
+
+
 @jax.jit
 def _pack_device(leaves):
-    return _pack_leaves(leaves, jnp)
+    packed = _pack_leaves(leaves, jnp)
+    return packed, _digests(packed, jnp)
 
 
-def _pack(tree) -> dict[str, Any]:
-    """The packed arrays of `tree`: on the device (one small program, the runs axis's sharding
-    propagated) for device arrays, on the host for host arrays."""
+_digests_device = jax.jit(lambda packed: _digests(packed, jnp))
+
+
+def _on_device(packed) -> bool:
+    return bool(packed) and all(isinstance(v, jax.Array) for v in packed.values())
+
+
+def _host_ints(digests) -> dict[str, list[int]]:
+    """Digests as JSON ints (a device scalar is replicated: any process reads its own copy)."""
+    def one(x):
+        return int(np.asarray(x.addressable_data(0) if isinstance(x, jax.Array) else x))
+    return {key: [one(a), one(b)] for key, (a, b) in digests.items()}
+
+
+def _pack(tree) -> tuple[dict[str, Any], dict[str, list[int]]]:
+    """The packed arrays of `tree` and their digests: on the device (one small program, the runs
+    axis's sharding propagated) for device arrays, on the host for host arrays."""
     leaves = jax.tree.leaves(tree)
     if leaves and all(isinstance(x, jax.Array) for x in leaves):
-        return _pack_device(leaves)
-    return _pack_leaves([np.asarray(x) for x in leaves], np)
+        packed, digests = _pack_device(leaves)
+    else:
+        packed = _pack_leaves([np.asarray(x) for x in leaves], np)
+        digests = _digests(packed, np)
+    return packed, _host_ints(digests)
+
+
+def _verify(item: str, packed, saved: dict | None) -> None:
+    """Raises ValueError naming the packed arrays of `item` whose digests differ from the
+    one saved with it (a checkpoint without digests is not checked)."""
+    if saved is None:
+        return
+    got = _host_ints(_digests_device(packed) if _on_device(packed) else
+                     _digests({k: np.asarray(v) for k, v in packed.items()}, np))
+    bad = sorted(k for k in set(got) | set(saved) if got.get(k) != saved.get(k))
+    if bad:
+        raise ValueError(f"its {item} arrays {', '.join(bad)} fail their checksum (bytes changed on disk)")
 
 
 def _abstract_packed(abstract_leaves) -> dict[str, jax.ShapeDtypeStruct]:
@@ -123,7 +182,7 @@ def _unpack(packed, abstract):
     """`abstract`'s tree from its packed arrays: device arrays (each leaf with its abstract sharding,
     where the abstract tree has them) from device arrays, host arrays from host arrays."""
     leaves, treedef = jax.tree.flatten(abstract)
-    if packed and all(isinstance(v, jax.Array) for v in packed.values()):
+    if _on_device(packed):
         shardings = [_sharding(s) for s in leaves]
         unpack = jax.jit(lambda p: _unpack_leaves(p, leaves, jnp), out_shardings=shardings if all(shardings) else None)
         return jax.tree.unflatten(treedef, unpack(packed))
@@ -180,13 +239,15 @@ class Checkpointer:
         background = not wait and jax.process_count() == 1
         with files.critical():
             try:
+                (packed_state, state_digest), (packed_records, records_digest) = _pack(state), _pack(metrics)
                 # quiet: orbax counts our own wait for the previous save (below) as this save's wait
                 # and warns "consider checkpointing less frequently" about it
                 with _quiet_orbax():
                     self._manager.save(step, args=ocp.args.Composite(
-                        state=ocp.args.StandardSave(_pack(state)),
-                        records=ocp.args.StandardSave(_pack(metrics)),
-                        meta=ocp.args.JsonSave({**meta, LAYOUT_KEY: layout(state, metrics)}),
+                        state=ocp.args.StandardSave(packed_state),
+                        records=ocp.args.StandardSave(packed_records),
+                        meta=ocp.args.JsonSave({**meta, LAYOUT_KEY: layout(state, metrics),
+                                                DIGEST_KEY: {"state": state_digest, "records": records_digest}}),
                     ), force=True)
                 faults.point("checkpoint-write")
                 if not background:
@@ -213,10 +274,12 @@ class Checkpointer:
 
     def restore(self, step: int, abstract_state, abstract_metrics) -> tuple[Any, Any, dict]:
         """(state, metrics, meta) of checkpoint `step`; shapes, dtypes and shardings follow the
-        abstract trees. Raises ValueError("Structure mismatch ...") for a checkpoint of another layout."""
+        abstract trees. Raises ValueError("Structure mismatch ...") for a checkpoint of another layout,
+        ValueError("... fail their checksum ...") for one whose arrays changed on disk."""
         with _quiet_orbax():
             meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
             saved, expected = meta.pop(LAYOUT_KEY, None), layout(abstract_state, abstract_metrics)
+            digests = meta.pop(DIGEST_KEY, {})
             if saved != expected:
                 raise ValueError(f"Structure mismatch: checkpoint {step}'s trees have layout {saved}, "
                                  f"this version's {expected}")
@@ -224,6 +287,8 @@ class Checkpointer:
                 state=ocp.args.StandardRestore(_abstract_packed(jax.tree.leaves(abstract_state))),
                 records=ocp.args.StandardRestore(_abstract_packed(jax.tree.leaves(abstract_metrics))),
             ))
+        _verify("state", out.state, digests.get("state"))
+        _verify("records", out.records, digests.get("records"))
         return _unpack(out.state, abstract_state), _unpack(out.records, abstract_metrics), meta
 
     def delete(self, step: int) -> None:
