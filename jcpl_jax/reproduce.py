@@ -44,7 +44,8 @@ def _parser() -> OneLineParser:
                         "complete on its own (`experiments/merge_groups.py` pools groups) (default: %(default)s)")
     p.add_argument("--episodes", type=int, default=20, help="eval episodes per eval context (default: %(default)s)")
     p.add_argument("--out", default="results", help="results root (default: %(default)s)")
-    p.add_argument("--force", action="store_true", help="recompute parts already on disk")
+    p.add_argument("--force", action="store_true",
+                   help="redo parts already on disk; each env folder there is first moved aside whole to <env>.replaced-<time>")
     p.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications (default: %(default)s)")
     p.add_argument("--latent-protocol", default="episode-end", choices=analysis.LATENT_PROTOCOLS,
                    help="Table 4: episode-end (the latent at each eval episode's end, 5-fold CV) or authors "

@@ -118,6 +118,26 @@ def test_a_second_writer_is_refused_naming_the_holder(finished, tmp_path, capsys
     assert _bytes(run) == before
 
 
+def test_reproduce_force_moves_an_env_folder_aside_whole_before_redoing_it(finished, tmp_path, capsys):
+    """`reproduce --force` redoes an env from an empty folder; the old one is kept whole beside it."""
+    from jcpl_jax.running import grid, restore
+
+    root = tmp_path / "results"
+    env_dir = root / "pendulum"
+    _copy(finished, env_dir, "train")
+    (env_dir / "summary.json").write_text("{}")
+    before = {f: (env_dir / "train" / f).read_bytes() for f in FILES}
+    config, labels, seeds = restore.read_run(str(env_dir / "train"))
+    settings = grid.GridSettings(out=str(root), labels=tuple(dict.fromkeys(labels)), seeds=len(set(seeds)),
+                                 episodes=1, force=True)
+    capsys.readouterr()
+    job = grid.plan("pendulum", config, settings)
+    (aside,) = [p for p in root.iterdir() if p.name.startswith("pendulum.replaced-")]
+    assert f"moved the old {env_dir} aside to {aside}" in capsys.readouterr().err
+    assert {f: (aside / "train" / f).read_bytes() for f in FILES} == before and (aside / "summary.json").is_file()
+    assert not env_dir.exists() and job.trainer is not None and not job.resume
+
+
 def test_a_dead_holders_lock_is_taken_over_and_the_takeover_said(tmp_path, capsys):
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead = {"pid": int(gone.stdout), "host": socket.gethostname(), "command": "python -m jcpl_jax.train ...",

@@ -49,7 +49,7 @@ class GridSettings:
     seeds: int
     episodes: int  # eval episodes per eval context
     reps: int = 2000  # bootstrap replications
-    force: bool = False  # recompute parts already on disk
+    force: bool = False  # redo parts already on disk (each env folder moved aside first)
     checkpoint_every: int = 10_000
     latent_protocol: str = "episode-end"
     stop_on_divergence: bool = False
@@ -96,6 +96,10 @@ def plan(env: str, config: RunConfig, s: GridSettings) -> EnvJob:
     """What is on disk for `env` and what must run; raises GridError when the folder is in the way."""
     env_dir = os.path.join(s.out, env)
     job = EnvJob(env, config, env_dir, os.path.join(env_dir, "train"))
+    if s.force and os.path.isdir(env_dir) and os.listdir(env_dir):
+        # redone from nothing, and the old results kept whole until the user deletes them
+        aside = run_folder.move_aside(env_dir)
+        print(f"{env}: --force: moved the old {env_dir} aside to {aside}", file=sys.stderr)
     status = run_folder.get_status(job.train_dir)
     if status is not None and not s.force:
         run_seeds = [seed for _ in s.labels for seed in s.seed_list]  # labels outermost, as make_sweep
