@@ -103,10 +103,15 @@ class RunConfig:
 
     @staticmethod
     def from_dict(d: dict) -> "RunConfig":
+        """Inverse of `to_dict`, also of its strict JSON (a non-finite float read back as None: NaN)."""
+        def fields(cls, values: dict) -> dict:
+            types = {f.name: f.type for f in dataclasses.fields(cls)}
+            return {k: tuple(v) if isinstance(v, list) else
+                    math.nan if v is None and types.get(k) in (float, "float") else v for k, v in values.items()}
+
         d = dict(d)
-        sac = SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("sac").items()})
-        enc = EncoderConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("encoder").items()})
-        return RunConfig(sac=sac, encoder=enc, **d)
+        sac, enc = SACConfig(**fields(SACConfig, d.pop("sac"))), EncoderConfig(**fields(EncoderConfig, d.pop("encoder")))
+        return RunConfig(sac=sac, encoder=enc, **fields(RunConfig, d))
 
 
 # ---- command line generated from the fields ---------------------------------------------------

@@ -72,8 +72,24 @@ def enable_final_writes() -> None:
     _FINAL.allowed = True
 
 
+def _umask() -> int:
+    """The process's umask (Linux reads it without changing it; elsewhere set and restored)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str, data: bytes) -> None:
-    """Writes `data` to `path` so that a crash leaves either the old file or the new one."""
+    """Writes `data` to `path` so that a crash leaves either the old file or the new one. The file
+    gets the mode `open` would give it (0666 less the umask), not the temporary file's 0600, so
+    that collaborators the umask admits can read results."""
     if not _WRITES["enabled"]:
         return
     from jcpl_jax import faults
@@ -82,6 +98,7 @@ def atomic_write(path: str, data: bytes) -> None:
     with critical():
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
         try:
+            os.fchmod(fd, 0o666 & ~_umask())
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 f.flush()
@@ -95,7 +112,24 @@ def atomic_write(path: str, data: bytes) -> None:
 
 
 def write_json(path: str, obj: Any) -> None:
-    atomic_write(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+    """Strict JSON (RFC 8259, which has no NaN or Infinity): a value that is not finite is written
+    as null; `read_json` reads files of either kind."""
+    atomic_write(path, (json.dumps(strict(obj), indent=2, allow_nan=False) + "\n").encode())
+
+
+def strict(obj: Any) -> Any:
+    """`obj` with numpy values as Python ones and every non-finite float as None."""
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return strict(obj.tolist())
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return strict(obj.item())
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def read_json(path: str) -> Any:
@@ -107,14 +141,6 @@ def write_npz(path: str, **arrays) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write(path, buf.getvalue())
-
-
-def _json_default(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
 def remove_temporaries(folder: str) -> list[str]:

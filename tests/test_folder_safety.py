@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from jcpl_jax import api, evaluate, reproduce, train
@@ -207,6 +208,41 @@ def test_every_reader_names_a_damaged_results_file_and_changes_nothing(finished,
             train.main(["--resume", str(run)])
         assert exit_info.value.code == 2 and f"{path} is damaged" in _one_line_error(capsys)
     assert {f: (run / f).read_bytes() for f in FILES} == before and sorted(os.listdir(run)) == sorted(os.listdir(finished))
+
+
+def _strict_json(path):
+    """Parses `path` as RFC 8259 JSON (no NaN, Infinity), as strict parsers elsewhere would."""
+    def refuse(name):
+        raise ValueError(f"{path}: {name} is not JSON")
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_results_files_are_strict_json_honour_the_umask_and_record_resolved_values(finished):
+    from jcpl_jax.config import RunConfig
+
+    config = _strict_json(finished / "config.json")
+    _strict_json(finished / "summary.json")
+    assert config["config"]["sac"]["target_entropy"] is None  # NaN ("-|A|") written as null ...
+    assert np.isnan(RunConfig.from_dict(config["config"]).sac.target_entropy)  # ... and read back as NaN
+    assert config["config"]["num_envs"] == 0  # as given; the values it stood for:
+    assert config["resolved"]["num_envs"] == 5 and config["resolved"]["target_entropy"] == -1.0
+    assert config["resolved"]["train_contexts"] == pytest.approx([0.07, 0.16, 0.34, 0.73, 1.58], abs=0.006)
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in FILES + ("manifest.json",):
+        assert os.stat(finished / name).st_mode & 0o777 == 0o666 & ~mask, name
+
+
+def test_an_atomic_write_gets_the_mode_the_umask_gives(tmp_path):
+    from jcpl_jax import files
+
+    old = os.umask(0o027)
+    try:
+        files.write_json(str(tmp_path / "a.json"), {"x": float("nan"), "y": [1.0, float("inf")]})
+    finally:
+        os.umask(old)
+    assert os.stat(tmp_path / "a.json").st_mode & 0o777 == 0o640
+    assert _strict_json(tmp_path / "a.json") == {"x": None, "y": [1.0, None]}
 
 
 def _largest_state_array_file(checkpoint):

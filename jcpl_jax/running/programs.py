@@ -88,6 +88,14 @@ class Trainer:
         self._fingerprint = program_cache.fingerprint(dataclasses.replace(config, out="", seed=0), self.static_method,
                                                       [str(d) for d in self.runs.devices])
 
+    def resolved(self) -> dict:
+        """The values the config leaves to the env (0 or NaN: "the env's"), as this run uses them."""
+        cs = self.contexts
+        return {"num_envs": self.budget.num_envs, "target_entropy": self.agent.target_entropy,
+                "context_feature": cs.feature, "default_context": cs.default,
+                "train_contexts": list(cs.train), "eval_contexts": list(cs.eval),
+                "iterations": self.budget.iterations, "warmup_iterations": self.budget.warmup_iters}
+
     # ---- compilation, ahead of time and in the background --------------------------------------
     # XLA compiles on the host and releases the GIL: programs compile in parallel threads, and a
     # driver can compile the next sweep's programs while the device trains this one.

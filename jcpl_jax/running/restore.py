@@ -94,7 +94,7 @@ def open_run_folder(trainer: Trainer, sweep: Sweep, config: RunConfig, out: str,
     its newest checkpoint stands (None: it holds none yet and starts afresh, saying so)."""
     ckpt_dir = os.path.join(out, "checkpoint")
     if not resume:
-        run_folder.prepare_run_dir(out, config, sweep.labels, sweep.seeds)
+        run_folder.prepare_run_dir(out, config, sweep.labels, sweep.seeds, trainer.resolved())
         return Checkpointer(ckpt_dir), None
     if files.writes_enabled():  # process 0 of a job of several
         files.remove_temporaries(out)

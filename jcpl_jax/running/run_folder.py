@@ -114,9 +114,10 @@ def describe_status(out: str) -> str:
     return info["state"] + (f": {info['reason']}" if info["reason"] else "")
 
 
-def prepare_run_dir(out: str, config, labels, seeds) -> None:
-    """Creates the run folder and writes `config.json`: the config, each run's method label and
-    seed, and the JAX version and backend."""
+def prepare_run_dir(out: str, config, labels, seeds, resolved: dict | None = None) -> None:
+    """Creates the run folder and writes `config.json`: the config as given, the values it left to
+    the env as the run uses them (`Trainer.resolved`), each run's method label and seed, and the
+    JAX version and backend."""
     import jax
 
     if not files.writes_enabled():
@@ -124,7 +125,7 @@ def prepare_run_dir(out: str, config, labels, seeds) -> None:
     os.makedirs(out, exist_ok=True)
     files.check_writable(out)
     files.write_json(os.path.join(out, "config.json"),
-               {"config": config.to_dict(), "labels": list(labels), "seeds": list(seeds),
+               {"config": config.to_dict(), "resolved": resolved or {}, "labels": list(labels), "seeds": list(seeds),
                 "jax": jax.__version__, "backend": jax.default_backend(), "jcpl_jax": __version__})
 
 
