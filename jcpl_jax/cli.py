@@ -97,7 +97,7 @@ def make_logger(args, run_dir: str | None, labels, seeds, config):
     folder = None if args.no_tensorboard else (args.tensorboard or os.path.join(run_dir, "tensorboard"))
     if not parallel.is_writer() or (folder is None and not args.wandb):
         return None
-    return tensorboard.SweepLogger(folder, labels, seeds, config, wandb_project=args.wandb)
+    return tensorboard.SweepLogger(folder, labels, seeds, config, wandb_project=args.wandb, wandb_dir=run_dir)
 
 
 def fail(prog: str, message: str, status: int) -> int:

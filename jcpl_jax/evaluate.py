@@ -14,7 +14,7 @@ from typing import Sequence
 from jcpl_jax import api, cli, envs, files
 from jcpl_jax.config import OneLineParser
 from jcpl_jax.measures import interventions as interventions_lib
-from jcpl_jax.measures import report
+from jcpl_jax.measures import report, zero_shot
 from jcpl_jax.running import folder_lock, guard, parallel, restore, run_folder
 from jcpl_jax.running.evaluate_runs import evaluate_random, write_scores
 
@@ -77,7 +77,7 @@ def _main(argv: Sequence[str] | None) -> int:
         evaluation = evaluate_random(args.env, seeds, args.episodes, args.ant_mass)
         guard.set_phase("writing files")
         write_scores(out, args.env, evaluation, ["random"] * len(seeds), seeds, args.episodes, None, args.ant_mass)
-        print(f"random reference of {args.env} written to {out}", file=sys.stderr)
+        print(zero_shot.table(out))
         return 0
     if args.run_dir is None:
         parser.error("give a RUN_DIR to re-evaluate, or --random --env ENV")
@@ -115,7 +115,7 @@ def _evaluate_run(args, parser) -> int:
     except OSError as err:
         parser.exit(1, f"{parser.prog}: error: cannot write scores into {args.run_dir}: {err.strerror or err}\n")
     if parallel.is_writer():
-        print(f"scores written to {os.path.join(args.run_dir, 'scores.npz')}", file=sys.stderr)
+        print(zero_shot.table(args.run_dir))
     if measured is not None:
         print(interventions_lib.table([{"env": config.env, "interventions": measured}])
               or f"no run of {args.run_dir} has a latent: nothing to intervene on")

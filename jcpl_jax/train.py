@@ -15,7 +15,7 @@ from typing import Sequence
 
 from jcpl_jax import api, cli, files
 from jcpl_jax.config import add_arguments, from_arguments, OneLineParser, RunConfig
-from jcpl_jax.measures import nonfinite
+from jcpl_jax.measures import nonfinite, zero_shot
 from jcpl_jax.running import sweep as sweep_lib
 from jcpl_jax.running import folder_lock, guard, parallel, restore, run_folder
 from jcpl_jax.running.programs import validate
@@ -147,10 +147,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         parallel.finish()
     summary = files.read_json(os.path.join(out, "summary.json")) if files.writes_enabled() else None
     if summary is not None:
-        final = summary["final_return_mean"]
-        final = "n/a (no episode ended in the last 10% of training)" if final is None else f"{final:.2f}"
         bad = summary.get("nonfinite", [])
-        print(f"final return {final} (mean over {config.seeds - len(bad)} seed(s)); results in {out}", file=sys.stderr)
+        print(zero_shot.summary_line(out), file=sys.stderr)
+        if os.path.exists(os.path.join(out, "scores.npz")):
+            print(zero_shot.table(out))
+        else:
+            print(f"zero-shot: not evaluated (--eval-episodes 0); results in {out}; evaluate them with: "
+                  f"python -m jcpl_jax.evaluate {out}")
         if bad:
             print(f"warning: non-finite values in {len(bad)} of {config.seeds} run(s), left out of the mean: "
                   + ", ".join(f"seed {d['seed']} by env step {d['env_step']}" for d in bad), file=sys.stderr)

@@ -144,7 +144,7 @@ def test_two_processes_give_each_run_what_one_process_gives(reference, job_cache
     # each process kept its own init, warm-up, learning chunk and evaluator (`program_cache`): the
     # later launches of this config (the lost process's job and its resume, below) load them untraced
     assert len(list((job_cache / "programs").glob("*.pkl"))) == 8
-    assert "final return" in err0 and "final return" not in err1  # process 0 alone reports and writes
+    assert "training return" in err0 and "training return" not in err1  # process 0 alone reports and writes
     assert "[pendulum jcpl]" not in err1  # ... and shows the progress
     assert run_folder.get_status(str(out)) == "finished" and (out / "checkpoint").is_dir()
     _assert_bitwise(_arrays(out), _arrays(reference))  # against 1 device: test_sharding, in one process

@@ -220,13 +220,26 @@ def test_cli_help_documents_every_flag_with_its_default(capsys):
     assert "(default: 30000)" in text and "(default: jcpl)" in text
 
 
-def test_cli_writes_a_run_folder(tmp_path):
+def test_cli_writes_a_run_folder_and_ends_with_its_zero_shot_result(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["--steps", "500", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
-            "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "0"]
+            "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "1"]
+    capsys.readouterr()
     assert train.main(argv) == 0
-    assert sorted(os.listdir(out)) == [".lock", "checkpoint", "config.json", "curves.npz", "manifest.json", "status", "summary.json",
-                                       "tensorboard"]
+    assert sorted(os.listdir(out)) == [".lock", "checkpoint", "config.json", "curves.npz", "latents.npz", "manifest.json",
+                                       "scores.npz", "status", "summary.json", "tensorboard"]
+    printed, err = capsys.readouterr()
+    assert "training return: n/a (no training episode ended" in err  # 500 steps: no 200-step episode ends late
+    returns = np.load(out / "scores.npz")["returns"]  # [runs, contexts, episodes]
+    interp = np.load(out / "scores.npz")["interpolation"]
+    lines = printed.strip().splitlines()
+    assert lines[0].startswith("zero-shot return on C_eval (pendulum: 4 interpolation + 6 extrapolation contexts, "
+                               "2 seed(s) x 1 episode(s) each): IQM [95% CI over seeds x episodes]")
+    assert lines[1].split() == ["method", "interpolation", "extrapolation", "all"]
+    row = lines[2].split()
+    assert row[0] == "jcpl" and lines[-1] == f"files: {out} (scores.npz: every return; summary.json; curves.npz)"
+    for column, mask in ((1, interp), (4, ~interp), (7, np.ones_like(interp))):
+        assert row[column] == f"{metrics.iqm(returns[:, mask]):.1f}"
     assert (out / "status").read_text().splitlines()[0] == "finished"
     config = json.load(open(out / "config.json"))
     assert config["seeds"] == [0, 1] and config["config"]["sac"]["batch_size"] == 16
@@ -234,6 +247,22 @@ def test_cli_writes_a_run_folder(tmp_path):
     assert curves["episode_return"].shape == (2, 5) and curves["step"].tolist() == [100, 200, 300, 400, 500]
     summary = json.load(open(out / "summary.json"))
     assert summary["env_steps_per_run"] == 500 and len(summary["final_return_per_run"]) == 2
+
+
+def test_the_zero_shot_table_leaves_out_the_runs_that_went_non_finite(tmp_path):
+    from jcpl_jax import files
+    from jcpl_jax.measures import zero_shot
+
+    rng = np.random.default_rng(0)
+    returns = rng.normal(-500, 50, size=(4, 3, 2))
+    returns[1] = 1e6  # what a run that went NaN might have scored: left out
+    np.savez(tmp_path / "scores.npz", returns=returns, methods=np.array(["jcpl", "jcpl", "hidden", "hidden"]),
+             seeds=np.array([0, 1, 0, 1]), interpolation=np.array([True, False, False]), env=np.array("pendulum"),
+             episodes=np.int64(2))
+    files.write_json(str(tmp_path / "summary.json"), {"nonfinite": [{"method": "jcpl", "seed": 1, "env_step": 800}]})
+    rows = {line.split()[0]: line.split() for line in zero_shot.table(str(tmp_path)).splitlines()[2:4]}
+    assert rows["jcpl"][7] == f"{metrics.iqm(returns[0]):.1f}" and rows["hidden"][7] == f"{metrics.iqm(returns[2:]):.1f}"
+    assert rows["jcpl"][1] == f"{metrics.iqm(returns[0, 0]):.1f}"
 
 
 def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp_path):
@@ -307,6 +336,35 @@ def test_a_stable_run_is_not_flagged(tmp_path):
     assert np.all(result.diverged_at == -1)
 
 
+@pytest.mark.parametrize("label, logs_predictor", [("hidden", False), ("jcpl", False), ("predictive", False),
+                                                   ("predictive-concurrent", True), ("predictive-code", True)])
+def test_a_run_logs_the_predictor_loss_only_where_its_method_trains_the_predictor(label, logs_predictor):
+    from jcpl_jax.running import tensorboard
+
+    assert ("loss/predictor" in tensorboard.series(label, RunConfig(env="pendulum"))) == logs_predictor
+
+
+def test_wandb_logs_into_the_run_folder_without_deprecation_warnings(tmp_path, monkeypatch, capfd):
+    import warnings
+
+    from jcpl_jax.running import tensorboard
+
+    run, elsewhere = tmp_path / "run", tmp_path / "cwd"
+    run.mkdir()
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        logger = tensorboard.SweepLogger(None, ["hidden"], [0], RunConfig(env="pendulum"), wandb_project="jcpl-test",
+                                         wandb_dir=str(run))
+        logger.close()
+    out, err = capfd.readouterr()
+    assert list((run / "wandb").glob("offline-run-*")) and not (elsewhere / "wandb").exists()
+    assert "deprecat" not in (out + err).lower(), out + err
+    assert not [w for w in caught if issubclass(w.category, DeprecationWarning) and "wandb" in str(w.filename)]
+
+
 def test_tensorboard_has_one_series_per_run_at_every_chunk(tmp_path):
     from jcpl_jax.running import tensorboard
 
@@ -320,9 +378,25 @@ def test_tensorboard_has_one_series_per_run_at_every_chunk(tmp_path):
     for run in scalars.values():
         assert [s for s, _ in run["loss/critic"]] == chunks
         assert {"loss/actor", "loss/alpha", "q", "alpha", "entropy"} <= set(run)
+        assert "loss/predictor" not in run  # hidden has no predictor: the series is not logged, not logged as 0
         assert [s for s, _ in run["episode_return"]] == [1000]  # 5 instances end a 200-step episode at 1000
     curves = np.load(out / "curves.npz")
     # the same numbers as curves.npz where a window and a chunk coincide (both 200 env steps)
     np.testing.assert_allclose([v for _, v in scalars["hidden-seed1"]["loss/critic"]],
                                curves["critic_loss"][1, 1:], rtol=1e-5)
+    # the config as hparams, read back by TensorBoard itself, from the run's one event file
+    from tensorboard.backend.event_processing import event_accumulator
+    from tensorboard.plugins.hparams import metadata, plugin_data_pb2
+
+    run_dir = out / "tensorboard" / "hidden-seed1"
+    assert len(list(run_dir.iterdir())) == 1
+    events = event_accumulator.EventAccumulator(str(run_dir))
+    events.Reload()
+    content = events.PluginTagToContent(metadata.PLUGIN_NAME)
+    start = plugin_data_pb2.HParamsPluginData.FromString(content[metadata.SESSION_START_INFO_TAG])
+    hparams = start.session_start_info.hparams
+    assert hparams["method"].string_value == "hidden" and hparams["seed"].number_value == 1
+    assert hparams["steps"].number_value == 1400 and hparams["sac.batch_size"].number_value == 16
+    experiment = plugin_data_pb2.HParamsPluginData.FromString(content[metadata.EXPERIMENT_TAG]).experiment
+    assert [m.name.tag for m in experiment.metric_infos] == ["episode_return"]
     # --no-tensorboard writes none: tests/test_faults.py's runs, which all pass it

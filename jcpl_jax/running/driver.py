@@ -34,7 +34,8 @@ from jcpl_jax.running.sweep import (abstract_records, DivergedError, init_inputs
 
 
 class Progress:
-    """One status line per chunk on stderr: steps, throughput, latest return and losses."""
+    """One status line per chunk on stderr: steps, throughput, the return of the latest training
+    episodes (not the zero-shot score, which `train` prints at its end) and losses."""
 
     def __init__(self, label: str, total_steps: int, runs: int, enabled: bool = True):
         self.label, self.total, self.runs, self.enabled = label, total_steps, runs, enabled
@@ -55,7 +56,7 @@ class Progress:
         rate = "       -" if self.rate is None else f"{self.rate:8.0f}"
         shown = "        -" if np.isnan(ret) else f"{ret:9.2f}"  # nan: no episode has ended yet
         line = (f"[{self.label}] {steps:>7d}/{self.total} env steps {100 * steps / self.total:5.1f}% "
-                f"| {rate} steps/s (sweep) | return {shown} | critic loss {critic_loss:8.3f} "
+                f"| {rate} steps/s (sweep) | train return {shown} | critic loss {critic_loss:8.3f} "
                 f"| {now - self.start:6.1f} s" + (f" | Q diverged in {diverged}/{self.runs} runs" if diverged else "")
                 + (f" | non-finite in {nonfinite}/{self.runs} runs" if nonfinite else ""))
         end = "\n" if (final or not self.tty) else ""
