@@ -63,15 +63,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (FileNotFoundError, ValueError) as err:
             parser.error(str(err))
         out = args.out or os.path.join(args.run_dir, "render.gif")
+        try:  # before any episode is rolled out
+            rendering.check_out(out)
+        except ValueError as err:
+            parser.error(str(err))
+        except OSError as err:
+            return cli.fail(PROG, f"cannot write {out}: {err.strerror or err}", cli.EXIT_USAGE)
         written = []
         for e in range(args.episodes):
-            keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.key), e), len(contexts))
-            clips = [rendering.episode_clip(policy, env, c, k, args.frames) for c, k in zip(contexts, keys)]
+            episode_key = jax.random.fold_in(jax.random.PRNGKey(args.key), e)
+            # a key per context value, so a context's clip is the same alone or anywhere in --compare
+            clips = [rendering.episode_clip(policy, env, c, rendering.context_key(episode_key, c), args.frames)
+                     for c in contexts]
             path = out if args.episodes == 1 else "{0}-{2}{1}".format(*os.path.splitext(out), e)
             try:
                 written.append(rendering.write(path, clips, fps=args.fps))
             except ValueError as err:
                 return cli.fail(PROG, str(err), cli.EXIT_USAGE)
+            except OSError as err:
+                return cli.fail(PROG, f"cannot write {path}: {err.strerror or err}", cli.EXIT_FAILED)
             for c in clips:
                 print(f"{env.name} {policy.label} seed {policy.seed} at {env.contexts.feature} = {c.context:g}: "
                       f"return {c.episode_return:.1f}", file=sys.stderr)

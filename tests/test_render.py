@@ -72,6 +72,29 @@ def test_classic_envs_render_to_gif_and_png(tmp_path, name, contexts):
         rendering.write(str(tmp_path / "page.html"), clips)
 
 
+def _red_pixels(panel: np.ndarray) -> int:
+    """Pixels of the pole's red (#d62728) in an RGB panel."""
+    return int(np.sum(np.all(np.abs(panel.astype(int) - [214, 39, 40]) < 30, axis=-1)))
+
+
+def test_pendulum_panels_share_one_scale_so_the_pole_length_shows():
+    """A comparison draws every pendulum on its longest pole's scale: the 0.5 m pole is a quarter
+    of the 2 m one on screen, not the same size in axes scaled to each."""
+    short, long = random_clip("pendulum", 0.5, 2), random_clip("pendulum", 2.0, 2)
+    assert rendering.reach([short, long]) == pytest.approx(2.4) and rendering.reach([short]) == pytest.approx(1.2)
+    frame = rendering.render_frames([short, long])[0]
+    half = frame.shape[1] // 2
+    ratio = _red_pixels(frame[:, :half]) / _red_pixels(frame[:, half:])
+    assert 0.15 < ratio < 0.4, ratio  # 0.25 for the pole's length; its round caps add a little
+
+
+def test_the_ant_torso_is_coloured_by_its_mass():
+    cs = envs.make("ant").contexts
+    light, default, heavy = (rendering.torso_colour(c, cs) for c in (min(cs.eval), cs.default, max(cs.eval)))
+    luminance = lambda rgba: float(np.dot(rgba[:3], [0.299, 0.587, 0.114]))
+    assert luminance(light) > luminance(default) > luminance(heavy)
+
+
 def test_ant_html_viewer_needs_no_opengl(tmp_path):
     clips = [random_clip("ant", 1.0, 4), random_clip("ant", 100.0, 4)]
     page = rendering.write(str(tmp_path / "page.html"), clips)
@@ -121,6 +144,16 @@ def test_render_command_line(tmp_path):
     assert proc.stderr.count("pendulum jcpl seed 0 at l = ") == 3
     with Image.open(tmp_path / "cmp.gif") as im:
         assert im.n_frames == 8 and im.size[0] > 2 * im.size[1]  # three panels side by side
+    # a context's clip does not depend on its place in --compare: l = 1 alone as in the middle above
+    alone = subprocess.run(render[:4] + ["--context", "1", "--frames", "8", "--out", str(tmp_path / "one.gif")],
+                           capture_output=True, text=True, cwd=ROOT, timeout=600)
+    at_one = [line for line in proc.stderr.splitlines() if "at l = 1:" in line]
+    assert alone.returncode == 0 and at_one and at_one[0] in alone.stderr, (at_one, alone.stderr[-500:])
     bad = subprocess.run(render[:4] + ["--context", "-1"], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert bad.returncode == 2 and "must lie in (0.0, inf), got -1.0" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+    (tmp_path / "a-file").write_text("")  # a folder that cannot be made, even by root
+    unwritable = subprocess.run(render[:4] + ["--out", str(tmp_path / "a-file" / "x.gif")], capture_output=True,
+                                text=True, cwd=ROOT, timeout=600)
+    assert unwritable.returncode == 2 and "cannot write" in unwritable.stderr
+    assert len(unwritable.stderr.strip().splitlines()) == 1 and "Traceback" not in unwritable.stderr

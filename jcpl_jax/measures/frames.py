@@ -1,6 +1,7 @@
 """Frames of a policy's episode at a given context, and the files they become.
 
-- The classic envs are drawn with matplotlib (the cart and pole, the pendulum at its own length,
+- The classic envs are drawn with matplotlib (the cart and pole, the pendulum to one scale across
+  the panels of a comparison,
   the car on its hill), so they render anywhere.
 - Ant: MuJoCo's offscreen renderer (`mujoco.Renderer`, the model at the episode's torso mass) for
   GIF / MP4 / PNG, through EGL on a headless machine (`MUJOCO_GL=egl`, with Mesa's surfaceless
@@ -56,11 +57,26 @@ def _frames(clip: Clip) -> int:
 
 # ---- drawing one frame ------------------------------------------------------------------------------
 
-def _draw_classic(ax, clip: Clip, t: int) -> None:
-    from matplotlib.patches import Rectangle
+def reach(clips: list[Clip]) -> float:
+    """The half-width (m) of every pendulum panel of a comparison: its longest pole's, and at least
+    the default length's, so that lengths compare by eye across panels (1.0 without a pendulum)."""
+    lengths = [c.context for c in clips if c.env.name == "pendulum"]
+    default = next((c.env.contexts.default for c in clips if c.env.name == "pendulum"), 1.0)
+    return 1.2 * max([default, *lengths])
+
+
+def _note(ax, text: str) -> None:
+    ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=7, color="0.2", va="bottom")
+
+
+def _draw_classic(ax, clip: Clip, t: int, half_width: float = 1.2) -> None:
+    """One frame of a classic env, its context drawn to scale where it is a length (the pendulum,
+    on the comparison's common `half_width` with a 1 m bar) and written where it is not (CartPole's
+    time step; MountainCar's power, also as an arrow to the scale of C_eval's largest power)."""
+    from matplotlib.patches import FancyArrow, Rectangle
 
     x = np.asarray(clip.physics)[t]
-    name = clip.env.name
+    name, cs = clip.env.name, clip.env.contexts
     ax.set_aspect("equal")
     ax.axis("off")
     if name == "cartpole":
@@ -70,13 +86,19 @@ def _draw_classic(ax, clip: Clip, t: int) -> None:
         ax.plot([-2.4, 2.4], [0, 0], color="0.5", lw=1)
         ax.add_patch(Rectangle((pos - 0.25, -0.1), 0.5, 0.2, color="#1f77b4"))
         ax.plot([pos, pos + np.sin(theta)], [0.1, 0.1 + np.cos(theta)], color="#d62728", lw=4)  # 2 x half-length
+        _note(ax, f"time step tau = {clip.context:g} s ({clip.context / cs.default:.2g} x the default's)")
     elif name == "pendulum":
         theta, l = x[0], clip.context
-        r = max(l, 1e-3)
-        ax.set_xlim(-1.2 * r, 1.2 * r)
-        ax.set_ylim(-1.2 * r, 1.2 * r)
-        ax.plot([0, r * np.sin(theta)], [0, r * np.cos(theta)], color="#d62728", lw=4)  # theta = 0 is upright
+        ax.set_xlim(-half_width, half_width)
+        ax.set_ylim(-half_width, half_width)
+        ax.plot([0, l * np.sin(theta)], [0, l * np.cos(theta)], color="#d62728", lw=4,
+                solid_capstyle="round")  # theta = 0 is upright
         ax.plot([0], [0], "ko", ms=4)
+        bar = 10.0 ** np.floor(np.log10(half_width))  # a round length under the panel's half-width
+        ax.plot([half_width - 0.05 * half_width - bar, half_width - 0.05 * half_width], [-0.92 * half_width] * 2,
+                color="0.2", lw=2)
+        ax.text(half_width * 0.95 - bar / 2, -0.88 * half_width, f"{bar:g} m", fontsize=7, ha="center")
+        _note(ax, f"pole length l = {l:g} m")
     elif name == "mountaincar":
         xs = np.linspace(-1.2, 0.6, 200)
         ax.set_xlim(-1.25, 0.65)
@@ -84,6 +106,12 @@ def _draw_classic(ax, clip: Clip, t: int) -> None:
         ax.plot(xs, np.sin(3 * xs), color="0.4")
         ax.plot([0.5, 0.5], [np.sin(1.5), np.sin(1.5) + 0.2], color="#2ca02c", lw=2)  # CARL's goal
         ax.plot([x[0]], [np.sin(3 * x[0])], "s", color="#1f77b4", ms=10)
+        # the engine's push, to the scale of C_eval's strongest (negative: the engine is reversed)
+        length = 0.8 * clip.context / max(abs(v) for v in cs.eval)
+        if length:
+            ax.add_patch(FancyArrow(-0.3, 0.95, length, 0, width=0.03, head_width=0.09,
+                                    head_length=min(0.08, abs(length)), color="#ff7f0e", length_includes_head=True))
+        _note(ax, f"engine power = {clip.context:g} (arrow: to C_eval's largest, {max(abs(v) for v in cs.eval):g})")
     else:
         raise ValueError(f"no drawing for env {name!r}")
 
@@ -105,6 +133,12 @@ class _MujocoFrames:
 
             model = copy.deepcopy(model)
             model.body_mass[env.torso_index] = clip.context
+        else:
+            import copy
+
+            model = copy.deepcopy(model)
+        # the torso coloured by its mass: pale at the lightest of C_eval, dark at the heaviest
+        model.geom_rgba[model.geom_bodyid == env.torso_index] = torso_colour(clip.context, env.contexts)
         self.model, self.data = model, mujoco.MjData(model)
         self.renderer = mujoco.Renderer(model, height, width)
         self.camera = "track" if any(model.camera(i).name == "track" for i in range(model.ncam)) else -1
@@ -121,6 +155,16 @@ class _MujocoFrames:
 
     def close(self):
         self.renderer.close()
+
+
+def torso_colour(context: float, cs) -> np.ndarray:
+    """RGBA of the Ant's torso at mass context `context`: matplotlib's viridis over C_eval's range
+    on a log scale (the masses span two decades), so a heavier torso reads darker."""
+    import matplotlib
+
+    lo, hi = np.log(min(cs.eval)), np.log(max(cs.eval))
+    where = float(np.clip((np.log(context) - lo) / max(hi - lo, 1e-9), 0.0, 1.0))
+    return np.asarray(matplotlib.colormaps["viridis_r"](where), np.float32)
 
 
 def gl_problem() -> str | None:
@@ -149,6 +193,7 @@ def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> lis
     import matplotlib.pyplot as plt
 
     n = max(_frames(c) for c in clips)
+    half_width = reach(clips)
     ant = [_MujocoFrames(c, height, width) if c.env.name.startswith("ant") else None for c in clips]
     fig, axes = plt.subplots(1, len(clips), figsize=(3.4 * len(clips), 3.2), squeeze=False)
     out = []
@@ -158,7 +203,7 @@ def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> lis
                 ax.clear()
                 k = min(t, _frames(clip) - 1)
                 if mj is None:
-                    _draw_classic(ax, clip, k)
+                    _draw_classic(ax, clip, k, half_width)
                 else:
                     ax.imshow(mj.frame(k))
                     ax.axis("off")
@@ -173,12 +218,29 @@ def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> lis
     return out
 
 
+def context_key(key, context: float):
+    """The episode key of one context: `key` folded with the context's float32 bits (not its
+    position in a comparison)."""
+    import jax
+
+    return jax.random.fold_in(key, int(np.float32(context).view(np.uint32)))
+
+
+def check_out(path: str) -> None:
+    """Raises ValueError for an unknown format, OSError where `path`'s folder cannot be written."""
+    from jcpl_jax import files
+
+    if os.path.splitext(path)[1].lower() not in FORMATS:
+        raise ValueError(f"--out must end in one of {', '.join(FORMATS)}, got {path!r}")
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    files.check_writable(folder)
+
+
 def write(path: str, clips: list[Clip], fps: int = 20, strip: int = 5) -> str:
     """Writes the clips to `path` (format by its extension, see the module docstring)."""
     ext = os.path.splitext(path)[1].lower()
-    if ext not in FORMATS:
-        raise ValueError(f"--out must end in one of {', '.join(FORMATS)}, got {path!r}")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    check_out(path)
     if ext == ".html":
         return _write_html(path, clips)
     if any(c.env.name.startswith("ant") for c in clips):
