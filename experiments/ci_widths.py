@@ -4,7 +4,8 @@ every method, the default reference's included (so k = 10 is what a 10-seed grid
 would have reported): per env and method the seed-level IQM of normalised scores, then of raw
 returns (MountainCar's normalised scale moves with its default reference's seeds: RESULTS.md), over
 all eval contexts with its 95% CI (whole agents resampled) and the CI's width at each k; then each of the
-paper's claims with its verdict at each k (`paper.claims`: paper CI, seed level, raw returns).
+paper's claims with its verdict at each k (`claims.env_claims` on the first k agents of each method: the
+CI of the difference decides; the references stay whole there).
 
     python experiments/ci_widths.py results/seeds100 --seeds 10 100
 """
@@ -18,7 +19,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from jcpl_jax import envs, files  # noqa: E402
-from jcpl_jax.measures import metrics, paper, references, report  # noqa: E402
+from jcpl_jax.measures import claims, metrics, references, report  # noqa: E402
 
 
 def first_seeds(env_dir: str, k: int, reps: int) -> dict:
@@ -75,11 +76,13 @@ def main(argv=None) -> int:
     for key, what in (("iqm_seed", "normalised scores"), ("iqm_raw_seed", "raw returns")):
         width_table(at, done, ks, key, what)
     print(f"(Independent seeds narrow a CI by sqrt(k1 / k2): {np.sqrt(ks[-1] / ks[0]):.2f} from {ks[0]} to {ks[-1]}.)\n")
-    verdicts = {k: paper.claims(at[k]) for k in ks}
-    print("| claim | " + " | ".join(f"verdict at {k} seeds" for k in ks) + " |")
+    verdicts = {k: [r for e in done for r in claims.env_claims(e, os.path.join(args.root, e), reps=args.bootstrap_reps,
+                                                                 first=k)] for k in ks}
+    print("| claim | " + " | ".join(f"verdict at {k} seeds (difference [95% CI])" for k in ks) + " |")
     print("| --- |" + " --- |" * len(ks))
-    for i, (claim, _, _) in enumerate(verdicts[ks[0]]):
-        print(f"| {claim} | " + " | ".join(verdicts[k][i][1] for k in ks) + " |")
+    for i, row in enumerate(verdicts[ks[0]]):
+        cells = [f"{verdicts[k][i]['verdict']} ({metrics.format_interval(verdicts[k][i]['difference'])})" for k in ks]
+        print(f"| {row['claim']} | " + " | ".join(cells) + " |")
     return 0
 
 

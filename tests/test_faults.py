@@ -86,7 +86,7 @@ def _interrupt_and_resume(reference, tmp_path, point, sig):
     return proc, resumed
 
 
-SLOW = ["compile", "warmup", "checkpoint-write", "evaluation", "file-write:summary.json"]
+SLOW = ["compile", "warmup", "evaluation"]
 # SIGTERM at the chunk is delivered twice: `timeout` sends its signal to the child and then to the
 # child's process group, so the driver gets one request twice (a 10x-budget Ant grid on an H200
 # once stopped at once from it and its resume lost 17 000 steps). The repeat must not count as the
@@ -102,12 +102,14 @@ def test_fault_then_resume(reference, tmp_path, point, sig):
         assert "interrupted by SIGTERM at learning, env step" in proc.stderr, proc.stderr[-2000:]  # the driver's stop
 
 
-# SIGKILL is not handled, so what it tests is the state on disk at the kill. Killed in the warm-up it
-# leaves what a kill in compilation leaves (no checkpoint), in the evaluation a subset of what a kill
-# while scores.npz is written leaves (that case also has the file's temporary half): those two are
-# SIGTERM only, the handler's own phases.
-SLOW_CASES = [(p, s) for p in SLOW for s in ("SIGTERM", "SIGKILL")
-              if (p, s) not in {("warmup", "SIGKILL"), ("evaluation", "SIGKILL")}]
+# SIGKILL is not handled, so what it tests is the state on disk at the kill: FAST's kills mid-chunk,
+# mid-checkpoint (an orbax temporary folder) and mid-file (an atomic write's temporary half), and
+# here the kill before anything is saved; a kill in the warm-up leaves what a kill in compilation
+# leaves, one in the evaluation a subset of what a kill while scores.npz is written leaves. SIGTERM
+# at each phase the handler names: FAST's learning and writing files, here compilation, warm-up and
+# evaluation. (The warm-up's own checkpoint write and summary.json's write run the code of FAST's
+# checkpoint-write#2 and scores.npz cases.)
+SLOW_CASES = [(p, "SIGTERM") for p in SLOW] + [("compile", "SIGKILL")]
 
 
 @pytest.mark.slow

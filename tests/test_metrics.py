@@ -200,52 +200,6 @@ def test_random_forest_recovers_an_informative_latent_and_not_noise():
     assert good < 0.01 < 0.2 < bad  # Var(contexts) ~ 0.37
 
 
-def test_claim_verdicts_follow_the_intervals():
-    from jcpl_jax.measures import paper
-
-    def summary(jcpl, predictive, mse_j, mse_p):
-        return {"iqm": {"jcpl": {"all": jcpl}, "predictive": {"all": predictive}},
-                "latent_mse": {"jcpl": {"per_seed": mse_j}, "predictive": {"per_seed": mse_p}}}
-
-    verdicts = {c: v for c, v, _ in paper.claims({
-        "cartpole": summary((1.0, 0.9, 1.1), (0.5, 0.4, 0.6), [0.1, 0.11], [0.5, 0.52]),   # jcpl clearly better
-        "pendulum": summary((0.5, 0.4, 0.6), (1.0, 0.9, 1.1), [0.5, 0.5], [0.5, 0.5]),     # the other way round
-        "mountaincar": summary((0.5, 0.2, 0.8), (0.6, 0.3, 0.9), [1.0, 3.0], [1.5, 2.5]),  # overlapping
-    })}
-    assert verdicts["jcpl beats predictive identification in IQM on cartpole (all eval contexts)"] == "reproduced"
-    assert verdicts["jcpl beats predictive identification in IQM on pendulum (all eval contexts)"] == "not reproduced"
-    assert verdicts["predictive identification beats jcpl in IQM on mountaincar"].startswith("inconclusive")
-    assert verdicts["jcpl's latents predict the context better than predictive's on cartpole"] == "reproduced"
-
-
-def test_claim_verdicts_add_the_seed_level_interval_and_name_the_variant():
-    from jcpl_jax.measures import paper
-
-    s = {"iqm": {"jcpl-critic": {"all": (1.0, 0.95, 1.05)}, "predictive": {"all": (0.8, 0.75, 0.85)}},
-         "iqm_seed": {"jcpl-critic": {"all": (1.0, 0.7, 1.2)}, "predictive": {"all": (0.8, 0.6, 0.9)}},
-         "latent_mse": {}}
-    (claim, verdict, evidence), = paper.claims({"cartpole": s}, jcpl="jcpl-critic")
-    assert claim.startswith("jcpl-critic beats predictive")
-    assert verdict == "reproduced; seed level: inconclusive (CIs overlap)"
-    assert "seed level: jcpl-critic 1.000 [0.700, 1.200]" in evidence
-
-
-def test_ablation_tables_put_each_variant_beside_its_base_method():
-    from jcpl_jax.measures import paper
-
-    def entry(v):
-        return {"all": (v, v - 0.1, v + 0.1)}
-
-    labels = {"jcpl": 0.5, "jcpl-both": 1.0, "jcpl-actor": -1.0, "jcpl-policy": 0.7, "predictive": 0.9}
-    s = {"iqm": {l: entry(v) for l, v in labels.items()}, "iqm_seed": {l: entry(v) for l, v in labels.items()},
-         "auc": {l: {"mean": 10.0 * v} for l, v in labels.items()},
-         "latent_mse": {l: {"mean": 0.25} for l in ("jcpl", "jcpl-both", "jcpl-actor", "jcpl-policy", "predictive")}}
-    text = paper.ablation_tables({"ant": s})
-    assert "`--ablations encoder-grad`" in text
-    assert "| ant | jcpl-both | 1.000 [0.900, 1.100] | 1.000 [0.900, 1.100] | 10.0 | 0.25 |" in text
-    assert "predictive-variant" not in text  # predictive-code was not run: no table
-
-
 def test_table4_of_a_grid_without_latents_says_so():
     from jcpl_jax.measures import report
 

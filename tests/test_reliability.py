@@ -235,10 +235,10 @@ def test_train_records_a_non_finite_seed_only_when_asked(tmp_path, monkeypatch, 
     summary = files.read_json(str(out / "summary.json"))
     [bad] = summary["nonfinite"]  # NaN contexts: the warm-up's returns are NaN already
     assert bad["method"] == "explicit" and bad["seed"] == 1 and 0 < bad["env_step"] <= 400
-    assert "(mean over 1 seed(s))" in err and "warning: non-finite values in 1 of 2 run(s), left out of the mean: " \
+    assert "over 1 seed(s)" in err and "warning: non-finite values in 1 of 2 run(s), left out of the mean: " \
         f"seed 1 by env step {bad['env_step']}" in err
     assert np.all(np.isfinite(summary["eval_return_per_context"]))  # the finite seed's
-    assert not np.isfinite(summary["eval_return_per_run"][1])
+    assert summary["eval_return_per_run"][1] is None  # not finite: null in the strict JSON
     assert (out / "status").read_text().startswith("finished")
 
 

@@ -182,13 +182,6 @@ def _run_script(script, argv, monkeypatch, capsys) -> str:
     return capsys.readouterr().out
 
 
-def test_results_md_sets_our_tables_beside_the_papers_with_a_verdict_per_claim(grid, monkeypatch, capsys):
-    out = _run_script("results_md.py", ["--results", str(grid), "--title", "tiny"], monkeypatch, capsys)
-    assert out.startswith("## tiny") and "all, seed-level CI" in out
-    assert "| jcpl beats predictive identification in IQM on pendulum (all eval contexts) | **" in out
-    assert "seed level:" in out and "### Ablations" not in out  # no --ablations in this grid
-
-
 def test_replicate_cis_flag_a_replicate_outside_the_intervals(grid, tmp_path, monkeypatch, capsys):
     import shutil
 
@@ -222,7 +215,14 @@ def test_ci_widths_on_all_seeds_are_the_summarys_and_one_seed_has_none(grid, mon
             assert one.endswith("(0.000)")  # one agent: every resample is that agent
             point, lo, hi = summary[key][method]["all"]  # the grid's own measure on its 2 seeds
             assert two.startswith(f"{point:.3f} [{lo:.3f}, {hi:.3f}]"), (key, method)
-    assert "| jcpl beats predictive identification in IQM on pendulum (all eval contexts) | " in out
+    from jcpl_jax.measures import claims
+
+    # each claim's verdict at 2 seeds (all of the grid's agents) is claims.env_claims' own
+    whole = {r["claim"]: r for r in claims.env_claims("pendulum", str(grid / "pendulum"), reps=200)}
+    table = {line.split(" | ")[0][2:]: line.split(" | ") for line in out.splitlines() if line.startswith("| pendulum: ")}
+    assert sorted(table) == sorted(whole)
+    for claim, cells in table.items():
+        assert cells[2].startswith(f"{whole[claim]['verdict']} ("), claim
     monkeypatch.setattr(sys, "argv", ["ci_widths.py", str(grid), "--seeds", "10"])
     with pytest.raises(SystemExit, match="has 2 seeds per method, fewer than 10"):
         runpy.run_path(os.path.join(HERE, "..", "experiments", "ci_widths.py"), run_name="__main__")

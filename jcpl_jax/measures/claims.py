@@ -28,12 +28,12 @@ from jcpl_jax.measures import metrics, paper, report
 MATCH_MARGIN = 0.10  # "jcpl reaches explicit's training performance": within 10% of the env's AUC scale
 
 
-def _seed_scores(env_dir: str) -> dict:
-    """Per-label per-agent matrices [seeds, C]: normalised and raw, the subsets' masks and which
-    contexts the references leave degenerate."""
+def _seed_scores(env_dir: str, first: int | None = None) -> dict:
+    """Per-label per-agent matrices [seeds, C] (each label's `first` agents; None: all): normalised
+    and raw, the subsets' masks and which contexts the references leave degenerate."""
     d = report.load_env(env_dir)
     rand, default = report._references(d, env_dir)
-    raw = {l: metrics.seed_matrix(r) for l, r in d["returns"].items()}
+    raw = {l: metrics.seed_matrix(r[:first]) for l, r in d["returns"].items()}
     norm = {l: metrics.normalise(m, rand, default) for l, m in raw.items()}
     return {"raw": raw, "norm": norm, "subsets": metrics.subset_masks(d["interpolation"].astype(bool)),
             "degenerate": d["contexts"][metrics.degenerate(rand, default)].tolist()}
@@ -44,9 +44,9 @@ def _row(claim, paper_text, ours_text, interval, kind, margin=None, note=""):
             "margin": margin, "verdict": metrics.verdict(interval, margin), "note": note}
 
 
-def iqm_claims(env: str, env_dir: str, jcpl: str = "jcpl", reps: int = 2000) -> list[dict]:
+def iqm_claims(env: str, env_dir: str, jcpl: str = "jcpl", reps: int = 2000, first: int | None = None) -> list[dict]:
     """Table 2 (jcpl vs predictive per subset) and, on Ant, explicit below both learned methods."""
-    s = _seed_scores(env_dir)
+    s = _seed_scores(env_dir, first)
     use_raw = bool(s["degenerate"])
     note = (f"raw returns: the normalisation is degenerate at c = {', '.join(f'{c:g}' for c in s['degenerate'])}"
             if use_raw else "")
@@ -77,10 +77,11 @@ def iqm_claims(env: str, env_dir: str, jcpl: str = "jcpl", reps: int = 2000) -> 
     return rows
 
 
-def summary_claims(env: str, summary: dict, jcpl: str = "jcpl", reps: int = 2000) -> list[dict]:
+def summary_claims(env: str, summary: dict, jcpl: str = "jcpl", reps: int = 2000, first: int | None = None) -> list[dict]:
     """Table 1 (AUC: jcpl above predictive on every env; the highest on Pendulum and Ant; matching
-    explicit, Figure 3) and Table 4 (latent MSE) from an env's summary.json."""
-    auc = {l: np.asarray(v["per_seed"], np.float64) for l, v in summary["auc"].items()}
+    explicit, Figure 3) and Table 4 (latent MSE) from an env's summary.json (each label's `first`
+    agents; None: all)."""
+    auc = {l: np.asarray(v["per_seed"], np.float64)[:first] for l, v in summary["auc"].items()}
     rows = []
     published = paper.AUC.get(env, {})
     if jcpl in auc and published:
@@ -97,7 +98,7 @@ def summary_claims(env: str, summary: dict, jcpl: str = "jcpl", reps: int = 2000
                              f"{np.nanmean(auc['explicit']):.1f} (margin {margin:.1f})",
                              metrics.mean_difference(auc[jcpl], auc["explicit"], reps), "AUC, mean over agents",
                              margin=margin))
-    mse = {l: np.asarray(v["per_seed"], np.float64) for l, v in summary.get("latent_mse", {}).items()}
+    mse = {l: np.asarray(v["per_seed"], np.float64)[:first] for l, v in summary.get("latent_mse", {}).items()}
     published = paper.LATENT_MSE.get(env, {})
     if {jcpl, "predictive"} <= set(mse) and published:
         better, worse = (jcpl, "predictive") if published["jcpl"] <= published["predictive"] else ("predictive", jcpl)
@@ -109,10 +110,11 @@ def summary_claims(env: str, summary: dict, jcpl: str = "jcpl", reps: int = 2000
     return rows
 
 
-def env_claims(env: str, env_dir: str, jcpl: str = "jcpl", reps: int = 2000) -> list[dict]:
-    """Every claim about `env` that its env folder (with a summary) can speak to."""
-    return (iqm_claims(env, env_dir, jcpl, reps)
-            + summary_claims(env, files.read_json(os.path.join(env_dir, "summary.json")), jcpl, reps))
+def env_claims(env: str, env_dir: str, jcpl: str = "jcpl", reps: int = 2000, first: int | None = None) -> list[dict]:
+    """Every claim about `env` that its env folder (with a summary) can speak to, on each label's
+    `first` agents (None: all; the references always whole)."""
+    return (iqm_claims(env, env_dir, jcpl, reps, first)
+            + summary_claims(env, files.read_json(os.path.join(env_dir, "summary.json")), jcpl, reps, first))
 
 
 def all_claims(results: str, jcpl: str = "jcpl", reps: int = 2000) -> list[dict]:

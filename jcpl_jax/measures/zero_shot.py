@@ -56,8 +56,8 @@ def _cell(v) -> str:
 def summary_line(run_dir: str) -> str:
     """The training-curve number `train` prints beside the table, named as what it is."""
     summary = files.read_json(os.path.join(run_dir, "summary.json"))
-    final = summary.get("final_return_mean")
+    final, seeds = summary.get("final_return_mean"), len(summary["seeds"]) - len(summary.get("nonfinite", []))
     if final is None:
-        return "training return: n/a (no training episode ended in the last 10% of training)"
+        return f"training return: n/a (no training episode ended in the last 10% of training, over {seeds} seed(s))"
     return (f"training return: {final:.2f} (mean return of the training episodes that ended in the last 10% of "
-            f"training, over {len(summary['seeds']) - len(summary.get('nonfinite', []))} seed(s); not the zero-shot score)")
+            f"training, over {seeds} seed(s); not the zero-shot score)")
