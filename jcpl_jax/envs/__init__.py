@@ -1,9 +1,12 @@
-"""Registry of contextual environments: `make("pendulum")` returns an env (see `base.ContextualEnv`)."""
+"""Registry of contextual environments: `make("pendulum")` returns an env (see `base.ContextualEnv`);
+`register` adds your own (docs/environments.md)."""
 
 from __future__ import annotations
 
+import re
 from typing import Callable
 
+from jcpl_jax.contexts import CONTEXT_SETS, ContextSet
 from jcpl_jax.envs.base import ContextualEnv, EnvState, reset_for_step, step_auto_reset
 
 
@@ -42,6 +45,44 @@ PAPER_ENVS = ("cartpole", "pendulum", "mountaincar", "ant")
 
 
 ANT_MASS_MODES = ("relative", "absolute")  # how Ant's context sets the torso (see envs.ant)
+_REGISTERED: dict[str, ContextSet] = {}  # envs added by `register`, with their context sets
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # an env name is a folder name in results roots
+
+
+def register(name: str, factory: Callable[[], ContextualEnv], contexts: ContextSet, replace: bool = False) -> None:
+    """Adds your env `name`: `factory()` builds it (a `ContextualEnv` whose `contexts` is
+    `contexts`). Every command and API call of this process then takes it like a paper env
+    (`RunConfig(env=name)`, `python -m jcpl_jax.train --env name` run through `train.main`, grids).
+    Raises ValueError for a name that is taken (unless `replace`) or not a plain folder name, and
+    for context sets that are not valid (empty, not finite, eval values inside C_train only)."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ValueError(f"an env name is letters, digits, '_', '.' and '-' (a folder name), got {name!r}")
+    if (name in REGISTRY or name in CONTEXT_SETS) and not (replace and name in _REGISTERED):
+        raise ValueError(f"environment {name!r} exists already" + (
+            "; pass replace=True to register it again" if name in _REGISTERED else " (a built-in env)"))
+    if not isinstance(contexts, ContextSet):
+        raise ValueError(f"contexts must be a jcpl_jax.contexts.ContextSet, got {type(contexts).__name__}")
+    if contexts.env != name:
+        raise ValueError(f"contexts.env is {contexts.env!r}, not the name it is registered under, {name!r}")
+    contexts.validate(contexts.train, "C_train")
+    contexts.validate(contexts.eval, "C_eval")
+    contexts.validate([contexts.default], "default context")
+    if not callable(factory):
+        raise ValueError(f"factory must be callable (it builds the env), got {factory!r}")
+
+    def make_registered(ant_mass: str) -> ContextualEnv:  # the option concerns the Ant alone
+        env = factory()
+        if getattr(env, "contexts", None) != contexts:
+            raise ValueError(f"the env that {name!r}'s factory builds has other context sets than were registered")
+        return env
+
+    REGISTRY[name] = make_registered
+    _REGISTERED[name] = contexts
+
+
+def registered(name: str) -> bool:
+    """Whether `name` was added by `register` (not a built-in env)."""
+    return name in _REGISTERED
 
 
 def make(name: str, ant_mass: str = "relative") -> ContextualEnv:
@@ -64,6 +105,8 @@ def contexts_of(name: str):
 
     if name not in REGISTRY:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(REGISTRY)}")
+    if name in _REGISTERED:
+        return _REGISTERED[name]
     return context_set("ant" if name == "ant-ignore-context" else name)
 
 
@@ -73,4 +116,4 @@ def from_config(config) -> ContextualEnv:
 
 
 __all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_of", "from_config",
-           "make", "reset_for_step", "step_auto_reset"]
+           "make", "register", "registered", "reset_for_step", "step_auto_reset"]

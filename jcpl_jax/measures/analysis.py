@@ -88,6 +88,7 @@ def _episode_end_tasks(latents: np.ndarray, contexts: np.ndarray, folds: int = 5
     seeds, num_contexts, episodes, size = latents.shape
     y = np.repeat(np.asarray(contexts, np.float64), episodes)
     xs = [latents[s].reshape(num_contexts * episodes, size) for s in range(seeds)]
+    folds = min(folds, num_contexts * episodes)  # a tiny grid (fewer latents than folds): leave-one-out
     return _seed_tasks(xs, [y] * seeds, lambda r: KFold(n_splits=folds, shuffle=True, random_state=r),
                        seed, n_estimators)
 

@@ -62,7 +62,7 @@ def probe_r2(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: in
         if x.shape[1] == 0:
             continue
         pred = np.empty_like(y)
-        for train, test in KFold(folds, shuffle=True, random_state=seed).split(x):
+        for train, test in KFold(min(folds, len(y)), shuffle=True, random_state=seed).split(x):  # fewer latents than folds: one each
             probe = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15))).fit(x[train], y[train])
             # inside the training contexts' range: an outlying latent (an episode that ended at its
             # first steps) must not extrapolate the probe to contexts that do not exist

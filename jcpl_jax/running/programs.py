@@ -86,7 +86,7 @@ class Trainer:
         # what the programs are made of besides their arguments' shapes (`program_cache`): not the
         # run folder, nor the first seed (the seeds' keys are arguments)
         self._fingerprint = program_cache.fingerprint(dataclasses.replace(config, out="", seed=0), self.static_method,
-                                                      [str(d) for d in self.runs.devices])
+                                                      [str(d) for d in self.runs.devices], _env_code(config.env, self.env))
 
     def resolved(self) -> dict:
         """The values the config leaves to the env (0 or NaN: "the env's"), as this run uses them."""
@@ -230,6 +230,21 @@ class Trainer:
 # ---- checks of a config before anything runs --------------------------------------------------
 
 MAX_ITERATIONS = 2**31 - 1  # iteration indices are int32 inside the programs
+
+
+def _env_code(name: str, env) -> str:
+    """What a registered env's programs are made of beyond the config: its class's source (a
+    built-in env's code is this package's version, which the program cache keys already); where
+    the source cannot be read, a value of this process alone, so its programs are never reused."""
+    if not envs.registered(name):
+        return ""
+    import inspect
+    import uuid
+
+    try:
+        return f"{type(env).__module__}.{type(env).__qualname__}:{inspect.getsource(type(env))}{env!r}"
+    except (OSError, TypeError):
+        return uuid.uuid4().hex
 
 
 def validate(config: RunConfig) -> None:
