@@ -283,7 +283,7 @@ def test_forest_jobs_share_the_cores_among_the_envs_measured_at_once(monkeypatch
     assert grid._measure_workers(None) == 0
 
 
-def test_each_envs_measures_get_the_cores_the_envs_after_it_leave(monkeypatch):
+def test_each_envs_measures_get_the_cores_the_envs_after_it_leave(monkeypatch, tmp_path):
     """The grid's pipeline with its device part stubbed: CartPole's measures share 16 cores with the
     three envs measured after it (4 processes), the last env's take every core."""
     import concurrent.futures
@@ -309,14 +309,14 @@ def test_each_envs_measures_get_the_cores_the_envs_after_it_leave(monkeypatch):
     monkeypatch.setattr(grid.concurrent.futures, "ProcessPoolExecutor", Pool)
     monkeypatch.setattr(grid, "plan", lambda env, config, s: grid.EnvJob(env, config, env, env))  # finished
     envs = ["cartpole", "pendulum", "mountaincar", "ant"]
-    s = grid.GridSettings(out="unused", labels=("hidden",), seeds=1, episodes=1)
+    s = grid.GridSettings(out=str(tmp_path / "grid"), labels=("hidden",), seeds=1, episodes=1)  # it locks its root
     summaries, _ = grid.run_grid({env: None for env in envs}, s, guard.RunGuard(hard_exit=False))
     assert submitted == [("cartpole", 4), ("pendulum", 5), ("mountaincar", 8), ("ant", 16)]
     assert [x["env"] for x in summaries] == envs
 
 
 
-def test_a_later_envs_compile_counts_only_the_wait_its_preparation_left(monkeypatch):
+def test_a_later_envs_compile_counts_only_the_wait_its_preparation_left(monkeypatch, tmp_path):
     """The grid prepares env k+1 (traces, starts its compiles) while env k trains: the first env's
     "compile (waited for)" is its whole preparation, a later one's only what the driver waited for
     after the env before (here none: each preparation, 0.3 s, ends within the training, 0.6 s)."""
@@ -338,7 +338,7 @@ def test_a_later_envs_compile_counts_only_the_wait_its_preparation_left(monkeypa
     monkeypatch.setattr(grid, "train_and_evaluate", train_and_evaluate)
     monkeypatch.setattr(grid.parallel, "is_writer", lambda: False)  # no measures
     envs = ["cartpole", "pendulum", "mountaincar"]
-    s = grid.GridSettings(out="unused", labels=("hidden",), seeds=1, episodes=1)
+    s = grid.GridSettings(out=str(tmp_path / "grid"), labels=("hidden",), seeds=1, episodes=1)  # it locks its root
     _, timings = grid.run_grid({env: None for env in envs}, s, guard.RunGuard(hard_exit=False))
     waited = [timings[f"{env}: compile (waited for)"] for env in envs]
     assert 0.3 <= waited[0] < 0.5 and all(0.01 <= w < 0.15 for w in waited[1:]), waited
