@@ -1,7 +1,7 @@
 """Shared test settings: CPU only, float32 as in production, XLA's CPU backend at optimisation
-level 1, and one persistent XLA compilation cache per test worker, used by this process and by the
-commands' subprocesses alike, so a program that several tests (or a killed run and its resume)
-build is compiled once."""
+level 1, and one persistent XLA compilation cache for the whole run (made where pytest starts and
+inherited by both xdist workers and the commands' subprocesses), so a program that several tests
+(or a killed run and its resume) build is compiled once."""
 
 import os
 import tempfile

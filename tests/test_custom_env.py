@@ -73,12 +73,13 @@ def test_register_refuses_a_taken_name_a_bad_name_and_context_sets_that_are_not_
 
 
 def test_the_api_trains_and_evaluates_a_registered_env(tmp_path):
-    config = jcpl_jax.RunConfig(env="drift", steps=600, eval_episodes=2,
+    # TINY's config, as the command line's below: their programs are compiled once
+    config = jcpl_jax.RunConfig(env="drift", method="jcpl", steps=600, eval_episodes=1,
                                 sac=jcpl_jax.SACConfig(learning_starts=200, batch_size=16, hidden_sizes=(16, 16)),
-                                encoder=jcpl_jax.EncoderConfig(context_list_size=4))
-    result = jcpl_jax.train_sweep(config, methods=["hidden", "jcpl"], seeds=[0], out=str(tmp_path / "api"))
+                                encoder=jcpl_jax.EncoderConfig(context_list_size=4), log_every=200)
+    result = jcpl_jax.train_sweep(config, methods=["jcpl"], seeds=[0], out=str(tmp_path / "api"))
     returns = np.asarray(result.evaluation.returns)
-    assert returns.shape == (2, len(DRIFT.eval), 2) and np.all(np.isfinite(returns)) and np.all(returns <= 0)
+    assert returns.shape == (1, len(DRIFT.eval), 1) and np.all(np.isfinite(returns)) and np.all(returns <= 0)
     policy = jcpl_jax.load_policy(str(tmp_path / "api"), method="jcpl", seed=0)
     episode = policy.episode(Drift(), 0.25, jax.random.PRNGKey(0))
     assert int(episode.length) == 40
@@ -92,9 +93,9 @@ def test_the_command_lines_train_evaluate_and_report_a_registered_env(tmp_path, 
     assert evaluate.main([str(run), "--episodes", "1"]) == 0
     assert json.loads((run / "config.json").read_text())["resolved"]["eval_contexts"] == list(DRIFT.eval)
     grid = tmp_path / "grid"
-    assert reproduce.main(["--envs", "drift", "--methods", "hidden", "jcpl", "default", "--seeds", "1",
+    assert reproduce.main(["--envs", "drift", "--methods", "jcpl", "default", "--seeds", "1",
                            "--episodes", "1", "--bootstrap-reps", "50", "--no-interventions", "--out", str(grid)]
                           + TINY) == 0
     summary = json.loads((grid / "drift" / "summary.json").read_text())
-    assert summary["env"] == "drift" and set(summary["iqm_raw"]) == {"hidden", "jcpl", "default"}
+    assert summary["env"] == "drift" and set(summary["iqm_raw"]) == {"jcpl", "default"}
     assert (grid / "drift" / "figures" / "violins.png").is_file() and "| drift |" in (grid / "summary.md").read_text()
