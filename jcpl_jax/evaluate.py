@@ -92,7 +92,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def _evaluate_run(args, parser) -> int:
     try:
-        config, _, _ = restore.read_run(args.run_dir)
+        config, labels, seeds = restore.read_run(args.run_dir)
         if run_folder.get_status(args.run_dir) != "finished":
             status = run_folder.describe_status(args.run_dir)
             then = "" if "resume with" in status else f"; resume it with: python -m jcpl_jax.train --resume {args.run_dir}"
@@ -105,7 +105,6 @@ def _evaluate_run(args, parser) -> int:
     except (FileNotFoundError, ValueError) as err:
         parser.error(str(err))
     guard.set_phase("writing files")
-    labels, seeds = restore.read_run(args.run_dir)[1:]
     try:
         files.drop_manifest(args.run_dir)
         write_scores(args.run_dir, config.env, evaluation, labels, seeds, args.episodes, config.steps,

@@ -59,7 +59,8 @@ def _frames(clip: Clip) -> int:
 
 def reach(clips: list[Clip]) -> float:
     """The half-width (m) of every pendulum panel of a comparison: its longest pole's, and at least
-    the default length's, so that lengths compare by eye across panels (1.0 without a pendulum)."""
+    the default length's, with a fifth to spare, so that lengths compare by eye across panels (1.2
+    without a pendulum)."""
     lengths = [c.context for c in clips if c.env.name == "pendulum"]
     default = next((c.env.contexts.default for c in clips if c.env.name == "pendulum"), 1.0)
     return 1.2 * max([default, *lengths])

@@ -138,10 +138,11 @@ def _on_device(packed) -> bool:
 
 
 def _host_ints(digests) -> dict[str, list[int]]:
-    """Digests as JSON ints (a device scalar is replicated: any process reads its own copy)."""
-    def one(x):
-        return int(np.asarray(x.addressable_data(0) if isinstance(x, jax.Array) else x))
-    return {key: [one(a), one(b)] for key, (a, b) in digests.items()}
+    """Digests as JSON ints, in one transfer (a device scalar is replicated: any process reads its
+    own copy)."""
+    local = {key: [x.addressable_data(0) if isinstance(x, jax.Array) else x for x in pair]
+             for key, pair in digests.items()}
+    return {key: [int(v) for v in pair] for key, pair in jax.device_get(local).items()}
 
 
 def _pack(tree) -> tuple[dict[str, Any], dict[str, list[int]]]:
