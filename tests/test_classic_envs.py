@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from jcpl_jax import envs
+from jcpl_jax.envs import classic, features
 
 STEPS = 120
 RTOL = ATOL = 1e-5  # float32 here, float64 in gymnasium
@@ -24,14 +25,16 @@ def _contexts(env):
     return [cs.train[0], cs.train[-1], cs.eval[0], cs.eval[-1], cs.eval[len(cs.eval) // 2]]
 
 
-def _run_against(env_name, make_ref, set_ref, ref_step):
-    env = envs.make(env_name)
+def _run_against(env_name, make_ref, set_ref, ref_step, env=None, contexts=None):
+    """`env` (default: `envs.make(env_name)`) against gymnasium's env `make_ref(c)` at each context
+    `c` of `contexts` (default: five of the paper's values), one step at a time."""
+    env = env or envs.make(env_name)
     step, reset = jax.jit(env.step), jax.jit(env.reset)
     rng = np.random.default_rng(0)
     key = jax.random.PRNGKey(0)
-    for c in _contexts(env):
+    for c in (_contexts(env) if contexts is None else contexts):
         ref = make_ref(c)
-        ctx = jnp.float32(c)
+        ctx = jnp.asarray(c, jnp.float32)
         key, k = jax.random.split(key)
         state = reset(k, ctx)
         for _ in range(STEPS):
@@ -214,3 +217,112 @@ def test_finite_and_within_reward_range_for_every_eval_context(name):
     # the per-step bounds the divergence flags build on (`jcpl_jax.divergence`)
     r_min, r_max = env.reward_range
     assert r_min - 1e-4 <= float(np.min(rew)) and float(np.max(rew)) <= r_max + 1e-4, (np.min(rew), np.max(rew))
+
+
+# Every CARL feature of the classic envs (`envs.features`) against gymnasium with that attribute
+# changed. CARL sets a feature as an attribute of gymnasium's env; where gymnasium derives a
+# quantity from it in its constructor (CartPole's total mass and mass x length), the oracle derives
+# it again, as the physics has it. The reset features are checked on their distributions below.
+DYNAMICS = {
+    "pendulum": {"max_speed": 5.0, "dt": 0.03, "g": 4.0, "m": 2.0, "l": 0.6},
+    "cartpole": {"gravity": 15.0, "masscart": 2.5, "masspole": 0.5, "length": 1.2, "force_mag": 25.0,
+                 "tau": 0.01},
+    "mountaincar": {"min_position": -1.0, "max_position": 0.8, "max_speed": 0.05, "goal_position": 0.3,
+                    "goal_velocity": 0.01, "power": 0.004},
+}
+
+
+def _oracle(env_name, values):
+    """gymnasium's env with CARL's defaults overridden by `values`, and its set_ref and ref_step."""
+    full = {**features.defaults(env_name), **values}
+    if env_name == "pendulum":
+        ref = gym.make("Pendulum-v1").unwrapped
+        for k in ("max_speed", "dt", "g", "m", "l"):
+            setattr(ref, k, full[k])
+        return ref, lambda ref, s: setattr(ref, "state", s.copy()), \
+            lambda ref, a: ref.step(2.0 * a.astype(np.float64))[:3]
+    if env_name == "mountaincar":
+        ref = gym.make("MountainCarContinuous-v0").unwrapped
+        for k in ("min_position", "max_position", "max_speed", "goal_position", "goal_velocity", "power"):
+            setattr(ref, k, full[k])
+        return ref, lambda ref, s: setattr(ref, "state", s.astype(np.float32)), lambda ref, a: ref.step(a)[:3]
+    ref = gym.make("CartPole-v1").unwrapped
+    for k in ("gravity", "masscart", "masspole", "length", "tau"):
+        setattr(ref, k, full[k])
+    ref.total_mass, ref.polemass_length = full["masspole"] + full["masscart"], full["masspole"] * full["length"]
+
+    def set_ref(ref, s):
+        ref.state, ref.steps_beyond_terminated = s.copy(), None
+
+    def ref_step(ref, a):  # the continuous force F a as gymnasium's discrete push of |F a|
+        ref.force_mag = full["force_mag"] * abs(float(a[0]))
+        return ref.step(int(a[0] > 0))[:3]
+
+    return ref, set_ref, ref_step
+
+
+@pytest.mark.parametrize("env_name, feature", [(e, f) for e, fs in DYNAMICS.items() for f in fs])
+def test_each_carl_feature_matches_gymnasium_with_that_parameter(env_name, feature):
+    env = type(envs.make(env_name))(context_features=(feature,))
+    value = DYNAMICS[env_name][feature]
+    ref, set_ref, ref_step = _oracle(env_name, {feature: value})
+    ref.reset(seed=0)
+    _run_against(env_name, lambda c: ref, set_ref, ref_step, env=env, contexts=[value])
+
+
+@pytest.mark.parametrize("env_name", list(DYNAMICS))
+def test_one_vmapped_step_steps_instances_that_differ_in_every_feature(env_name):
+    """All dynamics features at once: four instances, each feature at its default or changed in
+    turn, stepped by one vmapped call from random states and compared with gymnasium one by one."""
+    names = tuple(DYNAMICS[env_name])
+    env = type(envs.make(env_name))(context_features=names)
+    defaults = features.defaults(env_name)
+    rng = np.random.default_rng(1)
+    rows = [{n: (DYNAMICS[env_name][n] if (i + j) % 2 else defaults[n]) for j, n in enumerate(names)}
+            for i in range(4)]
+    ctx = jnp.asarray(np.stack([features.vector(env_name, names, r) for r in rows]))
+    assert ctx.shape == (4, len(names))
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 4), ctx)
+    step = jax.jit(jax.vmap(env.step))
+    for _ in range(40):
+        a = rng.uniform(-1, 1, size=(4, 1)).astype(np.float32)
+        physics = np.asarray(state.physics, np.float64)
+        state = step(state, jnp.asarray(a), ctx)
+        for i, row in enumerate(rows):
+            ref, set_ref, ref_step = _oracle(env_name, row)
+            ref.reset(seed=0)
+            set_ref(ref, physics[i])
+            obs, r, term = ref_step(ref, a[i])
+            np.testing.assert_allclose(np.asarray(state.obs[i]), obs, rtol=RTOL, atol=ATOL, err_msg=str(row))
+            np.testing.assert_allclose(float(state.reward[i]), r, rtol=RTOL, atol=ATOL)
+            assert bool(state.terminated[i]) == term, row
+
+
+def test_the_reset_features_set_the_reset_distributions():
+    n, key = 4000, jax.random.PRNGKey(2)
+    pend = classic.Pendulum(context_features=("initial_angle_max", "initial_velocity_max"))
+    s = jax.vmap(pend.reset)(jax.random.split(key, n), jnp.tile(jnp.float32([0.5, 3.0]), (n, 1)))
+    th, thdot = np.asarray(s.physics).T
+    assert np.abs(th).max() <= 0.5 and np.abs(th).max() > 0.49 and np.abs(thdot).max() <= 3 and thdot.max() > 2.95
+    car = classic.MountainCar(context_features=("min_position_start", "max_position_start",
+                                                      "min_velocity_start", "max_velocity_start"))
+    s = jax.vmap(car.reset)(jax.random.split(key, n), jnp.tile(jnp.float32([-1.0, -0.9, -0.02, 0.01]), (n, 1)))
+    x, v = np.asarray(s.physics).T
+    assert x.min() >= -1.0 and x.max() <= -0.9 and x.max() - x.min() > 0.09
+    assert v.min() >= -0.02 and v.max() <= 0.01 and v.max() - v.min() > 0.025
+    # the paper's MountainCar (power only) draws the position it always drew: velocity features off
+    paper, power = envs.make("mountaincar"), classic.MountainCar(context_features=("power", "max_speed"))
+    np.testing.assert_array_equal(paper.reset(key, jnp.float32(1.0)).physics,
+                                  power.reset(key, jnp.float32([1.0, 0.07])).physics)
+
+
+def test_feature_names_and_values_are_checked_by_name():
+    with pytest.raises(ValueError, match="pendulum has no context feature 'mass'; its features: max_speed, dt, g"):
+        classic.Pendulum(context_features=("g", "mass"))
+    with pytest.raises(ValueError, match="named twice"):
+        classic.CartPole(context_features=("tau", "tau"))
+    with pytest.raises(ValueError, match=r"'masspole' \(pole mass\) must be finite and lie in \[0.01, 1.0\], got 2.0"):
+        features.vector("cartpole", ("masspole",), {"masspole": 2.0})
+    np.testing.assert_array_equal(features.vector("cartpole", ("length", "tau"), {"tau": 0.05}), np.float32([0.5, 0.05]))
+    assert [f.name for f in features.of("cartpole")] == ["gravity", "masscart", "masspole", "length", "force_mag",
+                                                         "tau"]
