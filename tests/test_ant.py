@@ -140,6 +140,73 @@ def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
         assert np.abs(ours - c_rollout(1.2 * mass / 10, qpos, qvel)).max() > 1e-3
 
 
+FEATURE_CASES = ({}, {"gravity": -4.0}, {"friction": 0.2}, {"viscosity": 2.0},
+                 {"gravity": -15.0, "friction": 3.0, "viscosity": 0.5, "mass_torso": 40.0})
+
+
+def test_each_carl_feature_follows_mujoco_c_and_one_vmapped_call_steps_them_all():
+    """CARL's Ant features (gravity, friction, viscosity, torso mass) as one context vector: five
+    instances, each feature changed alone and all at once, rolled out by one vmapped call (both
+    solvers converged, as above) against mj_step on the C model with the same change. Measured
+    <= 1.4e-6 in qpos over 50 physics steps; tolerance 1e-4; each change moves qpos by > 0.3."""
+    import mujoco
+    from mujoco import mjx
+
+    from jcpl_jax.envs import features
+    from jcpl_jax.envs.ant import Ant, scaled_mj_model
+
+    names = ("gravity", "friction", "viscosity", "mass_torso")
+    ant = Ant(context_features=names)
+    rows = [{**features.defaults("ant"), **change} for change in FEATURE_CASES]
+    contexts = jnp.asarray(np.stack([features.vector("ant", names, r) for r in rows]))
+
+    @jax.jit
+    @jax.vmap
+    def rollout(c):
+        model = ant.model(c)
+        model = model.replace(opt=model.opt.replace(iterations=ORACLE_ITERATIONS, ls_iterations=ORACLE_ITERATIONS))
+        data = ant.reset(jax.random.PRNGKey(0), c).physics
+
+        def env_step(data, a):
+            data = jax.lax.fori_loop(0, 5, lambda i, d: mjx.step(model, d), data.replace(ctrl=a))
+            return data, data.qpos
+        return data, jax.lax.scan(env_step, data, jnp.asarray(ORACLE_ACTIONS))[1]
+
+    def c_rollout(v, qpos, qvel):
+        sys = ant._brax.sys
+        m = scaled_mj_model(sys.mj_model, ant.torso_index, v["mass_torso"] / 10)
+        m.opt.gravity[2], m.opt.viscosity = v["gravity"], v["viscosity"]
+        m.geom_friction[:, 0] = v["friction"]
+        m.opt.iterations = m.opt.ls_iterations = ORACLE_ITERATIONS
+        m.opt.disableflags = int(sys.opt.disableflags)
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        out = []
+        for a in ORACLE_ACTIONS:
+            d.ctrl[:] = a
+            for _ in range(5):
+                mujoco.mj_step(m, d)
+            out.append(d.qpos.copy())
+        return np.array(out)
+
+    start, ours = rollout(contexts)
+    for i, row in enumerate(rows):
+        qpos, qvel = np.asarray(start.qpos[i], np.float64), np.asarray(start.qvel[i], np.float64)
+        theirs = c_rollout(row, qpos, qvel)
+        np.testing.assert_allclose(np.asarray(ours[i]), theirs, rtol=0, atol=1e-4, err_msg=str(FEATURE_CASES[i]))
+        if i:
+            assert np.abs(theirs - c_rollout(rows[0], qpos, qvel)).max() > 0.1, FEATURE_CASES[i]
+
+
+def test_carl_features_without_an_mjx_counterpart_are_named():
+    from jcpl_jax.envs.ant import Ant
+
+    with pytest.raises(ValueError, match="'elasticity' .* has no counterpart in the MJX model; ant's features: gravity"):
+        Ant(context_features=("mass_torso", "elasticity"))
+    with pytest.raises(ValueError, match="ant has no context feature 'mass_legs'"):
+        Ant(context_features=("mass_legs",))
+
+
 def test_reset_for_step_is_reset_as_the_step_sees_it(ant):
     """The auto-reset's cheaper reset (kinematics, not the whole forward pass) starts episodes the
     step cannot tell from `reset`'s: the same pytree, observation, and 5 steps (25 physics steps)

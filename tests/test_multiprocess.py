@@ -170,7 +170,7 @@ def test_a_lost_process_stops_the_job_cleanly_and_it_resumes(reference, job_cach
     _assert_bitwise(_arrays(out), _arrays(reference))
 
 
-def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(tmp_path):
+def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(job_cache, tmp_path):
     import time
 
     out = tmp_path / "lost-saving"
@@ -178,7 +178,7 @@ def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(tmp
     # barriers, which would wait 300 s; the guard's heartbeat notices the lost peer instead
     start = time.monotonic()
     (rc0, err0), (rc1, _) = _wait(_launch("train", TINY + ["--out", str(out)],
-                                          faults={1: "checkpoint-write:SIGKILL"}))
+                                          faults={1: "checkpoint-write:SIGKILL"}, cache=job_cache))
     waited = time.monotonic() - start
     assert rc1 == -signal.SIGKILL and rc0 == 1, err0[-2000:]
     assert waited < 150, f"process 0 took {waited:.0f} s to stop"
@@ -225,13 +225,13 @@ def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(
     assert capsys.readouterr().err == "jcpl: error: lost process 1 (noticed at learning, where this process waited for it)\n"
 
 
-def test_evaluate_distributed_rewrites_the_same_scores(reference, tmp_path):
+def test_evaluate_distributed_rewrites_the_same_scores(reference, job_cache, tmp_path):
     import shutil
 
     run = tmp_path / "copy"
     shutil.copytree(reference, run)
     (run / "scores.npz").unlink()
-    outcome = _wait(_launch("evaluate", [str(run), "--episodes", "2"]))
+    outcome = _wait(_launch("evaluate", [str(run), "--episodes", "2"], cache=job_cache))
     assert all(rc == 0 for rc, _ in outcome), outcome[0][1][-2000:]
     _assert_bitwise(_arrays(run, ("scores.npz",)), _arrays(reference, ("scores.npz",)))
 

@@ -29,6 +29,11 @@ context: CARL wrote the new system onto a wrapper while the compiled step kept t
 `AntIgnoringContext` is the control for that finding: the same env whose physics ignores the
 context (the model keeps its own torso), while agents still receive the context value.
 
+Beyond the torso mass, `Ant(context_features=(...))` reads any of CARL's Ant features
+(`envs.features`: `gravity` as `opt.gravity`'s z, `friction` as every geom's sliding friction,
+`viscosity` as `opt.viscosity` with MuJoCo's fluid forces on, `mass_torso` as above) from a
+context vector in that order; the features it does not read keep the model's values.
+
 Each step also reports `info["forward_velocity"]`: the torso's x velocity (m/s), brax's
 `forward_reward`, so the evaluation can tell walking from standing.
 """
@@ -45,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jcpl_jax.envs.features as features
 from jcpl_jax.contexts import CONTEXT_SETS, ContextSet
 from jcpl_jax.envs.base import EnvState, initial_state, next_state
 
@@ -164,8 +170,9 @@ class Ant:
     contexts: ContextSet = CONTEXT_SETS["ant"]
     physics_uses_context = True
 
-    def __init__(self, mass: str = "relative"):
+    def __init__(self, mass: str = "relative", context_features: tuple[str, ...] = ("mass_torso",)):
         self.mass = mass  # "relative" or "absolute" (envs.ANT_MASS_MODES)
+        self.context_features = features.check(self.name, context_features)  # the context vector's order
         self._brax = _brax_ant()
         # brax's Ant observes q (less the torso's x, y where brax excludes them) and qd (its
         # `_get_obs`); brax's own `observation_size` runs a reset op by op, and even tracing one
@@ -182,15 +189,30 @@ class Ant:
         return jnp.asarray(context, jnp.float32) / self.contexts.default
 
     def model(self, context: jax.Array):
-        """The brax/MJX system for torso mass `context`: the one place the context acts."""
+        """The brax/MJX system for `context` (the torso mass, or the vector of `context_features`):
+        the one place the context acts."""
         sys = self._brax.sys
         if not self.physics_uses_context:
             return sys
+        names = self.context_features
+        value = dict(zip(names, [context] if len(names) == 1 else [context[..., i] for i in range(len(names))]))
+        if "gravity" in value:
+            sys = sys.replace(opt=sys.opt.replace(gravity=sys.opt.gravity.at[2].set(value["gravity"])))
+        if "friction" in value:
+            sys = sys.replace(geom_friction=sys.geom_friction.at[:, 0].set(value["friction"]))
+        if "viscosity" in value:  # the fluid forces are a static switch of the model: on, they add 0 at 0
+            opt = sys.opt.replace(viscosity=jnp.asarray(value["viscosity"], jnp.float32),
+                                  _impl=sys.opt._impl.replace(has_fluid_params=True))
+            sys = sys.replace(opt=opt)
+        return self._with_torso(sys, value["mass_torso"]) if "mass_torso" in value else sys
+
+    def _with_torso(self, sys, mass: jax.Array):
+        """`sys` with the torso at `mass` (CARL's scale, or kg where absolute), constants following."""
         t = self.torso_index
         if self.mass == "absolute":
-            return sys.replace(body_mass=sys.body_mass.at[t].set(jnp.asarray(context, sys.body_mass.dtype)))
+            return sys.replace(body_mass=sys.body_mass.at[t].set(jnp.asarray(mass, sys.body_mass.dtype)))
         c = {name: jnp.asarray(x, jnp.float32) for name, x in _torso_scaling(t).items()}
-        k = self.mass_factor(context)
+        k = self.mass_factor(mass)
         w = 1.0 / (1.0 + (k - 1.0) * c["lam"])  # (nv,) eigenvalues of M(k)^-1 in V's basis
         return sys.replace(
             body_mass=sys.body_mass.at[t].multiply(k),
@@ -245,11 +267,11 @@ class Ant:
         return next_state(state, s.pipeline_state, s.obs, s.reward, s.done > 0, self.episode_length,
                           {"forward_velocity": s.metrics["forward_reward"]})
 
-    def __hash__(self):  # static under jit: instances of a class and mass mode behave the same
-        return hash((type(self), self.mass))
+    def __hash__(self):  # static under jit: instances of a class, mass mode and features behave the same
+        return hash((type(self), self.mass, self.context_features))
 
     def __eq__(self, other):
-        return type(self) is type(other) and self.mass == other.mass
+        return type(self) is type(other) and (self.mass, self.context_features) == (other.mass, other.context_features)
 
 
 class AntIgnoringContext(Ant):

@@ -71,7 +71,20 @@ FEATURES: dict[str, tuple[Feature, ...]] = {
         Feature("min_velocity_start", 0.0, -_INF, _INF, "reset velocity drawn from U(this, max_velocity_start)"),
         Feature("max_velocity_start", 0.0, -_INF, _INF, "reset velocity drawn from U(min_velocity_start, this)"),
     ),
+    # CARL's Brax Ant (carl/envs/brax/carl_ant.py) on today's MJX model: a feature not in an env's
+    # context keeps the model's own value (gravity -9.81 there; CARL's -9.8 is the legacy model's)
+    "ant": (
+        Feature("gravity", -9.81, -1000.0, -1e-6, "vertical gravitational acceleration", "m/s^2"),
+        Feature("friction", 1.0, 0.0, 100.0, "sliding friction of every geom (contacts take the larger)"),
+        Feature("mass_torso", 10.0, 1e-6, _INF, "torso mass, CARL's scale (relative: c/10 x the model's 0.48 kg)"),
+        Feature("viscosity", 0.0, 0.0, _INF, "viscosity of the medium (MuJoCo's inertia-box fluid model)", "Pa s"),
+    ),
 }
+FEATURES["ant-ignore-context"] = FEATURES["ant"]
+
+# CARL features that today's MJX pipeline has no field for: brax's generalized pipeline reads them
+NOT_ON_MJX = {"elasticity": "brax's generalized-pipeline restitution", "ang_damping": "brax's generalized-pipeline "
+              "angular damping"}
 
 
 def of(env: str) -> tuple[Feature, ...]:
@@ -93,6 +106,9 @@ def check(env: str, names: Sequence[str]) -> tuple[str, ...]:
     if not names:
         raise ValueError(f"{env}: no context features given; {env}'s are {', '.join(f.name for f in of(env))}")
     for n in names:
+        if n not in known and n in NOT_ON_MJX and env.startswith("ant"):
+            raise ValueError(f"{env}: CARL's context feature {n!r} ({NOT_ON_MJX[n]}) has no counterpart in the MJX "
+                             f"model; {env}'s features: {', '.join(f.name for f in of(env))}")
         if n not in known:
             raise ValueError(f"{env} has no context feature {n!r}; its features: {', '.join(f.name for f in of(env))}")
     if len(set(names)) != len(names):
