@@ -16,7 +16,7 @@ from jcpl_jax import api, evaluate, reproduce, train
 from jcpl_jax.running import folder_lock, run_folder
 
 ARGS = ["--env", "pendulum", "--steps", "600", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes",
-        "16", "16", "--log-every", "200", "--seeds", "1", "--eval-episodes", "1", "--no-tensorboard"]
+        "16", "16", "--log-every", "100", "--seeds", "1", "--eval-episodes", "1", "--no-tensorboard"]
 LONG_AGO = time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(0))  # a heartbeat far older than any stale limit
 FILES = ("status", "config.json", "summary.json", "curves.npz", "scores.npz", "latents.npz")
 

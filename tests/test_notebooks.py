@@ -11,8 +11,10 @@ from jcpl_jax.measures import report
 
 HERE = os.path.dirname(__file__)
 NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
-TINY = {"JCPL_NOTEBOOK_STEPS": "1500", "JCPL_NOTEBOOK_SEEDS": "2", "JCPL_NOTEBOOK_EPISODES": "2",
-        "JCPL_NOTEBOOK_HIDDEN": "32,32"}  # 32-wide nets: the quickstart test 128 s -> 76 s on 2 cores
+# the quickstart's sweep is the README's API snippet's (tests/test_readme.py), and the kernel
+# shares the test run's compilation cache, so whichever runs second loads the other's programs
+TINY = {"JCPL_NOTEBOOK_STEPS": "3000", "JCPL_NOTEBOOK_SEEDS": "2", "JCPL_NOTEBOOK_EPISODES": "2",
+        "JCPL_NOTEBOOK_HIDDEN": "32,32"}
 GRID = os.path.join(HERE, "..", "results", "paper")
 NAMES = sorted(f for f in os.listdir(NOTEBOOKS) if f.endswith(".ipynb"))
 
@@ -35,8 +37,9 @@ def test_notebook_executes(name, tmp_path, monkeypatch):
 
     if name.startswith("02"):
         shutil.copytree(GRID, tmp_path / "grid")  # the notebook redraws each env's figures into its folder
-    for k, v in {**TINY, "JCPL_NOTEBOOK_FIGURES": str(tmp_path / "figures"),
-                 "JCPL_RESULTS": str(tmp_path / "grid")}.items():
+    for k, v in {**TINY, "JCPL_NOTEBOOK_FIGURES": str(tmp_path / "figures"), "JCPL_RESULTS": str(tmp_path / "grid"),
+                 "JAX_COMPILATION_CACHE_DIR": os.environ["JCPL_COMPILE_CACHE"],
+                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}.items():
         monkeypatch.setenv(k, v)
     nb = nbformat.read(os.path.join(NOTEBOOKS, name), as_version=4)
     client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",

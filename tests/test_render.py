@@ -135,7 +135,7 @@ def test_render_command_line(tmp_path):
     run = tmp_path / "run"
     train = [sys.executable, "-m", "jcpl_jax.train", "--env", "pendulum", "--method", "jcpl", "--steps", "600",
              "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
-             "--eval-episodes", "0", "--no-tensorboard", "--out", str(run)]
+             "--eval-episodes", "1", "--no-tensorboard", "--out", str(run)]  # test_bad_input's run: its programs
     assert subprocess.run(train, capture_output=True, cwd=ROOT, timeout=600).returncode == 0
     render = [sys.executable, "-m", "jcpl_jax.render", str(run), "--compare", "0.1", "1", "10", "--frames", "8",
               "--out", str(tmp_path / "cmp.gif")]

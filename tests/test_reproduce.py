@@ -353,18 +353,17 @@ def test_score_run_scores_a_run_folder_against_a_grids_references(grid, monkeypa
 
 @pytest.fixture(scope="module")
 def nonfinite_grid(tmp_path_factory):
-    """A grid whose runs 1, 2, 4, 5 train at NaN contexts (hidden seed 1, jcpl seed 0, both explicit
-    seeds), under reproduce's default --nonfinite record."""
+    """A grid whose runs 1, 2, 3, 6 train at NaN contexts (hidden seed 1, both explicit seeds, jcpl
+    seed 0), under reproduce's default --nonfinite record: `grid`'s sweep (the same programs)."""
     out = tmp_path_factory.mktemp("nonfinite")
     import contextlib
     import io
 
-    os.environ["JCPL_FAULT"] = "nonfinite-run:1,2,4,5"
+    os.environ["JCPL_FAULT"] = "nonfinite-run:1,2,3,6"
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            code = _experiment("reproduce").main(["--envs", "pendulum", "--out", str(out), "--methods", "hidden",
-                                                  "jcpl", "explicit", "default"] + TINY)
+            code = _experiment("reproduce").main(["--envs", "pendulum", "--out", str(out)] + TINY)
     finally:
         del os.environ["JCPL_FAULT"]
     assert code == 0
@@ -381,16 +380,17 @@ def test_a_grid_leaves_its_non_finite_runs_out_of_every_measure_by_name(nonfinit
     assert sorted((r["method"], r["seed"]) for r in named) == [("explicit", 0), ("explicit", 1), ("hidden", 1),
                                                                 ("jcpl", 0)]
     summary = json.load(open(env / "summary.json"))
-    assert summary["nonfinite"] == {"hidden": [1], "jcpl": [0], "explicit": [0, 1], "default": []}
-    assert summary["seeds"] == {"hidden": 1, "jcpl": 1, "default": 2}
+    assert summary["nonfinite"] == {"hidden": [1], "jcpl": [0], "explicit": [0, 1], "predictive": [], "default": []}
+    assert summary["seeds"] == {"hidden": 1, "predictive": 2, "jcpl": 1, "default": 2}
     assert "explicit" not in summary["iqm"] and "explicit" not in summary["auc"]
     assert len(summary["latent_mse"]["jcpl"]["per_seed"]) == 1 and np.isfinite(summary["latent_mse"]["jcpl"]["mean"])
     # every measure is the one of the finite runs alone: recomputed here from their rows
     scores = np.load(env / "train" / "scores.npz")
     labels, seeds = scores["methods"].astype(str), scores["seeds"]
     assert not np.isfinite(scores["returns"][(labels == "hidden") & (seeds == 1)]).all()
-    kept = {l: scores["returns"][(labels == l) & (seeds == s)] for l, s in (("hidden", 0), ("jcpl", 1))}
-    kept["default"] = scores["returns"][labels == "default"]
+    kept = {"hidden": scores["returns"][(labels == "hidden") & (seeds == 0)],
+            "predictive": scores["returns"][labels == "predictive"],
+            "jcpl": scores["returns"][(labels == "jcpl") & (seeds == 1)], "default": scores["returns"][labels == "default"]}
     rand = references.load(str(env), "pendulum", "random", scores["contexts"])
     default = references.load(str(env), "pendulum", "default", scores["contexts"], int(scores["train_steps"]))
     np.testing.assert_allclose(default, kept["default"].mean((0, 2)), rtol=1e-6)
@@ -408,7 +408,7 @@ def test_a_grid_leaves_its_non_finite_runs_out_of_every_measure_by_name(nonfinit
     err = (env.parent / "stderr.txt").read_text()
     assert "warning: non-finite values by env step" in err and "recorded: they train on" in err
     assert ("warning: pendulum: runs that went non-finite in training, left out of every measure: hidden seed(s) 1; "
-            "jcpl seed(s) 0; explicit seed(s) 0, 1") in err
+            "explicit seed(s) 0, 1; jcpl seed(s) 0") in err
 
 
 def test_score_run_leaves_the_non_finite_runs_out_as_the_grid_does(nonfinite_grid, monkeypatch, capsys):
