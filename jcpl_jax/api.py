@@ -110,7 +110,8 @@ def _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, s
             if out is not None:
                 g.set_phase("writing files")
                 evaluate_runs.write_scores(out, config.env, result.evaluation, sweep.labels, sweep.seeds,
-                                        config.eval_episodes, config.steps, config.ant_mass)
+                                        config.eval_episodes, config.steps, config.ant_mass,
+                                        contexts=trainer.contexts)
                 run_folder.add_evaluation(out, result.evaluation, result.nonfinite_at < 0)
     except guard.Interrupted as err:
         if out is not None:

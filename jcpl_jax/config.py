@@ -92,6 +92,13 @@ class RunConfig:
         "relative", "Ant's torso-mass context: relative (torso = c/10 x the model's own, inertia and derived "
                     "constants scaled alike: CARL's scale on today's model) or absolute (torso = c kg, CARL's "
                     "literal call, which pins today's 0.9 kg ant to the floor)", ("relative", "absolute"))
+    context_features: tuple[str, ...] = _field(
+        (), "the CARL context feature the contexts vary (one; see jcpl_jax.envs.features), the others at their "
+            "defaults; empty means the env's paper feature")
+    train_contexts: tuple[float, ...] = _field(
+        (), "C_train: the feature's training values; empty means the paper's set, or for another feature the "
+            "rule of jcpl_jax.envs.features (multiples of its default)")
+    eval_contexts: tuple[float, ...] = _field((), "C_eval: the feature's evaluation values; empty as for C_train")
     eval_episodes: int = _field(20, "evaluation episodes per eval context at the end of training; 0 skips")
     log_every: int = _field(1000, "env steps per point of the learning curves")
     out: str = _field("", "run folder; empty means runs/<env>-<method>-seed<seed>")
@@ -136,7 +143,9 @@ def add_arguments(parser: argparse.ArgumentParser, cls, defaults: Any = None,
             continue
         kwargs: dict[str, Any] = {"default": default, "help": f.metadata["help"] + " (default: %(default)s)"}
         if typing.get_origin(hint) is tuple:
-            kwargs.update(type=_positive_int, nargs="+", metavar="N")
+            item = typing.get_args(hint)[0]
+            kwargs.update({int: dict(type=_positive_int, metavar="N"), float: dict(type=_float, metavar="X"),
+                           str: dict(type=str, metavar="NAME")}[item], nargs="+")
         elif hint is int:
             kwargs.update(type=_int)
         elif hint is float:

@@ -108,7 +108,7 @@ def _evaluate_run(args, parser) -> int:
     try:
         files.drop_manifest(args.run_dir)
         write_scores(args.run_dir, config.env, evaluation, labels, seeds, args.episodes, config.steps,
-                     config.ant_mass, interventions=held)
+                     config.ant_mass, interventions=held, contexts=envs.contexts_for(config))
         measured = report.run_interventions(args.run_dir) if held is not None and parallel.is_writer() else None
         files.write_manifest(args.run_dir)
     except OSError as err:

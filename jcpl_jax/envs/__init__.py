@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from typing import Callable
 
@@ -85,10 +86,12 @@ def registered(name: str) -> bool:
     return name in _REGISTERED
 
 
-def make(name: str, ant_mass: str = "relative") -> ContextualEnv:
+def make(name: str, ant_mass: str = "relative", contexts: ContextSet | None = None) -> ContextualEnv:
     """The env called `name`; an unknown name or option raises ValueError listing the valid ones.
 
     `ant_mass` (Ant only): `relative`, the torso at (c / 10) x the model's own, or `absolute`, c kg.
+    `contexts` (a built-in env's `features.context_set`): the env varies that set's feature instead
+    of the paper's.
     """
     try:
         factory = REGISTRY[name]
@@ -96,7 +99,32 @@ def make(name: str, ant_mass: str = "relative") -> ContextualEnv:
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(REGISTRY)}") from None
     if ant_mass not in ANT_MASS_MODES:
         raise ValueError(f"unknown --ant-mass {ant_mass!r}; valid: {', '.join(ANT_MASS_MODES)}")
-    return factory(ant_mass)
+    env = factory(ant_mass)
+    if contexts is None or contexts == env.contexts:
+        return env
+    if name in _REGISTERED:
+        raise ValueError(f"{name} is a registered env: its contexts are the ones registered")
+    if dataclasses.is_dataclass(env):  # the classic envs
+        return dataclasses.replace(env, context_features=(contexts.feature,), contexts=contexts)
+    return type(env)(ant_mass, context_features=(contexts.feature,), contexts=contexts)
+
+
+def contexts_for(config) -> ContextSet:
+    """The context sets a `RunConfig` trains and evaluates on: its env's paper set, or those of
+    `config.context_features` (`features.context_set`, with `train_contexts` / `eval_contexts`)."""
+    from jcpl_jax.envs import features
+
+    if not (config.context_features or config.train_contexts or config.eval_contexts):
+        return contexts_of(config.env)
+    if len(config.context_features) > 1:
+        raise ValueError(f"--context-features {' '.join(config.context_features)}: several features at once are not "
+                         f"supported yet; give one")
+    if config.env in _REGISTERED:
+        raise ValueError(f"{config.env} is a registered env: its contexts are the ones registered, not "
+                         f"--context-features / --train-contexts / --eval-contexts")
+    contexts_of(config.env)  # an unknown env named as such
+    feature = config.context_features[0] if config.context_features else contexts_of(config.env).feature
+    return features.context_set(config.env, feature, config.train_contexts, config.eval_contexts)
 
 
 def contexts_of(name: str):
@@ -111,9 +139,10 @@ def contexts_of(name: str):
 
 
 def from_config(config) -> ContextualEnv:
-    """The env of a `RunConfig`, with its env options."""
-    return make(config.env, ant_mass=config.ant_mass)
+    """The env of a `RunConfig`, with its env options and context sets."""
+    return make(config.env, ant_mass=config.ant_mass, contexts=contexts_for(config))
 
 
-__all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_of", "from_config",
+__all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_for", "contexts_of",
+           "from_config",
            "make", "register", "registered", "reset_for_step", "step_auto_reset"]

@@ -170,9 +170,12 @@ class Ant:
     contexts: ContextSet = CONTEXT_SETS["ant"]
     physics_uses_context = True
 
-    def __init__(self, mass: str = "relative", context_features: tuple[str, ...] = ("mass_torso",)):
+    def __init__(self, mass: str = "relative", context_features: tuple[str, ...] = ("mass_torso",),
+                 contexts: ContextSet | None = None):
         self.mass = mass  # "relative" or "absolute" (envs.ANT_MASS_MODES)
         self.context_features = features.check(self.name, context_features)  # the context vector's order
+        if contexts is not None:  # another feature's sets (envs.make)
+            self.contexts = contexts
         self._brax = _brax_ant()
         # brax's Ant observes q (less the torso's x, y where brax excludes them) and qd (its
         # `_get_obs`); brax's own `observation_size` runs a reset op by op, and even tracing one
@@ -186,7 +189,7 @@ class Ant:
 
     def mass_factor(self, context: jax.Array) -> jax.Array:
         """k: the torso's mass over the model's own (relative: c / CARL's default 10)."""
-        return jnp.asarray(context, jnp.float32) / self.contexts.default
+        return jnp.asarray(context, jnp.float32) / CONTEXT_SETS["ant"].default
 
     def model(self, context: jax.Array):
         """The brax/MJX system for `context` (the torso mass, or the vector of `context_features`):

@@ -9,6 +9,13 @@ its default; with one feature its context is a () scalar, as the paper's envs ha
     features.of("pendulum")            # the env's features, in CARL's order
     features.defaults("pendulum")      # {name: default}
     features.check("pendulum", ("g", "l"))   # the names as a tuple, or ValueError naming the bad one
+    features.context_set("pendulum", "g")    # C_train and C_eval for g by the rule below
+
+Context sets for any feature (`context_set`): C_train = default x 2^(-1.5, -0.5, 0.5, 1.5) and
+C_eval = default x 2^(-3, -2, -1, 0, 1, 2, 3), so C_eval holds the default, three interpolation
+values (|exponent| <= 1) and four extrapolation values, disjoint from C_train; values outside the
+feature's bounds are dropped. Either set can be given instead (`--train-contexts`,
+`--eval-contexts`); a feature whose default is 0 has no multiples and needs both.
 """
 
 from __future__ import annotations
@@ -127,6 +134,48 @@ def parameters(env: str, names: Sequence[str], context) -> dict:
         for i, n in enumerate(names):
             values[n] = context[..., i]
     return values
+
+
+TRAIN_EXPONENTS = (-1.5, -0.5, 0.5, 1.5)  # C_train = default x 2^e
+EVAL_EXPONENTS = (-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0)  # C_eval = default x 2^e
+
+
+def context_set(env: str, feature: str, train: Sequence[float] = (), eval: Sequence[float] = ()):
+    """The `contexts.ContextSet` of `env` varying `feature`: the paper's set where `feature` is the
+    paper's and neither set is given, else the module's rule (each set replaced where given).
+    ValueError names a value out of the feature's bounds, or a rule that leaves fewer than two values."""
+    from jcpl_jax.contexts import CONTEXT_SETS, ContextSet
+
+    (name,) = check(env, (feature,))
+    f = {x.name: x for x in of(env)}[name]
+    paper = CONTEXT_SETS.get("ant" if env == "ant-ignore-context" else env)
+    if paper is not None and paper.feature == name:
+        if not train and not eval:
+            return paper
+        rule_train, rule_eval = paper.train, paper.eval
+    elif f.default == 0:
+        if not (train and eval):
+            raise ValueError(f"{env}: context feature '{name}' defaults to 0, so it has no multiples to build "
+                             f"context sets from: give both --train-contexts and --eval-contexts")
+        rule_train = rule_eval = ()
+    else:
+        # four significant digits (the values a user would type), ascending
+        inside = lambda vs: tuple(sorted(float(f"{v:.4g}") for v in vs if f.lower <= v <= f.upper))
+        rule_train = inside(f.default * 2.0 ** e for e in TRAIN_EXPONENTS)
+        rule_eval = inside(f.default * 2.0 ** e for e in EVAL_EXPONENTS)
+    sets = {}
+    for what, given, rule in (("C_train", train, rule_train), ("C_eval", eval, rule_eval)):
+        values = tuple(float(v) for v in given) or rule
+        for v in values:
+            f.check(v, env)
+        if len(values) < 2 and not given:
+            raise ValueError(f"{env}: the rule leaves {len(values)} {what} value(s) of '{name}' inside its bounds "
+                             f"[{f.lower}, {f.upper}]: give them with --{'train' if what == 'C_train' else 'eval'}"
+                             f"-contexts")
+        sets[what] = values
+    below, above = np.nextafter(f.lower, -np.inf), np.nextafter(f.upper, np.inf)  # ContextSet's bounds are open
+    return ContextSet(env=env, feature=name, description=f.description, unit=f.unit, default=f.default,
+                      train=sets["C_train"], eval=sets["C_eval"], lower=float(below), upper=float(above))
 
 
 def vector(env: str, names: Sequence[str], values: dict[str, float]) -> np.ndarray:

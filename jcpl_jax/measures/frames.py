@@ -61,13 +61,20 @@ def reach(clips: list[Clip]) -> float:
     """The half-width (m) of every pendulum panel of a comparison: its longest pole's, and at least
     the default length's, with a fifth to spare, so that lengths compare by eye across panels (1.2
     without a pendulum)."""
-    lengths = [c.context for c in clips if c.env.name == "pendulum"]
-    default = next((c.env.contexts.default for c in clips if c.env.name == "pendulum"), 1.0)
+    lengths = [c.context for c in clips if c.env.name == "pendulum" and c.env.contexts.feature == "l"]
+    default = next((c.env.contexts.default for c in clips if c.env.name == "pendulum" and c.env.contexts.feature == "l"),
+                   1.0)
     return 1.2 * max([default, *lengths])
 
 
 def _note(ax, text: str) -> None:
     ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=7, color="0.2", va="bottom")
+
+
+def _feature_note(clip: Clip) -> str:
+    """The context written out, for a run that varies a feature other than the paper's."""
+    cs = clip.env.contexts
+    return f"{cs.feature} = {clip.context:g}{' ' + cs.unit if cs.unit else ''} ({cs.description})"
 
 
 def _draw_classic(ax, clip: Clip, t: int, half_width: float = 1.2) -> None:
@@ -87,9 +94,10 @@ def _draw_classic(ax, clip: Clip, t: int, half_width: float = 1.2) -> None:
         ax.plot([-2.4, 2.4], [0, 0], color="0.5", lw=1)
         ax.add_patch(Rectangle((pos - 0.25, -0.1), 0.5, 0.2, color="#1f77b4"))
         ax.plot([pos, pos + np.sin(theta)], [0.1, 0.1 + np.cos(theta)], color="#d62728", lw=4)  # 2 x half-length
-        _note(ax, f"time step tau = {clip.context:g} s ({clip.context / cs.default:.2g} x the default's)")
+        _note(ax, f"time step tau = {clip.context:g} s ({clip.context / cs.default:.2g} x the default's)"
+              if cs.feature == "tau" else _feature_note(clip))
     elif name == "pendulum":
-        theta, l = x[0], clip.context
+        theta, l = x[0], (clip.context if cs.feature == "l" else 1.0)  # 1.0: the pole's own length
         ax.set_xlim(-half_width, half_width)
         ax.set_ylim(-half_width, half_width)
         ax.plot([0, l * np.sin(theta)], [0, l * np.cos(theta)], color="#d62728", lw=4,
@@ -99,7 +107,7 @@ def _draw_classic(ax, clip: Clip, t: int, half_width: float = 1.2) -> None:
         ax.plot([half_width - 0.05 * half_width - bar, half_width - 0.05 * half_width], [-0.92 * half_width] * 2,
                 color="0.2", lw=2)
         ax.text(half_width * 0.95 - bar / 2, -0.88 * half_width, f"{bar:g} m", fontsize=7, ha="center")
-        _note(ax, f"pole length l = {l:g} m")
+        _note(ax, f"pole length l = {l:g} m" if cs.feature == "l" else _feature_note(clip))
     elif name == "mountaincar":
         xs = np.linspace(-1.2, 0.6, 200)
         ax.set_xlim(-1.25, 0.65)
@@ -108,11 +116,12 @@ def _draw_classic(ax, clip: Clip, t: int, half_width: float = 1.2) -> None:
         ax.plot([0.5, 0.5], [np.sin(1.5), np.sin(1.5) + 0.2], color="#2ca02c", lw=2)  # CARL's goal
         ax.plot([x[0]], [np.sin(3 * x[0])], "s", color="#1f77b4", ms=10)
         # the engine's push, to the scale of C_eval's strongest (negative: the engine is reversed)
-        length = 0.8 * clip.context / max(abs(v) for v in cs.eval)
+        length = 0.8 * clip.context / max(abs(v) for v in cs.eval) if cs.feature == "power" else 0.0
         if length:
             ax.add_patch(FancyArrow(-0.3, 0.95, length, 0, width=0.03, head_width=0.09,
                                     head_length=min(0.08, abs(length)), color="#ff7f0e", length_includes_head=True))
-        _note(ax, f"engine power = {clip.context:g} (arrow: to C_eval's largest, {max(abs(v) for v in cs.eval):g})")
+        _note(ax, f"engine power = {clip.context:g} (arrow: to C_eval's largest, {max(abs(v) for v in cs.eval):g})"
+              if cs.feature == "power" else _feature_note(clip))
     else:
         raise ValueError(f"no drawing for env {name!r}")
 
@@ -125,7 +134,12 @@ class _MujocoFrames:
 
         env = clip.env
         model = env._brax.sys.mj_model
-        if env.physics_uses_context and env.mass == "relative":
+        mass = env.contexts.feature == "mass_torso"  # another feature leaves the drawn model as it is
+        if not mass:
+            import copy
+
+            model = copy.deepcopy(model)
+        elif env.physics_uses_context and env.mass == "relative":
             from jcpl_jax.envs.ant import scaled_mj_model
 
             model = scaled_mj_model(model, env.torso_index, clip.context / env.contexts.default)
@@ -139,7 +153,8 @@ class _MujocoFrames:
 
             model = copy.deepcopy(model)
         # the torso coloured by its mass: pale at the lightest of C_eval, dark at the heaviest
-        model.geom_rgba[model.geom_bodyid == env.torso_index] = torso_colour(clip.context, env.contexts)
+        if mass:
+            model.geom_rgba[model.geom_bodyid == env.torso_index] = torso_colour(clip.context, env.contexts)
         self.model, self.data = model, mujoco.MjData(model)
         self.renderer = mujoco.Renderer(model, height, width)
         self.camera = "track" if any(model.camera(i).name == "track" for i in range(model.ncam)) else -1

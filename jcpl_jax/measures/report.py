@@ -17,9 +17,9 @@ import os
 
 import numpy as np
 
-from jcpl_jax import envs, files
+from jcpl_jax import files
 from jcpl_jax.measures import interventions as interventions_lib
-from jcpl_jax.measures import analysis, metrics, nonfinite, plots, references
+from jcpl_jax.measures import analysis, metrics, nonfinite, plots, references, scores_file
 
 
 PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
@@ -49,8 +49,7 @@ def load_env(env_dir: str) -> dict:
     dropped = nonfinite.left_out(train_dir)
     keep = nonfinite.kept_rows(scores["methods"], scores["seeds"], dropped)
     every_label = dict.fromkeys(str(l) for l in scores["methods"])
-    meta = ("env", "contexts", "interpolation", "episodes", "train_steps", "ant_mass")  # evaluation.write_scores
-    scores = {k: v if k in meta else v[keep] for k, v in scores.items()}  # the rest is per run
+    scores = {k: v if k in scores_file.META else v[keep] for k, v in scores.items()}  # the rest is per run
     latents = latents[keep]
     latent_steps = None if latent_steps is None else latent_steps[keep]
     keep_curves = nonfinite.kept_rows(curves["methods"], curves["seeds"], dropped)
@@ -59,6 +58,7 @@ def load_env(env_dir: str) -> dict:
     return dict(
         nonfinite={l: dropped.get(l, []) for l in every_label},
         env=str(scores["env"]), contexts=scores["contexts"], interpolation=scores["interpolation"],
+        context_set=scores_file.context_set(scores),
         ant_mass=ant_mass,
         train_steps=int(scores["train_steps"]), returns=group_by_label(scores["returns"], labels),
         **({"forward_velocity": group_by_label(scores["forward_velocity"], labels)}
@@ -231,7 +231,7 @@ def run_interventions(run_dir: str, reps: int = 2000) -> dict:
         latents = f["latents"]
     labels = scores["methods"]
     d = {"env": str(scores["env"]), "contexts": scores["contexts"], "interpolation": scores["interpolation"],
-         "latents": group_by_label(latents, labels),
+         "context_set": scores_file.context_set(scores), "latents": group_by_label(latents, labels),
          "interventions": {c: group_by_label(scores["returns" if c == "inferred" else f"returns_{c}"], labels)
                            for c in interventions_lib.CONDITIONS}}
     measured = interventions_measures(d, reps)
@@ -252,7 +252,7 @@ def _with_latents(per_label: dict) -> dict:
 # ---- the paper's figures: name -> function(d, summary, env_dir) -> Figure or None --------------
 
 def _fig_violins(d, summary, env_dir):
-    return plots.violins(d["returns"], envs.contexts_of(d["env"]), d["contexts"], d["interpolation"])
+    return plots.violins(d["returns"], d["context_set"], d["contexts"], d["interpolation"])
 
 
 def _fig_iqm(d, summary, env_dir):
@@ -280,13 +280,13 @@ def _fig_losses(d, summary, env_dir):
 
 def _fig_latents(d, summary, env_dir):
     latents = _with_latents(d["latents"])
-    return plots.latent_scatter(latents, d["contexts"], envs.contexts_of(d["env"])) if latents else None
+    return plots.latent_scatter(latents, d["contexts"], d["context_set"]) if latents else None
 
 
 def _fig_velocity(d, summary, env_dir):  # Ant's: do the agents walk, and how fast at each mass?
     if "forward_velocity" not in d:
         return None
-    return plots.per_context(d["forward_velocity"], envs.contexts_of(d["env"]), d["contexts"], d["interpolation"],
+    return plots.per_context(d["forward_velocity"], d["context_set"], d["contexts"], d["interpolation"],
                              "forward velocity of the torso (m/s, zero-shot)", "forward velocity")
 
 
@@ -294,7 +294,7 @@ def _fig_interventions(d, summary, env_dir):  # does the policy act on what the 
     if not summary.get("interventions"):
         return None
     returns = {c: _with_latents(r) for c, r in d["interventions"].items()}
-    return plots.interventions(returns, envs.contexts_of(d["env"]), d["contexts"], d["interpolation"])
+    return plots.interventions(returns, d["context_set"], d["contexts"], d["interpolation"])
 
 
 FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,

@@ -70,12 +70,14 @@ def evaluate_random(env_name: str, seeds: Sequence[int], episodes: int, ant_mass
 
 def write_scores(out: str, env_name: str, evaluation: Evaluation, labels: Sequence[str],
                  seeds: Sequence[int], episodes: int, steps: int | None, ant_mass: str = "relative",
-                 interventions: dict[str, Evaluation] | None = None) -> None:
+                 interventions: dict[str, Evaluation] | None = None, contexts=None) -> None:
     """`scores.npz` (returns per run, context, episode, and the env's per-episode measures such as
     Ant's `forward_velocity`) and `latents.npz` of one evaluation; with `interventions`
-    (`evaluate_interventions`), also `returns_<condition>` (and `<measure>_<condition>`) of each."""
-    cs = envs.contexts_of(env_name)
+    (`evaluate_interventions`), also `returns_<condition>` (and `<measure>_<condition>`) of each.
+    `contexts`: the run's `ContextSet` (`envs.contexts_for(config)`), the env's paper set if None."""
+    cs = envs.contexts_of(env_name) if contexts is None else contexts
     meta = dict(env=np.array(env_name), contexts=np.asarray(cs.eval, np.float32),
+                feature=np.array(cs.feature), train_contexts=np.asarray(cs.train, np.float32),
                 interpolation=contexts_lib.interpolation_mask(cs.eval, cs.train),
                 methods=np.array(list(labels)), seeds=np.asarray(seeds), episodes=np.int64(episodes),
                 train_steps=np.int64(-1 if steps is None else steps), ant_mass=np.array(ant_mass))

@@ -162,13 +162,13 @@ def train_and_evaluate(job: EnvJob, s: GridSettings, g: guard.RunGuard, timings:
                 if s.interventions else None)
         g.set_phase("writing files")
         evaluate_runs.write_scores(job.train_dir, env, trained, sweep.labels, sweep.seeds, s.episodes, job.config.steps,
-                                job.config.ant_mass, interventions=held)
+                                job.config.ant_mass, interventions=held, contexts=trainer.contexts)
         run_folder.add_evaluation(job.train_dir, trained, result.nonfinite_at < 0)
         rand_dir = os.path.join(job.env_dir, "random")
         if parallel.is_writer():
             os.makedirs(rand_dir, exist_ok=True)
         evaluate_runs.write_scores(rand_dir, env, rand, ["random"] * len(seeds), seeds, s.episodes, None,
-                                job.config.ant_mass)
+                                job.config.ant_mass, contexts=trainer.contexts)
         if parallel.is_writer():
             references.save(job.env_dir, "random", os.path.join(rand_dir, "scores.npz"))
         timings[f"{env}: evaluate + random reference"] = time.perf_counter() - t0

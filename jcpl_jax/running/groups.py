@@ -13,9 +13,10 @@ import os
 import numpy as np
 
 from jcpl_jax import files
+from jcpl_jax.measures import scores_file
 from jcpl_jax.running import grid, run_folder
 
-META = ("env", "contexts", "interpolation", "episodes", "train_steps", "ant_mass")  # one value per file
+META = scores_file.META  # one value per file
 CURVE_AXES = ("step", "identification_step")  # the curves' shared x axes
 
 
@@ -25,7 +26,7 @@ def _pooled(paths: list[str], shared: tuple[str, ...]) -> dict[str, np.ndarray]:
     loaded = []
     for p in paths:
         with np.load(p) as f:
-            loaded.append({k: f[k] for k in f.files})
+            loaded.append(scores_file.with_feature({k: f[k] for k in f.files}))
     first = loaded[0]
     for p, d in zip(paths[1:], loaded[1:]):
         if set(d) != set(first):

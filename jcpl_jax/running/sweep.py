@@ -65,7 +65,7 @@ class Sweep:
 def make_sweep(config: RunConfig, labels: Sequence[str], seeds: Sequence[int], multiple_of: int = 1) -> Sweep:
     """Runs for every (method label, seed) pair, labels outermost (see `methods.parse_label`),
     padded to a multiple of `multiple_of` runs (the device count)."""
-    contexts = envs.contexts_of(config.env)
+    contexts = envs.contexts_for(config)
     names, run_seeds, specs, ctx = [], [], [], []
     for label in labels:
         name, options = methods.parse_label(

@@ -35,7 +35,7 @@ def series(label: str, config) -> tuple[str, ...]:
     name, options = methods.parse_label(label, encoder_grad=config.encoder_grad,
                                         predictive_variant=config.predictive_variant,
                                         explicit_context=config.explicit_context)
-    method = methods.make_method(name, envs.contexts_of(config.env), **options)
+    method = methods.make_method(name, envs.contexts_for(config), **options)
     skip = () if float(method.train_predictor) else PREDICTOR_SERIES
     return tuple(s for s in SCALARS if s not in skip)
 
