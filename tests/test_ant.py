@@ -1,5 +1,8 @@
-"""Brax/MJX Ant: the torso-mass context reaches each vmapped instance's physics, and the relative
-mass mode keeps the model's derived constants exactly as MuJoCo's C library recomputes them."""
+"""Brax/MJX Ant: the torso-mass context reaches each vmapped instance's physics, the relative
+mass mode keeps the model's derived constants exactly as MuJoCo's C library recomputes them, and
+CARL's other Ant features (gravity, friction, viscosity) act as they do in the C library."""
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -104,6 +107,29 @@ def mjx_rollout(ant):
     return rollout
 
 
+def _c_rollout(ant, k, qpos, qvel, edit=lambda m: None):
+    """qpos after each of ORACLE_ACTIONS (brax's 5 physics steps each) by mj_step on the C model with
+    the torso scaled by k (mj_setConst) and `edit(model)` applied, both solvers converged."""
+    import mujoco
+
+    from jcpl_jax.envs.ant import scaled_mj_model
+
+    sys = ant._brax.sys
+    m = scaled_mj_model(sys.mj_model, ant.torso_index, k)
+    edit(m)
+    m.opt.iterations = m.opt.ls_iterations = ORACLE_ITERATIONS
+    m.opt.disableflags = int(sys.opt.disableflags)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    out = []
+    for a in ORACLE_ACTIONS:
+        d.ctrl[:] = a
+        for _ in range(5):  # brax's n_frames
+            mujoco.mj_step(m, d)
+        out.append(d.qpos.copy())
+    return np.array(out)
+
+
 @pytest.mark.parametrize("mass", [1.0, 10.0, 100.0])
 def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
     """10 env steps (50 physics steps) with identical actions from the same state, MJX on our model vs
@@ -112,26 +138,7 @@ def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
     implementations' single iteration (the env's own setting, 1 iteration, differs between MJX and C
     by up to ~2e-3 where a contact switches on). Float32 against float64 over 50 steps: measured
     <= 7e-6 in qpos; tolerance 1e-4. A 20% heavier torso moves qpos by more than 1e-3."""
-    import mujoco
-
-    from jcpl_jax.envs.ant import scaled_mj_model
-
-    sys = ant._brax.sys
-
-    def c_rollout(k, qpos, qvel):
-        m = scaled_mj_model(sys.mj_model, ant.torso_index, k)
-        m.opt.iterations = m.opt.ls_iterations = ORACLE_ITERATIONS
-        m.opt.disableflags = int(sys.opt.disableflags)
-        d = mujoco.MjData(m)
-        d.qpos[:], d.qvel[:] = qpos, qvel
-        out = []
-        for a in ORACLE_ACTIONS:
-            d.ctrl[:] = a
-            for _ in range(5):  # brax's n_frames
-                mujoco.mj_step(m, d)
-            out.append(d.qpos.copy())
-        return np.array(out)
-
+    c_rollout = functools.partial(_c_rollout, ant)
     for key in range(3):
         start, ours = mjx_rollout(jnp.float32(mass), jax.random.PRNGKey(key))  # start: the reset's physics
         ours = np.asarray(ours)
@@ -149,11 +156,10 @@ def test_each_carl_feature_follows_mujoco_c_and_one_vmapped_call_steps_them_all(
     instances, each feature changed alone and all at once, rolled out by one vmapped call (both
     solvers converged, as above) against mj_step on the C model with the same change. Measured
     <= 1.4e-6 in qpos over 50 physics steps; tolerance 1e-4; each change moves qpos by > 0.3."""
-    import mujoco
     from mujoco import mjx
 
     from jcpl_jax.envs import features
-    from jcpl_jax.envs.ant import Ant, scaled_mj_model
+    from jcpl_jax.envs.ant import Ant
 
     names = ("gravity", "friction", "viscosity", "mass_torso")
     ant = Ant(context_features=names)
@@ -173,21 +179,10 @@ def test_each_carl_feature_follows_mujoco_c_and_one_vmapped_call_steps_them_all(
         return data, jax.lax.scan(env_step, data, jnp.asarray(ORACLE_ACTIONS))[1]
 
     def c_rollout(v, qpos, qvel):
-        sys = ant._brax.sys
-        m = scaled_mj_model(sys.mj_model, ant.torso_index, v["mass_torso"] / 10)
-        m.opt.gravity[2], m.opt.viscosity = v["gravity"], v["viscosity"]
-        m.geom_friction[:, 0] = v["friction"]
-        m.opt.iterations = m.opt.ls_iterations = ORACLE_ITERATIONS
-        m.opt.disableflags = int(sys.opt.disableflags)
-        d = mujoco.MjData(m)
-        d.qpos[:], d.qvel[:] = qpos, qvel
-        out = []
-        for a in ORACLE_ACTIONS:
-            d.ctrl[:] = a
-            for _ in range(5):
-                mujoco.mj_step(m, d)
-            out.append(d.qpos.copy())
-        return np.array(out)
+        def edit(m):
+            m.opt.gravity[2], m.opt.viscosity = v["gravity"], v["viscosity"]
+            m.geom_friction[:, 0] = v["friction"]
+        return _c_rollout(ant, v["mass_torso"] / 10, qpos, qvel, edit)
 
     start, ours = rollout(contexts)
     for i, row in enumerate(rows):
