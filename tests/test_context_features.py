@@ -69,3 +69,24 @@ def test_a_bad_feature_or_value_is_one_line(tmp_path, capsys, args, message):
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run").exists()
+
+
+def test_the_grid_runs_on_another_feature_and_refuses_an_env_without_it(tmp_path):
+    from jcpl_jax import reproduce
+
+    args = ["--methods", "hidden", "default", "--seeds", "1", "--steps", "600", "--learning-starts", "200",
+            "--episodes", "1", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
+            "--bootstrap-reps", "50", "--workers", "0", "--context-features", "g"]
+    assert reproduce.main(["--envs", "pendulum", "--out", str(tmp_path / "grid")] + args) == 0
+    env = tmp_path / "grid" / "pendulum"
+    g = features.context_set("pendulum", "g")
+    summary = json.load(open(env / "summary.json"))
+    np.testing.assert_allclose(summary["contexts"], g.eval)
+    for kind in ("random", "default"):  # the references were evaluated on g's C_eval too
+        with np.load(env / "references" / f"{kind}.npz") as f:
+            np.testing.assert_allclose(f["contexts"], g.eval)
+            assert str(f["feature"]) == "g"
+    assert (env / "figures" / "violins.png").stat().st_size > 0
+    with pytest.raises(SystemExit) as exit_:
+        reproduce.main(["--envs", "pendulum", "cartpole", "--out", str(tmp_path / "two")] + args)
+    assert exit_.value.code == 2 and not (tmp_path / "two").exists()
