@@ -3,7 +3,8 @@
 An env is a pair of pure functions over an `EnvState` pytree; the context is an argument of both,
 so one vmapped call steps instances of different contexts:
 
-    state = env.reset(key, context)            # context: () float32, in the feature's unit
+    state = env.reset(key, context)            # context: () float32, in the feature's unit ((d,)
+                                               # for d features: envs.features)
     state = env.step(state, action, context)   # action: (action_size,) in [-1, 1]
     state = env.reset_for_step(key, context)   # optional: a cheaper reset for auto-reset that
                                                # `step` cannot tell from `reset`
@@ -76,7 +77,8 @@ def next_state(
 
 
 class ContextualEnv(Protocol):
-    """What every env provides. `context` is a () float32 array in `contexts.unit`."""
+    """What every env provides. `context` is a () float32 array in `contexts.unit` (a (d,) vector
+    for a built-in env built with d `context_features`)."""
 
     name: str
     observation_size: int
