@@ -144,5 +144,4 @@ def from_config(config) -> ContextualEnv:
 
 
 __all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_for", "contexts_of",
-           "from_config",
-           "make", "register", "registered", "reset_for_step", "step_auto_reset"]
+           "from_config", "make", "register", "registered", "reset_for_step", "step_auto_reset"]
