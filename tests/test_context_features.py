@@ -42,22 +42,6 @@ def test_a_config_builds_the_env_that_varies_its_feature():
     assert envs.from_config(RunConfig(env="pendulum")) == envs.make("pendulum")  # the paper's env untouched
 
 
-def test_train_and_evaluate_vary_the_feature_and_draw_it(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert train.main(TINY + ["--context-features", "g", "--out", str(out)]) == 0
-    assert "pendulum: 3 interpolation + 4 extrapolation contexts" in capsys.readouterr().out
-    with np.load(out / "scores.npz") as f:
-        np.testing.assert_allclose(f["contexts"], [1.25, 2.5, 5.0, 10.0, 20.0, 40.0, 80.0])
-        assert str(f["feature"]) == "g" and f["returns"].shape == (1, 7, 1)
-    written = json.load(open(out / "config.json"))
-    assert written["config"]["context_features"] == ["g"] and written["resolved"]["context_feature"] == "g"
-    assert written["resolved"]["eval_contexts"] == [1.25, 2.5, 5.0, 10.0, 20.0, 40.0, 80.0]
-    assert evaluate.main([str(out), "--episodes", "1", "--interventions"]) == 0
-    assert (out / "figures" / "interventions.png").stat().st_size > 0
-    with np.load(out / "scores.npz") as f:
-        assert f["returns_own"].shape == (1, 7, 1)
-
-
 @pytest.mark.parametrize("args, message", [
     (["--context-features", "gg"], "pendulum has no context feature 'gg'"),
     (["--context-features", "g", "l"], "several features at once are not supported yet"),
@@ -71,22 +55,32 @@ def test_a_bad_feature_or_value_is_one_line(tmp_path, capsys, args, message):
     assert not (tmp_path / "run").exists()
 
 
-def test_the_grid_runs_on_another_feature_and_refuses_an_env_without_it(tmp_path):
+def test_the_grid_and_evaluate_vary_the_feature_and_draw_it(tmp_path, capsys):
+    """The paper's grid on g (every method's runs and both references on g's C_eval, the figures),
+    then `evaluate --interventions` on its runs; a grid with an env that has no g is refused."""
     from jcpl_jax import reproduce
 
-    args = ["--methods", "hidden", "default", "--seeds", "1", "--steps", "600", "--learning-starts", "200",
+    args = ["--methods", "jcpl", "default", "--seeds", "1", "--steps", "600", "--learning-starts", "200",
             "--episodes", "1", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
             "--bootstrap-reps", "50", "--workers", "0", "--context-features", "g"]
     assert reproduce.main(["--envs", "pendulum", "--out", str(tmp_path / "grid")] + args) == 0
     env = tmp_path / "grid" / "pendulum"
     g = features.context_set("pendulum", "g")
-    summary = json.load(open(env / "summary.json"))
-    np.testing.assert_allclose(summary["contexts"], g.eval)
-    for kind in ("random", "default"):  # the references were evaluated on g's C_eval too
-        with np.load(env / "references" / f"{kind}.npz") as f:
+    np.testing.assert_allclose(json.load(open(env / "summary.json"))["contexts"], g.eval)
+    for scores in (env / "train" / "scores.npz", env / "references" / "random.npz", env / "references" / "default.npz"):
+        with np.load(scores) as f:
             np.testing.assert_allclose(f["contexts"], g.eval)
             assert str(f["feature"]) == "g"
+    written = json.load(open(env / "train" / "config.json"))
+    assert written["config"]["context_features"] == ["g"] and written["resolved"]["context_feature"] == "g"
+    assert written["resolved"]["eval_contexts"] == list(g.eval) and written["resolved"]["default_context"] == 10.0
     assert (env / "figures" / "violins.png").stat().st_size > 0
+    capsys.readouterr()
+    assert evaluate.main([str(env / "train"), "--episodes", "1", "--interventions"]) == 0
+    assert "pendulum: 3 interpolation + 4 extrapolation contexts" in capsys.readouterr().out
+    with np.load(env / "train" / "scores.npz") as f:
+        assert f["returns_own"].shape == f["returns"].shape == (2, 7, 1)
+    assert (env / "train" / "figures" / "interventions.png").stat().st_size > 0
     with pytest.raises(SystemExit) as exit_:
         reproduce.main(["--envs", "pendulum", "cartpole", "--out", str(tmp_path / "two")] + args)
     assert exit_.value.code == 2 and not (tmp_path / "two").exists()
