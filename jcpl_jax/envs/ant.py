@@ -197,8 +197,7 @@ class Ant:
         sys = self._brax.sys
         if not self.physics_uses_context:
             return sys
-        names = self.context_features
-        value = dict(zip(names, [context] if len(names) == 1 else [context[..., i] for i in range(len(names))]))
+        value = features.selected(self.context_features, context)  # the model's own values for the rest
         if "gravity" in value:
             sys = sys.replace(opt=sys.opt.replace(gravity=sys.opt.gravity.at[2].set(value["gravity"])))
         if "friction" in value:

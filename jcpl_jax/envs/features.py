@@ -123,17 +123,16 @@ def check(env: str, names: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
+def selected(names: Sequence[str], context) -> dict:
+    """{name: value} of the features `names` in `context` (() for one name, (len(names),) for several)."""
+    return {names[0]: context} if len(names) == 1 else {n: context[..., i] for i, n in enumerate(names)}
+
+
 def parameters(env: str, names: Sequence[str], context) -> dict:
     """Every feature's value for one context: the defaults (Python floats, constants in a traced
     program, so an env reading only its paper feature traces the program it always did) with the
-    features `names` taken from `context` (() for one name, (len(names),) for several)."""
-    values: dict = defaults(env)
-    if len(names) == 1:
-        values[names[0]] = context
-    else:
-        for i, n in enumerate(names):
-            values[n] = context[..., i]
-    return values
+    features `names` taken from `context`."""
+    return {**defaults(env), **selected(names, context)}
 
 
 TRAIN_EXPONENTS = (-1.5, -0.5, 0.5, 1.5)  # C_train = default x 2^e

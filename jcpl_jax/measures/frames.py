@@ -61,10 +61,8 @@ def reach(clips: list[Clip]) -> float:
     """The half-width (m) of every pendulum panel of a comparison: its longest pole's, and at least
     the default length's, with a fifth to spare, so that lengths compare by eye across panels (1.2
     without a pendulum)."""
-    lengths = [c.context for c in clips if c.env.name == "pendulum" and c.env.contexts.feature == "l"]
-    default = next((c.env.contexts.default for c in clips if c.env.name == "pendulum" and c.env.contexts.feature == "l"),
-                   1.0)
-    return 1.2 * max([default, *lengths])
+    poles = [c for c in clips if c.env.name == "pendulum" and c.env.contexts.feature == "l"]  # l is the context
+    return 1.2 * max([poles[0].env.contexts.default if poles else 1.0, *(c.context for c in poles)])
 
 
 def _note(ax, text: str) -> None:

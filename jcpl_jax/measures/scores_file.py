@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from jcpl_jax import envs
+from jcpl_jax.envs import features
 
 # the entries of a scores.npz (evaluate_runs.write_scores) that describe the file, not one run each
 META = ("env", "contexts", "interpolation", "episodes", "train_steps", "ant_mass", "feature", "train_contexts")
@@ -26,7 +27,5 @@ def context_set(scores: dict):
     env = str(scores["env"])
     if "feature" not in scores or str(scores["feature"]) == envs.contexts_of(env).feature:
         return envs.contexts_of(env)
-    from jcpl_jax.envs import features
-
     return features.context_set(env, str(scores["feature"]), [float(v) for v in scores["train_contexts"]],
                                 [float(v) for v in scores["contexts"]])
