@@ -538,5 +538,7 @@ def test_seed_groups_pool_into_one_grids_measures(grid, tmp_path):
     np.testing.assert_array_equal(merged["returns"][:10], first["returns"])
     assert merged["returns_own"].shape == (20, 10, 3) and (pooled / "summary.md").is_file()
     assert np.load(pooled / "pendulum" / "references" / "random.npz")["returns"].shape[0] == 4
+    (again,) = groups.merge([str(grid)], str(pooled), reps=200)  # pooled again into the same folder
+    assert again["seeds"] == {m: 2 for m in summary["seeds"]}
     with pytest.raises(ValueError, match="more than once"):
         groups.merge([str(grid), str(grid)], str(tmp_path / "twice"), reps=200)

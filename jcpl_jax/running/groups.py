@@ -48,6 +48,8 @@ def pool_env(groups: list[str], out: str, env: str) -> str:
     env_dir = os.path.join(out, env)
     train = os.path.join(env_dir, "train")
     os.makedirs(train, exist_ok=True)
+    for folder in (env_dir, train):  # pooled again (a group added): its files are rewritten below
+        files.drop_manifest(folder)
     os.makedirs(os.path.join(env_dir, "references"), exist_ok=True)
     scores = _pooled([os.path.join(d, "train", "scores.npz") for d in dirs], META)
     runs = list(zip(scores["methods"].astype(str), scores["seeds"].tolist()))
