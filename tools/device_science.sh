@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# GPU jobs of the science measures, in order, on one device call (after the wheel install line):
+# GPU jobs of the science measures, in order, on one device call (wheels from tools/device_wheels.sh;
+# after their install line):
 #   JOBS="paper ant300k-g0 antnull-g0" LIMIT=580 bash tools/device_science.sh
 # Each job is one `reproduce` into /tmp/science/<job>; a job cut by the limit leaves its checkpoints
 # there, and the same JOBS on the same warm machine resumes it. A finished job's folder comes back
