@@ -4,6 +4,7 @@
     python experiments/paper.py table2 --results results/paper          # IQM with both CIs, raw too
     python experiments/paper.py table4 --results results/paper [--latent-protocol authors [--pendulum-targets cartpole]]
     python experiments/paper.py claims --results results/paper          # every claim: difference CI, verdict
+    python experiments/paper.py claims --results results/paper --replicates results/paper-h200   # + their verdicts
     python experiments/paper.py interventions --results results/paper   # own - swapped per method
     python experiments/paper.py violins --results results/paper         # a figure: PNG + PDF under <env>/figures/
 
@@ -35,6 +36,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--envs", nargs="+", default=None, help="environments (default: every env folder found)")
     p.add_argument("--latent-protocol", choices=analysis.LATENT_PROTOCOLS, default=None,
                    help="table4: recompute under this protocol (default: the MSEs stored in summary.json)")
+    p.add_argument("--replicates", nargs="+", default=(), metavar="RESULTS",
+                   help="claims: other results roots of the same experiment, whose verdicts make a column")
     p.add_argument("--pendulum-targets", choices=("pendulum", "cartpole"), default="pendulum",
                    help="table4: whose eval contexts are Pendulum's targets (cartpole: the authors' script)")
     return p
@@ -90,8 +93,10 @@ def main(argv=None) -> int:
     elif args.name == "table4":
         print(_table4(p, args, summaries))
     elif args.name == "claims":
-        rows = [r for env in names for r in claims.env_claims(env, os.path.join(args.results, env))]
-        print(claims.table(rows))
+        def of(root):
+            return [r for env in names if os.path.exists(os.path.join(root, env, "summary.json"))
+                    for r in claims.env_claims(env, os.path.join(root, env))]
+        print(claims.table(of(args.results), [of(root) for root in args.replicates]))
     else:
         print(interventions.table(summaries) or "no interventions in these results: run reproduce --interventions")
     return 0

@@ -129,6 +129,48 @@ def test_normalisation_maps_random_to_0_and_default_to_1():
     np.testing.assert_allclose(metrics.normalise(metrics.score_matrix(default), r_mean, d_mean).mean(0), 1, atol=1e-12)
 
 
+def test_anchored_scores_give_the_default_agent_1_and_random_0_where_the_papers_do_not():
+    """Bimodal default agents (MountainCar's: each seed reaches the goal or never does): the paper's
+    normalisation (IQM of scores normalised by the references' means) scores the default agent far
+    from 1 against itself; the anchored one, per context the IQM normalised by the references'
+    IQM, gives it exactly 1 and random exactly 0, on every subset of contexts."""
+    rng = np.random.default_rng(4)
+    rand = rng.normal(20, 5, size=(10, 6, 20))
+    reach = (np.arange(10) < 7)[:, None, None]  # seven of ten default agents reach the goal
+    default = np.where(reach, 99.0, -1.0) + rng.normal(0, 1, size=(10, 6, 20))
+    default[:, 0] += 100.0  # a context where the default agent is far ahead of random
+    r_mean, d_mean = metrics.reference_mean(rand), metrics.reference_mean(default)
+    papers = metrics.iqm(metrics.normalise(metrics.seed_matrix(default), r_mean, d_mean))
+    r_iqm, d_iqm = metrics.reference_iqm(rand), metrics.reference_iqm(default)
+    assert r_iqm.shape == (6,) and abs(papers - 1) > 0.05
+    for cols in (slice(None), [0, 2], [1]):
+        refs = (r_iqm[cols], d_iqm[cols])
+        assert metrics.anchored(metrics.seed_matrix(default)[:, cols], *refs) == 1.0
+        assert metrics.anchored(metrics.seed_matrix(rand)[:, cols], *refs) == 0.0
+    # halfway between the references at every context: 0.5; a degenerate context is left out
+    half = np.broadcast_to((r_iqm + d_iqm) / 2, (3, 6))
+    assert metrics.anchored(half, r_iqm, d_iqm) == pytest.approx(0.5)
+    flat = d_iqm.copy()
+    flat[3] = r_iqm[3]
+    assert metrics.anchored(half, r_iqm, flat) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="every context is degenerate"):
+        metrics.anchored(half, r_iqm, r_iqm)
+
+
+def test_anchored_difference_separates_only_separated_methods():
+    rng = np.random.default_rng(5)
+    r_iqm, d_iqm = np.zeros(5), np.full(5, 10.0)
+    a, b = rng.normal(8, 1, (10, 5)), rng.normal(5, 1, (12, 5))
+    point, low, high = metrics.anchored_difference(a, b, r_iqm, d_iqm, reps=500)
+    assert point == pytest.approx(metrics.anchored(a, r_iqm, d_iqm) - metrics.anchored(b, r_iqm, d_iqm))
+    assert 0 < low < point < high
+    same = metrics.anchored_difference(a, a + rng.normal(0, 0.01, a.shape), r_iqm, d_iqm, reps=500)
+    assert same[1] < 0 < same[2]
+    # the CI is over agents: ten agents with a common offset per agent widen it, the episodes cannot
+    wide = metrics.anchored_difference(a + rng.normal(0, 3, (10, 1)), b, r_iqm, d_iqm, reps=500)
+    assert wide[2] - wide[1] > 2 * (high - low)
+
+
 def test_degenerate_contexts_become_nan_not_infinite():
     r, d = np.array([-10.0, 5.0]), np.array([-2.0, 5.0])
     out = metrics.normalise(np.array([[-6.0, 7.0]]), r, d)

@@ -521,6 +521,12 @@ def test_each_claim_is_decided_by_the_ci_of_its_difference(grid):
         assert low <= point <= high and r["verdict"] == metrics.verdict(r["difference"], r["margin"])
         assert (r["margin"] is not None) == ("matches" in r["claim"])
     assert claims.table(rows).count("\n") == len(rows) + 1
+    # another results root's verdicts as a column, matched by claim ("-" where it lacks the claim)
+    lines = claims.table(rows, [rows, rows[:1]]).splitlines()
+    assert lines[0].endswith("| verdict | replicates |") and lines[1].count("---") == 6
+    for r, line in zip(rows, lines[2:]):
+        own = r["verdict"][0].upper()
+        assert line.endswith(f"| {own} / {own if r is rows[0] else '-'} |"), line
 
 
 def test_seed_groups_pool_into_one_grids_measures(grid, tmp_path):

@@ -4,10 +4,11 @@ A claim compares two methods: "a beats b" (the paper's direction) or "a matches 
 the difference of the two methods' aggregates with a 95% bootstrap CI, trained agents of each
 method redrawn independently (seed level: the agent is the unit that was trained):
 
-- zero-shot IQM (Table 2; per subset): IQM of the per-agent mean scores [seeds, C], normalised and
-  raw. The verdict uses the normalised scores, unless the env's normalisation is degenerate at
-  some eval context (the default agent no better than random there, `metrics.degenerate`): then
-  it uses raw returns, and says so;
+- zero-shot score (Table 2; per subset): the anchored normalised score (`metrics.anchored`: per
+  context the IQM over agents, normalised by the references' values under the same IQM, so the
+  default agent scores exactly 1 and random 0; mean over contexts), unless the env's
+  normalisation is degenerate at some eval context (the default agent no better than random
+  there, `metrics.degenerate`): then the IQM of the per-agent mean raw returns, and it says so;
 - training AUC (Table 1): mean over agents; latent MSE (Table 4): mean over agents.
 
 Verdict (`metrics.verdict`): reproduced if the CI excludes 0 in the paper's direction,
@@ -23,7 +24,7 @@ import os
 import numpy as np
 
 from jcpl_jax import files
-from jcpl_jax.measures import metrics, paper, report
+from jcpl_jax.measures import metrics, paper, references, report
 
 MATCH_MARGIN = 0.10  # "jcpl reaches explicit's training performance": within 10% of the env's AUC scale
 
@@ -32,11 +33,11 @@ def _seed_scores(env_dir: str, first: int | None = None) -> dict:
     """Per-label per-agent matrices [seeds, C] (each label's `first` agents; None: all): normalised
     and raw, the subsets' masks and which contexts the references leave degenerate."""
     d = report.load_env(env_dir)
-    rand, default = report._references(d, env_dir)
+    refs = [references.load(env_dir, d["env"], kind, d["contexts"], steps, d["ant_mass"], metrics.reference_iqm)
+            for kind, steps in (("random", None), ("default", d["train_steps"]))]
     raw = {l: metrics.seed_matrix(r[:first]) for l, r in d["returns"].items()}
-    norm = {l: metrics.normalise(m, rand, default) for l, m in raw.items()}
-    return {"raw": raw, "norm": norm, "subsets": metrics.subset_masks(d["interpolation"].astype(bool)),
-            "degenerate": d["contexts"][metrics.degenerate(rand, default)].tolist()}
+    return {"raw": raw, "references": refs, "subsets": metrics.subset_masks(d["interpolation"].astype(bool)),
+            "degenerate": d["contexts"][metrics.degenerate(*refs)].tolist()}
 
 
 def _row(claim, paper_text, ours_text, interval, kind, margin=None, note=""):
@@ -54,14 +55,17 @@ def iqm_claims(env: str, env_dir: str, jcpl: str = "jcpl", reps: int = 2000, fir
 
     def compare(better, worse, subset, claim, paper_text):
         mask = s["subsets"][subset]
-        scores = s["raw"] if use_raw else s["norm"]
-        a, b = scores[better][:, mask], scores[worse][:, mask]
-        diff = metrics.iqm_difference(a, b, reps)
-        raw_diff = metrics.iqm_difference(s["raw"][better][:, mask], s["raw"][worse][:, mask], reps)
-        ours = f"{metrics.iqm(a):.3f} vs {metrics.iqm(b):.3f}" + ("" if use_raw else
-                                                                 f" (raw {raw_diff[0]:+.1f} [{raw_diff[1]:+.1f}, {raw_diff[2]:+.1f}])")
-        rows.append(_row(claim, paper_text, ours, diff, "IQM " + ("raw" if use_raw else "normalised") + f", {subset}",
-                         note=note))
+        a, b = s["raw"][better][:, mask], s["raw"][worse][:, mask]
+        raw_diff = metrics.iqm_difference(a, b, reps)
+        if use_raw:
+            diff, ours, kind = raw_diff, f"{metrics.iqm(a):.3f} vs {metrics.iqm(b):.3f}", "IQM raw"
+        else:
+            refs = [r[mask] for r in s["references"]]
+            diff = metrics.anchored_difference(a, b, *refs, reps=reps)
+            ours = (f"{metrics.anchored(a, *refs):.3f} vs {metrics.anchored(b, *refs):.3f} "
+                    f"(raw {raw_diff[0]:+.1f} [{raw_diff[1]:+.1f}, {raw_diff[2]:+.1f}])")
+            kind = "anchored normalised"
+        rows.append(_row(claim, paper_text, ours, diff, f"{kind}, {subset}", note=note))
 
     published = paper.IQM.get(env, {})
     if jcpl in s["raw"] and "predictive" in s["raw"] and published:
@@ -123,12 +127,19 @@ def all_claims(results: str, jcpl: str = "jcpl", reps: int = 2000) -> list[dict]
             for r in env_claims(env, os.path.join(results, env), jcpl, reps)]
 
 
-def table(rows: list[dict]) -> str:
-    """The claims as Markdown: one row each, with its difference CI and verdict."""
-    lines = ["| claim | paper | ours | difference [95% CI] | verdict |", "| --- | --- | --- | --- | --- |"]
+def table(rows: list[dict], replicates: list[list[dict]] = ()) -> str:
+    """The claims as Markdown: one row each, with its difference CI and verdict; with `replicates`
+    (the rows of other results of the same experiment), a column of their verdicts, R(eproduced),
+    C(ontradicted), I(nconclusive) or - (not there), in their order."""
+    head = "| claim | paper | ours | difference [95% CI] | verdict |" + (" replicates |" if replicates else "")
+    lines = [head, "| --- " * (head.count("|") - 1) + "|"]
+    verdicts = [{r["claim"]: r["verdict"][0].upper() for r in rep} for rep in replicates]
     for r in rows:
         p, lo, hi = r["difference"]
         note = f" ({r['note']})" if r["note"] else ""
-        lines.append(f"| {r['claim']} | {r['paper']} | {r['ours']} | {p:+.3g} [{lo:+.3g}, {hi:+.3g}], {r['measure']}{note} "
-                     f"| **{r['verdict']}** |")
+        line = (f"| {r['claim']} | {r['paper']} | {r['ours']} | {p:+.3g} [{lo:+.3g}, {hi:+.3g}], {r['measure']}{note} "
+                f"| **{r['verdict']}** |")
+        if replicates:
+            line += " " + " / ".join(v.get(r["claim"], "-") for v in verdicts) + " |"
+        lines.append(line)
     return "\n".join(lines)

@@ -59,6 +59,12 @@ def reference_mean(returns: np.ndarray) -> np.ndarray:
     return np.asarray(returns, np.float64).mean((0, 2))
 
 
+def reference_iqm(returns: np.ndarray) -> np.ndarray:
+    """[C] per eval context, the IQM over a reference agent's per-agent mean returns: the
+    references' value under the same aggregate as the scores' in `anchored` (seed level)."""
+    return _context_iqm(seed_matrix(returns)[None])[0]
+
+
 MIN_SPAN_FRACTION = 0.05  # a context's |default - random| below 5% of the env's return scale: degenerate
 
 
@@ -152,6 +158,45 @@ def performance_profiles(score_dict: dict[str, np.ndarray], taus: np.ndarray, re
 VERDICTS = ("reproduced", "contradicted", "inconclusive")
 
 
+def anchored(scores: np.ndarray, random_iqm: np.ndarray, default_iqm: np.ndarray,
+             min_span_fraction: float = MIN_SPAN_FRACTION) -> float:
+    """A method's normalised zero-shot score that gives the default agent exactly 1 and the random
+    one exactly 0: at each context the IQM over its agents' mean returns, scores [N, C], normalised
+    by the references' values under that same aggregate (`reference_iqm`), then the mean over the
+    contexts that are not degenerate. (The paper's normalisation divides each score by the
+    references' *mean* and takes the IQM of the normalised scores, under which the default agent
+    does not score 1 against itself: its returns per context are skewed or bimodal.)"""
+    return float(_anchored_rows(np.asarray(scores, np.float64)[None], random_iqm, default_iqm, min_span_fraction)[0])
+
+
+def _anchored_rows(x: np.ndarray, random_iqm, default_iqm, min_span_fraction: float) -> np.ndarray:
+    """[R, N, C] -> [R]: `anchored` of each replication."""
+    per_context = normalise(_context_iqm(x), random_iqm, default_iqm, min_span_fraction)  # [R, C]
+    if not np.isfinite(per_context).any():
+        raise ValueError("every context is degenerate: no anchored score to compute")
+    return np.nanmean(per_context, axis=1)
+
+
+def anchored_difference(a: np.ndarray, b: np.ndarray, random_iqm: np.ndarray, default_iqm: np.ndarray,
+                        reps: int = 2000, seed: int = 0,
+                        min_span_fraction: float = MIN_SPAN_FRACTION) -> tuple[float, float, float]:
+    """anchored(a) - anchored(b) of two methods' per-agent mean returns a [Na, C], b [Nb, C], with
+    its 95% CI: each method's trained agents redrawn whole and independently (the references held
+    fixed: they are the yardstick)."""
+    statistic = lambda x: _anchored_rows(x, random_iqm, default_iqm, min_span_fraction)
+    return _difference(np.asarray(a, np.float64), np.asarray(b, np.float64), statistic, reps, seed)
+
+
+def _difference(a: np.ndarray, b: np.ndarray, statistic, reps: int, seed: int) -> tuple[float, float, float]:
+    """statistic(a) - statistic(b) (statistic: [R, N, C] -> [R]) with its 95% percentile-bootstrap
+    CI over whole agents (rows), each method's drawn independently of the other's."""
+    generator = np.random.default_rng(seed)
+    ia = generator.integers(len(a), size=(reps, len(a)), dtype=np.int64)
+    ib = generator.integers(len(b), size=(reps, len(b)), dtype=np.int64)
+    low, high = _percentile_interval((statistic(a[ia]) - statistic(b[ib]))[:, None])[:, 0]
+    return float(statistic(a[None])[0] - statistic(b[None])[0]), float(low), float(high)
+
+
 def iqm_difference(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
     """IQM(a) - IQM(b) of two methods' per-agent score matrices a [Na, C], b [Nb, C] (the contexts
     finite in both), with its 95% percentile-bootstrap CI: each method's trained agents redrawn
@@ -160,13 +205,7 @@ def iqm_difference(a: np.ndarray, b: np.ndarray, reps: int = 2000, seed: int = 0
     keep = np.all(np.isfinite(a), 0) & np.all(np.isfinite(b), 0)
     if not keep.any():
         raise ValueError("no context is finite for both methods: no difference to compute")
-    a, b = a[:, keep], b[:, keep]
-    generator = np.random.default_rng(seed)
-    ia = generator.integers(len(a), size=(reps, len(a)), dtype=np.int64)
-    ib = generator.integers(len(b), size=(reps, len(b)), dtype=np.int64)
-    diff = _iqm_rows(a[ia]) - _iqm_rows(b[ib])
-    low, high = _percentile_interval(diff[:, None])[:, 0]
-    return iqm(a) - iqm(b), float(low), float(high)
+    return _difference(a[:, keep], b[:, keep], _iqm_rows, reps, seed)
 
 
 def mean_interval(values: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
@@ -227,6 +266,13 @@ def _iqm_rows(x: np.ndarray) -> np.ndarray:
     a = x.reshape(len(x), -1)
     low = int(0.25 * a.shape[1])
     return np.mean(np.partition(a, (low, a.shape[1] - low - 1), axis=1)[:, low:a.shape[1] - low], axis=1)
+
+
+def _context_iqm(x: np.ndarray) -> np.ndarray:
+    """[R, N, C] -> [R, C]: each replication's IQM over its N rows at each context (`iqm`'s partition)."""
+    n = x.shape[1]
+    low = int(0.25 * n)
+    return np.mean(np.partition(x, (low, n - low - 1), axis=1)[:, low:n - low], axis=1)
 
 
 def _fractions_above(x: np.ndarray, taus: np.ndarray) -> np.ndarray:

@@ -50,8 +50,9 @@ def ant_mass(npz) -> str:
 
 
 def load(env_dir: str, env: str, kind: str, contexts: np.ndarray, train_steps: int | None = None,
-         mass_mode: str | None = None) -> np.ndarray:
-    """[C] mean return per eval context of reference `kind`; raises ValueError if missing or stale
+         mass_mode: str | None = None, aggregate=metrics.reference_mean) -> np.ndarray:
+    """[C] per eval context, `aggregate` of reference `kind`'s returns [seeds, C, episodes] (the
+    mean; `metrics.reference_iqm` for the anchored scores); raises ValueError if missing or stale
     (another env, other contexts, for `default` another budget, or another `--ant-mass`)."""
     p = path(env_dir, kind)
     if not os.path.exists(p):
@@ -70,4 +71,4 @@ def load(env_dir: str, env: str, kind: str, contexts: np.ndarray, train_steps: i
     if kind == "default" and train_steps is not None and steps != train_steps:
         raise ValueError(f"{p} was trained for {steps} env steps, the scores for {train_steps}: "
                          f"remake it with: {command(env, kind)}")
-    return metrics.reference_mean(returns)
+    return aggregate(returns)
