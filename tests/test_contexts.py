@@ -67,11 +67,19 @@ def test_empty_set_is_rejected():
 
 
 def test_unknown_env_lists_known():
-    with pytest.raises(ValueError, match="unknown environment 'hopper'; known: ant, cartpole"):
-        contexts.context_set("hopper")
+    with pytest.raises(ValueError, match="unknown environment 'humanoid'; known: ant, cartpole"):
+        contexts.context_set("humanoid")
 
 
 def test_every_registered_env_has_a_context_set():
+    """The paper's envs their Table 5 sets; the other MJX bodies the rule's sets of mass_torso."""
+    from jcpl_jax import envs
+    from jcpl_jax.envs import features
+
     for name in REGISTRY:
         base = name.split("-")[0]
-        assert base in contexts.CONTEXT_SETS
+        if base in contexts.CONTEXT_SETS:
+            assert envs.contexts_of(name) == contexts.CONTEXT_SETS[base]
+        else:
+            assert envs.contexts_of(name) == features.context_set(name, "mass_torso")
+            assert envs.contexts_of(name).train == (3.536, 7.071, 14.14, 28.28) and 10.0 in envs.contexts_of(name).eval

@@ -68,7 +68,7 @@ def test_classic_envs_render_to_gif_and_png(tmp_path, name, contexts):
     png = rendering.write(str(tmp_path / "strip.png"), clips, strip=3)
     with Image.open(png) as im:
         assert im.size[1] == 3 * frames[0].shape[0]  # three frames stacked
-    with pytest.raises(ValueError, match="brax's viewer, for the Ant"):
+    with pytest.raises(ValueError, match="brax's viewer, for the MJX bodies"):
         rendering.write(str(tmp_path / "page.html"), clips)
 
 

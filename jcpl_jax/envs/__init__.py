@@ -23,6 +23,19 @@ def _ant_ignoring_context(ant_mass: str) -> ContextualEnv:
     return AntIgnoringContext(ant_mass)
 
 
+_LOCOMOTION = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d"}  # envs.locomotion
+_LOCOMOTION_FEATURE = "mass_torso"  # their default context feature
+
+
+def _locomotion(name: str) -> Callable[[str], ContextualEnv]:
+    def make_body(ant_mass: str) -> ContextualEnv:  # the option concerns the Ant alone
+        from jcpl_jax.envs import locomotion  # imports brax/MJX: only when asked for
+
+        return getattr(locomotion, _LOCOMOTION[name])()
+
+    return make_body
+
+
 def _classic(name: str) -> Callable[[str], ContextualEnv]:
     def make_classic(ant_mass: str) -> ContextualEnv:  # the option concerns the Ant alone
         from jcpl_jax.envs import classic
@@ -40,6 +53,7 @@ REGISTRY: dict[str, Callable[[str], ContextualEnv]] = {
     "ant": _ant,
     # Control for the paper's Ant: the physics ignores the torso-mass context (PAPER.md).
     "ant-ignore-context": _ant_ignoring_context,
+    **{name: _locomotion(name) for name in _LOCOMOTION},
 }
 
 PAPER_ENVS = ("cartpole", "pendulum", "mountaincar", "ant")
@@ -135,6 +149,10 @@ def contexts_of(name: str):
         raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(REGISTRY)}")
     if name in _REGISTERED:
         return _REGISTERED[name]
+    if name in _LOCOMOTION:
+        from jcpl_jax.envs import features
+
+        return features.context_set(name, _LOCOMOTION_FEATURE)
     return context_set("ant" if name == "ant-ignore-context" else name)
 
 

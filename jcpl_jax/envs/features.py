@@ -82,12 +82,35 @@ FEATURES: dict[str, tuple[Feature, ...]] = {
     # context keeps the model's own value (gravity -9.81 there; CARL's -9.8 is the legacy model's)
     "ant": (
         Feature("gravity", -9.81, -1000.0, -1e-6, "vertical gravitational acceleration", "m/s^2"),
-        Feature("friction", 1.0, 0.0, 100.0, "sliding friction of every geom (contacts take the larger)"),
+        Feature("friction", 1.0, 0.0, 100.0, "sliding friction of every geom (the model's: 1; contacts take the larger)"),
         Feature("mass_torso", 10.0, 1e-6, _INF, "torso mass, CARL's scale (relative: c/10 x the model's 0.48 kg)"),
         Feature("viscosity", 0.0, 0.0, _INF, "viscosity of the medium (MuJoCo's inertia-box fluid model)", "Pa s"),
     ),
 }
 FEATURES["ant-ignore-context"] = FEATURES["ant"]
+
+
+def _locomotion(masses: dict[str, float]) -> tuple[Feature, ...]:
+    """CARL's features of its brax walkers (carl/envs/brax/carl_<env>.py) on today's MJX models:
+    gravity at the model's -9.81, friction relative to the model's own (envs.mjx), the torso's mass
+    on CARL's scale (default 10, relative to the model's torso), and every other body's mass
+    (default the model's, in kg)."""
+    return (
+        Feature("gravity", -9.81, -1000.0, -1e-6, "vertical gravitational acceleration", "m/s^2"),
+        Feature("friction", 1.0, 0.0, 100.0, "sliding friction of every geom, times the model's own"),
+        Feature("viscosity", 0.0, 0.0, _INF, "viscosity of the medium (MuJoCo's inertia-box fluid model)", "Pa s"),
+        Feature("mass_torso", 10.0, 1e-6, _INF, "torso mass, CARL's scale (relative: c/10 x the model's torso)"),
+        *(Feature(f"mass_{body}", kg, 1e-6, _INF, f"{body.replace('_', ' ')} mass", "kg") for body, kg in masses.items()),
+    )
+
+
+# CARL's defaults for the bodies other than the torso: the models' masses (kg)
+FEATURES["halfcheetah"] = _locomotion({"bthigh": 1.5435146, "bshin": 1.5874476, "bfoot": 1.0953975,
+                                       "fthigh": 1.4380753, "fshin": 1.2008368, "ffoot": 0.8845188})
+FEATURES["hopper"] = _locomotion({"thigh": 4.0578904, "leg": 2.7813568, "foot": 5.3155746})
+FEATURES["walker2d"] = _locomotion({"thigh": 4.0578904, "leg": 2.7813568, "foot": 3.1667254,
+                                    "thigh_left": 4.0578904, "leg_left": 2.7813568, "foot_left": 3.1667254})
+MJX_BODIES = ("ant", "ant-ignore-context", "halfcheetah", "hopper", "walker2d")
 
 # CARL features that today's MJX pipeline has no field for: brax's generalized pipeline reads them
 NOT_ON_MJX = {"elasticity": "brax's generalized-pipeline restitution", "ang_damping": "brax's generalized-pipeline "
@@ -113,7 +136,7 @@ def check(env: str, names: Sequence[str]) -> tuple[str, ...]:
     if not names:
         raise ValueError(f"{env}: no context features given; {env}'s are {', '.join(f.name for f in of(env))}")
     for n in names:
-        if n not in known and n in NOT_ON_MJX and env.startswith("ant"):
+        if n not in known and n in NOT_ON_MJX and env in MJX_BODIES:
             raise ValueError(f"{env}: CARL's context feature {n!r} ({NOT_ON_MJX[n]}) has no counterpart in the MJX "
                              f"model; {env}'s features: {', '.join(f.name for f in of(env))}")
         if n not in known:

@@ -124,8 +124,15 @@ def _draw_classic(ax, clip: Clip, t: int, half_width: float = 1.2) -> None:
         raise ValueError(f"no drawing for env {name!r}")
 
 
+def _mjx(env) -> bool:
+    """Whether `env` is one of brax's MJX bodies (envs.mjx), drawn by MuJoCo's renderer."""
+    from jcpl_jax.envs.mjx import MJXBody
+
+    return isinstance(env, MJXBody)
+
+
 class _MujocoFrames:
-    """MuJoCo's offscreen renderer for the Ant, with the model at the clip's torso mass."""
+    """MuJoCo's offscreen renderer for an MJX body, with the model at the clip's torso mass."""
 
     def __init__(self, clip: Clip, height: int, width: int):
         import mujoco
@@ -138,7 +145,7 @@ class _MujocoFrames:
 
             model = copy.deepcopy(model)
         elif env.physics_uses_context and env.mass == "relative":
-            from jcpl_jax.envs.ant import scaled_mj_model
+            from jcpl_jax.envs.mjx import scaled_mj_model
 
             model = scaled_mj_model(model, env.torso_index, clip.context / env.contexts.default)
         elif env.physics_uses_context:
@@ -208,7 +215,7 @@ def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> lis
 
     n = max(_frames(c) for c in clips)
     half_width = reach(clips)
-    ant = [_MujocoFrames(c, height, width) if c.env.name.startswith("ant") else None for c in clips]
+    ant = [_MujocoFrames(c, height, width) if _mjx(c.env) else None for c in clips]
     fig, axes = plt.subplots(1, len(clips), figsize=(3.4 * len(clips), 3.2), squeeze=False)
     out = []
     try:
@@ -257,7 +264,7 @@ def write(path: str, clips: list[Clip], fps: int = 20, strip: int = 5) -> str:
     check_out(path)
     if ext == ".html":
         return _write_html(path, clips)
-    if any(c.env.name.startswith("ant") for c in clips):
+    if any(_mjx(c.env) for c in clips):
         problem = gl_problem()
         if problem is not None:
             raise ValueError(f"no OpenGL backend for MuJoCo's renderer ({problem}); set MUJOCO_GL=egl or osmesa, "
@@ -289,12 +296,12 @@ def write(path: str, clips: list[Clip], fps: int = 20, strip: int = 5) -> str:
 
 
 def _write_html(path: str, clips: list[Clip]) -> str:
-    """brax's HTML viewer, one per clip (Ant only), in one page."""
+    """brax's HTML viewer, one per clip (MJX bodies only), in one page."""
     import jax
     from brax.io import html
 
-    if not all(c.env.name.startswith("ant") for c in clips):
-        raise ValueError("--out page.html is brax's viewer, for the Ant; write a .gif or .png for the classic envs")
+    if not all(_mjx(c.env) for c in clips):
+        raise ValueError("--out page.html is brax's viewer, for the MJX bodies; write a .gif or .png for the classic envs")
     parts = []
     for c in clips:
         sys_ = c.env.model(c.context)

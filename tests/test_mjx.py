@@ -1,6 +1,7 @@
-"""Brax/MJX Ant: the torso-mass context reaches each vmapped instance's physics, the relative
-mass mode keeps the model's derived constants exactly as MuJoCo's C library recomputes them, and
-CARL's other Ant features (gravity, friction, viscosity) act as they do in the C library."""
+"""Brax's bodies on MJX (the Ant; HalfCheetah, Hopper, Walker2d): the torso-mass context reaches
+each vmapped instance's physics, the relative mass mode keeps the model's derived constants
+exactly as MuJoCo's C library recomputes them, and CARL's other features (gravity, friction,
+viscosity, the other bodies' masses) act as they do in the C library."""
 
 import functools
 
@@ -65,7 +66,7 @@ MASS_FIELDS = ("body_mass", "body_inertia", "body_subtreemass", "body_invweight0
 def test_relative_mass_model_equals_mujoco_set_const(ant, mass):
     """Every field mj_setConst derives from the masses, for the torso and its inertia scaled by c/10
     (the C library, float64, is the oracle; ours is float32)."""
-    from jcpl_jax.envs.ant import scaled_mj_model
+    from jcpl_jax.envs.mjx import scaled_mj_model
 
     ours = jax.jit(ant.model)(jnp.float32(mass))
     oracle = scaled_mj_model(ant._brax.sys.mj_model, ant.torso_index, mass / 10)
@@ -107,22 +108,23 @@ def mjx_rollout(ant):
     return rollout
 
 
-def _c_rollout(ant, k, qpos, qvel, edit=lambda m: None):
-    """qpos after each of ORACLE_ACTIONS (brax's 5 physics steps each) by mj_step on the C model with
-    the torso scaled by k (mj_setConst) and `edit(model)` applied, both solvers converged."""
+def _c_rollout(env, k, qpos, qvel, edit=lambda m: None, body=None, actions=ORACLE_ACTIONS):
+    """qpos after each of `actions` (brax's 5 physics steps each) by mj_step on the C model of MJX
+    body `env` with body `body` (default the torso) scaled by k (mj_setConst) and `edit(model)`
+    applied, both solvers converged."""
     import mujoco
 
-    from jcpl_jax.envs.ant import scaled_mj_model
+    from jcpl_jax.envs.mjx import scaled_mj_model
 
-    sys = ant._brax.sys
-    m = scaled_mj_model(sys.mj_model, ant.torso_index, k)
+    sys = env._brax.sys
+    m = scaled_mj_model(sys.mj_model, env.torso_index if body is None else body, k)
     edit(m)
     m.opt.iterations = m.opt.ls_iterations = ORACLE_ITERATIONS
     m.opt.disableflags = int(sys.opt.disableflags)
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = qpos, qvel
     out = []
-    for a in ORACLE_ACTIONS:
+    for a in actions:
         d.ctrl[:] = a
         for _ in range(5):  # brax's n_frames
             mujoco.mj_step(m, d)
@@ -156,57 +158,98 @@ def test_each_carl_feature_follows_mujoco_c_and_one_vmapped_call_steps_them_all(
     instances, each feature changed alone and all at once, rolled out by one vmapped call (both
     solvers converged, as above) against mj_step on the C model with the same change. Measured
     <= 1.4e-6 in qpos over 50 physics steps; tolerance 1e-4; each change moves qpos by > 0.3."""
+    from jcpl_jax.envs.ant import Ant
+
+    _features_follow_mujoco_c(Ant(context_features=("gravity", "friction", "viscosity", "mass_torso")),
+                              FEATURE_CASES, ORACLE_ACTIONS, moved=0.1)
+
+
+def _features_follow_mujoco_c(env, cases, actions, moved, atol=1e-4):
+    """One vmapped MJX rollout of `env` (an MJX body read from a context vector of its
+    `context_features`, one body's mass among them) at each of `cases` ({feature: value}, the rest
+    at their defaults) against mj_step on the C model with the same change; each change moves qpos
+    by more than `moved`."""
     from mujoco import mjx
 
     from jcpl_jax.envs import features
-    from jcpl_jax.envs.ant import Ant
 
-    names = ("gravity", "friction", "viscosity", "mass_torso")
-    ant = Ant(context_features=names)
-    rows = [{**features.defaults("ant"), **change} for change in FEATURE_CASES]
-    contexts = jnp.asarray(np.stack([features.vector("ant", names, r) for r in rows]))
+    names = env.context_features
+    (mass,) = [n for n in names if n.startswith("mass_")]
+    body = env.body_names.index(mass[len("mass_"):])
+    rows = [{**features.defaults(env.name), **change} for change in cases]
+    contexts = jnp.asarray(np.stack([features.vector(env.name, names, r) for r in rows]))
 
     @jax.jit
     @jax.vmap
     def rollout(c):
-        model = ant.model(c)
+        model = env.model(c)
         model = model.replace(opt=model.opt.replace(iterations=ORACLE_ITERATIONS, ls_iterations=ORACLE_ITERATIONS))
-        data = ant.reset(jax.random.PRNGKey(0), c).physics
+        data = env.reset(jax.random.PRNGKey(0), c).physics
 
         def env_step(data, a):
             data = jax.lax.fori_loop(0, 5, lambda i, d: mjx.step(model, d), data.replace(ctrl=a))
             return data, data.qpos
-        return data, jax.lax.scan(env_step, data, jnp.asarray(ORACLE_ACTIONS))[1]
+        return data, jax.lax.scan(env_step, data, jnp.asarray(actions))[1]
 
     def c_rollout(v, qpos, qvel):
         def edit(m):
             m.opt.gravity[2], m.opt.viscosity = v["gravity"], v["viscosity"]
-            m.geom_friction[:, 0] = v["friction"]
-        return _c_rollout(ant, v["mass_torso"] / 10, qpos, qvel, edit)
+            m.geom_friction[:, 0] *= v["friction"]  # relative to the model's own (envs.mjx)
+        k = v[mass] / features.defaults(env.name)[mass]
+        return _c_rollout(env, k, qpos, qvel, edit, body=body, actions=actions)
 
     start, ours = rollout(contexts)
     for i, row in enumerate(rows):
         qpos, qvel = np.asarray(start.qpos[i], np.float64), np.asarray(start.qvel[i], np.float64)
         theirs = c_rollout(row, qpos, qvel)
-        np.testing.assert_allclose(np.asarray(ours[i]), theirs, rtol=0, atol=1e-4, err_msg=str(FEATURE_CASES[i]))
+        np.testing.assert_allclose(np.asarray(ours[i]), theirs, rtol=0, atol=atol, err_msg=str(cases[i]))
         if i:
-            assert np.abs(theirs - c_rollout(rows[0], qpos, qvel)).max() > 0.1, FEATURE_CASES[i]
+            assert np.abs(theirs - c_rollout(rows[0], qpos, qvel)).max() > moved, cases[i]
+
+
+# each body with one body's mass among its features: the torso's (CARL's scale) or a limb's (kg)
+LOCOMOTION_MASS = {"halfcheetah": ("mass_torso", 20.0), "hopper": ("mass_foot", 20.0),
+                   "walker2d": ("mass_thigh_left", 8.0)}
+
+
+@pytest.mark.parametrize("name", sorted(LOCOMOTION_MASS))
+def test_halfcheetah_hopper_and_walker2d_features_follow_mujoco_c(name):
+    """HalfCheetah, Hopper and Walker2d as the Ant above: gravity, friction (times the model's own),
+    viscosity and one body's mass (mj_setConst), each alone and all at once, in one vmapped call,
+    against mj_step on the C model. Float32 against float64 over 50 physics steps: up to 1.8e-4
+    in qpos with nothing changed (the planar bodies' contacts amplify rounding more than the
+    Ant's); tolerance 1e-3, and each change moves qpos by more than 1e-2."""
+    mass, value = LOCOMOTION_MASS[name]
+    env = envs.make(name)
+    env = type(env)(context_features=("gravity", "friction", "viscosity", mass))
+    cases = ({}, {"gravity": -4.0}, {"friction": 0.2}, {"viscosity": 20.0}, {mass: value},
+             {"gravity": -15.0, "friction": 3.0, "viscosity": 5.0, mass: value})
+    actions = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (ORACLE_STEPS, env.action_size), minval=-1, maxval=1))
+    _features_follow_mujoco_c(env, cases, actions, moved=1e-2, atol=1e-3)
 
 
 def test_carl_features_without_an_mjx_counterpart_are_named():
     from jcpl_jax.envs.ant import Ant
+    from jcpl_jax.envs.locomotion import Hopper
 
     with pytest.raises(ValueError, match="'elasticity' .* has no counterpart in the MJX model; ant's features: gravity"):
         Ant(context_features=("mass_torso", "elasticity"))
     with pytest.raises(ValueError, match="ant has no context feature 'mass_legs'"):
         Ant(context_features=("mass_legs",))
+    with pytest.raises(ValueError, match="'ang_damping' .* no counterpart .*hopper's features: gravity"):
+        Hopper(context_features=("ang_damping",))
+    with pytest.raises(ValueError, match="hopper: one body's mass at a time, got mass_torso, mass_foot"):
+        Hopper(context_features=("mass_torso", "mass_foot"))
 
 
-def test_reset_for_step_is_reset_as_the_step_sees_it(ant):
+@pytest.mark.parametrize("name", ["ant", "hopper"])
+def test_reset_for_step_is_reset_as_the_step_sees_it(name):
     """The auto-reset's cheaper reset (kinematics, not the whole forward pass) starts episodes the
     step cannot tell from `reset`'s: the same pytree, observation, and 5 steps (25 physics steps)
-    bitwise the same at masses 1, 10 and 100. Fields the step recomputes (contacts, accelerations)
-    may differ at the reset itself; where the full pass's qacc is not 0 they do."""
+    bitwise the same at torso masses 1, 10 and 100 (the Ant's free joint, the Hopper's planar
+    root). Fields the step recomputes (contacts, accelerations) may differ at the reset itself;
+    where the full pass's qacc is not 0 they do."""
+    ant = envs.make(name)
     reset, cheap, step = jax.jit(ant.reset), jax.jit(ant.reset_for_step), jax.jit(ant.step)
     actions = jax.random.uniform(jax.random.PRNGKey(9), (5, ant.action_size), minval=-1, maxval=1)
     for i, mass in enumerate((1.0, 10.0, 100.0)):
@@ -283,16 +326,32 @@ def test_a_mujoco_that_mjx_cannot_read_is_named_with_the_pin(monkeypatch):
     """mujoco 4.1 dropped a field mujoco-mjx 3.17 reads: the error names both versions and the pin."""
     from brax import envs as brax_envs
 
-    from jcpl_jax.envs import ant as ant_lib
+    from jcpl_jax.envs import mjx as mjx_lib
 
     def missing(*args, **kwargs):
         raise AttributeError("'mujoco._structs.MjModel' object has no attribute 'geom_solmix'")
 
     monkeypatch.setattr(brax_envs, "get_environment", missing)
-    ant_lib._brax_ant.cache_clear()
+    mjx_lib.brax_env.cache_clear()
     try:
         with pytest.raises(ImportError, match=r"mujoco \S+ does not fit mujoco-mjx \S+ .*geom_solmix.*"
                                               r"pip install 'mujoco<4\.1,>=4\.0'"):
             envs.make("ant")
     finally:
-        ant_lib._brax_ant.cache_clear()  # the next test builds the real Ant again
+        mjx_lib.brax_env.cache_clear()  # the next test builds the real Ant again
+
+
+def test_halfcheetah_trains_and_evaluates_on_a_carl_feature_from_the_command_line(tmp_path):
+    """`train --env halfcheetah --context-features friction`: a tiny run trains, evaluates on the
+    rule's C_eval and records every episode's forward velocity, as the Ant's runs do."""
+    from jcpl_jax import train
+
+    out = tmp_path / "run"
+    assert train.main(["--env", "halfcheetah", "--context-features", "friction", "--steps", "400",
+                       "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16",
+                       "--log-every", "200", "--eval-episodes", "1", "--out", str(out)]) == 0
+    with np.load(out / "scores.npz") as f:
+        assert str(f["feature"]) == "friction" and str(f["env"]) == "halfcheetah"
+        np.testing.assert_allclose(f["contexts"], 2.0 ** np.arange(-3, 4))
+        assert f["returns"].shape == f["forward_velocity"].shape == (1, 7, 1)
+        assert np.isfinite(f["forward_velocity"]).all() and np.abs(f["forward_velocity"]).max() > 0
