@@ -355,3 +355,18 @@ def test_halfcheetah_trains_and_evaluates_on_a_carl_feature_from_the_command_lin
         np.testing.assert_allclose(f["contexts"], 2.0 ** np.arange(-3, 4))
         assert f["returns"].shape == f["forward_velocity"].shape == (1, 7, 1)
         assert np.isfinite(f["forward_velocity"]).all() and np.abs(f["forward_velocity"]).max() > 0
+
+
+def test_loading_brax_bodies_leaves_no_mujoco_log_in_the_working_directory(tmp_path, monkeypatch):
+    """MuJoCo's compiler warns about brax's HalfCheetah file (a deprecated attribute) into
+    MUJOCO_LOG.TXT in the working directory: the load keeps that out of the user's folder and
+    leaves MuJoCo's warning handler as it found it."""
+    import mujoco
+
+    from jcpl_jax.envs import mjx as mjx_lib
+
+    monkeypatch.chdir(tmp_path)
+    mjx_lib.brax_env.cache_clear()
+    before = mujoco.get_mju_user_warning()
+    assert envs.make("halfcheetah").observation_size == 17
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and mujoco.get_mju_user_warning() is before

@@ -49,10 +49,16 @@ from jcpl_jax.envs.base import EnvState, initial_state, next_state
 @functools.lru_cache(maxsize=None)
 def brax_env(name: str):
     """Brax's env `name` on MJX, built once per process (loading the MJCF takes seconds)."""
-    # mujoco-mjx prints "Failed to import warp" when the optional warp backend is absent, and brax
-    # warns that it is unmaintained; neither concerns the MJX (JAX) pipeline used here.
+    # mujoco-mjx prints "Failed to import warp" when the optional warp backend is absent, brax
+    # warns that it is unmaintained, and MuJoCo's compiler warns (into MUJOCO_LOG.TXT in the working
+    # directory) that brax's HalfCheetah file uses a deprecated attribute (`settotalmass`); none
+    # concerns the MJX (JAX) pipeline used here.
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
     with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Brax System, piplines")
+        mujoco.set_mju_user_warning(lambda message: None)
         from brax import envs as brax_envs
 
         try:
@@ -68,6 +74,8 @@ def brax_env(name: str):
             raise ImportError(f"mujoco {metadata.version('mujoco')} does not fit mujoco-mjx "
                               f"{metadata.version('mujoco-mjx')} ({err}); pip install 'mujoco{pin}', "
                               "the version jcpl_jax pins") from err
+        finally:
+            mujoco.set_mju_user_warning(previous)
 
 
 def scaled_mj_model(mj_model, body: int, k: float):
