@@ -9,16 +9,19 @@ import tempfile
 import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# XLA's CPU backend at optimisation level 1, not its default 3, here and in every subprocess a test
-# starts (the tests that set XLA_FLAGS for a subprocess add to it): the tests' programs are tiny, so
-# compiling, not running, is most of their time. The programs are the same; XLA optimises their code
-# less: a tiny train's programs (tests/test_api.py's sweep) compile and run in 21 s instead of 33 s,
-# a 15 000-step Pendulum run at the default sizes in 75 s instead of 68 s (2-core CI machine;
-# level 0: 14 s and 117 s); the whole suite in 16 min instead of 25-27. Results differ
-# from level 3's in the last bits (-1538.9626 against -1538.9700 for that sweep's mean return); no
-# test compares across the two.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
+# XLA's CPU backend at optimisation level 1, not its default 3, and without its MLIR fusion
+# emitters (the elemental IR emitter instead), here and in every subprocess a test starts (the
+# tests that set XLA_FLAGS for a subprocess add to it): the tests' programs are tiny, so compiling,
+# not running, is most of their time. The programs are the same; XLA emits and optimises their code
+# less: a tiny train's programs (tests/test_api.py's sweep) compile and run in 21 s instead of 33 s
+# at level 1, and tests/test_api.py with tests/test_evaluate.py take 79 s instead of 111 s without
+# the fusion emitters (2-core CI machine; level 0 runs a 15 000-step Pendulum run at the default
+# sizes in 117 s instead of 75). Results differ from the defaults' in the last bits; no test
+# compares across the two.
+_TEST_XLA_FLAGS = {"xla_backend_optimization_level": "1", "xla_cpu_use_fusion_emitters": "false"}
+for _flag, _value in _TEST_XLA_FLAGS.items():
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
 os.environ.setdefault("JCPL_COMPILE_CACHE", tempfile.mkdtemp(prefix="jcpl-test-xla-"))
 
 import jax  # noqa: E402  (after JAX_PLATFORMS, which jax reads when imported)
@@ -27,12 +30,12 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JCPL_COMPILE_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # The test files in the order the two workers take them, the longest first (one worker's seconds on
-# the 2-core CI machine: faults 512, multiprocess 461, train 460, ant 225, notebooks 224
+# the 2-core CI machine: faults 512, multiprocess 461, train 460, mjx 225, notebooks 224
 # before it read the committed grid, reproduce 148, api 127, sharding 124; every other file under
 # 120): xdist's own order (`--dist loadfile` sorts files by their number of tests unless
 # `--no-loadscope-reorder`) left the notebooks and sharding files, three tests and ~350 s, to the end
 # while the other worker idled. Files not named keep their collection order after these.
-_LONGEST_FIRST = ("test_faults.py", "test_multiprocess.py", "test_train.py", "test_ant.py",
+_LONGEST_FIRST = ("test_faults.py", "test_multiprocess.py", "test_train.py", "test_mjx.py",
                   "test_notebooks.py", "test_reproduce.py", "test_api.py", "test_sharding.py")
 
 
