@@ -61,7 +61,7 @@ def _expect_failure(capsys, which, argv, fragment, untouched=None):
 
 
 TRAIN_CASES = [
-    (["--env", "hopper"], "unknown environment 'hopper'"),
+    (["--env", "humanoid"], "unknown environment 'humanoid'"),
     (["--method", "oracle"], "unknown method 'oracle'"),
     (["--steps", "0"], "--steps must be positive, got 0"),
     (["--steps", "-5"], "--steps must be positive, got -5"),
@@ -134,7 +134,7 @@ EVAL_CASES = [
     (["/nonexistent/run"], "not a run folder"),
     ([], "give a RUN_DIR"),
     (["--random"], "--random needs --env"),
-    (["--random", "--env", "hopper"], "--random needs --env"),
+    (["--random", "--env", "humanoid"], "--random needs --env"),
     (["--random", "--env", "pendulum", "--seeds", "0"], "--seeds must be positive"),
     (["--random", "--env", "pendulum", "--out", "/proc/jcpl-ref"], "cannot write /proc/jcpl-ref"),
     (["--episodes", "0", "x"], "--episodes must be positive"),
@@ -164,7 +164,7 @@ def test_evaluate_corrupt_run_folders(capsys, finished_run, tmp_path):
 
 
 REPRO_CASES = [
-    (["--envs", "hopper"], "unknown environment 'hopper'"),
+    (["--envs", "humanoid"], "unknown environment 'humanoid'"),
     (["--methods", "oracle", "default"], "unknown method 'oracle'"),
     (["--methods", "hidden", "jcpl"], "must include default"),
     (["--seeds", "0"], "--seeds must be positive"),

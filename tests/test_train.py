@@ -189,7 +189,7 @@ def test_sac_learns_pendulum_at_the_default_context():
 # ---- CLI -----------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("argv, message", [
-    (["--env", "hopper"], "unknown environment 'hopper'"),
+    (["--env", "humanoid"], "unknown environment 'humanoid'"),
     (["--method", "oracle"], "unknown method 'oracle'"),
     (["--steps", "5000"], "must exceed the warm-up"),
     (["--steps", "abc"], "not an integer: 'abc'"),

@@ -11,12 +11,23 @@
 #   antnull-gN    the null: the same on ant-ignore-context (the physics ignores the mass), jcpl and default
 #   ant300k-F-N, antnull-F-N   the same with N seeds from seed F (a bigger group: agents share a step's
 #                 fixed cost, so 24 agents train in ~1.5x the time of 8)
+#   bench-bodies  experiments/benchmark.py on HalfCheetah, Hopper and Walker2d (hidden and jcpl at
+#                 S = 1, 10; env ceiling included), JSON and table to $OUT/bench-<env>.*
 set -u
 LIMIT=${LIMIT:-580}
 export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-science PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader > "$OUT/device.txt"
 ANT_METHODS="hidden jcpl predictive predictive-concurrent explicit-normalised default"
 for job in ${JOBS:-paper}; do
+  if [ "$job" = bench-bodies ]; then
+    for env in halfcheetah hopper walker2d; do
+      left=$(( LIMIT - SECONDS - 20 )); [ "$left" -gt 60 ] || { echo "== bench $env: no time left"; break; }
+      timeout -k 10 "$left" python3 experiments/benchmark.py --env "$env" --methods hidden jcpl --seeds 1 10 \
+        --instances 1 256 4096 --out "$OUT/bench-$env.json" > "$OUT/bench-$env.txt" 2>&1
+      echo "== bench $env: exit $?"; tail -12 "$OUT/bench-$env.txt"
+    done
+    continue
+  fi
   case "$job" in
     paper) args=() ;;
     *-g*) g=${job##*-g}; first=$((4 * g)); n=4 ;;
