@@ -10,37 +10,37 @@ import jcpl_jax.envs.features as features
 from jcpl_jax.envs.mjx import MJXBody
 
 
-class HalfCheetah(MJXBody):
+class _Planar(MJXBody):
+    """A planar walker: brax leaves the torso's x out of the observation and reports its velocity
+    as `x_velocity`; a subclass names its brax env and its reward's range."""
+
+    excluded_positions = 1
+    velocity_metric = "x_velocity"
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        cls.brax_name = cls.name
+        cls.contexts = features.context_set(cls.name, "mass_torso")
+
+
+class HalfCheetah(_Planar):
     """Brax `halfcheetah` (17-dim observation, 6 actions in [-1, 1]), 1000-step episodes."""
 
     name = "halfcheetah"
-    brax_name = "halfcheetah"
-    excluded_positions = 1  # the torso's x
-    velocity_metric = "x_velocity"
     # forward velocity - 0.1 |a|^2 (|a|^2 <= 6): with |v_x| <= 25 m/s, twice the fastest brax
     # HalfCheetah policies' speed, |r| <= 26 (divergence flags)
     reward_range = (-26.0, 26.0)
-    contexts = features.context_set("halfcheetah", "mass_torso")
 
 
-class Hopper(MJXBody):
+class Hopper(_Planar):
     """Brax `hopper` (11-dim observation, 3 actions in [-1, 1]), up to 1000 steps per episode."""
 
     name = "hopper"
-    brax_name = "hopper"
-    excluded_positions = 1
-    velocity_metric = "x_velocity"
-    # forward velocity + healthy 1 - 0.001 |a|^2: with |v_x| <= 10 m/s, |r| <= 11 (divergence flags)
-    reward_range = (-11.0, 11.0)
-    contexts = features.context_set("hopper", "mass_torso")
+    reward_range = (-11.0, 11.0)  # forward velocity + healthy 1 - 0.001 |a|^2, |v_x| <= 10 m/s
 
 
-class Walker2d(MJXBody):
+class Walker2d(_Planar):
     """Brax `walker2d` (17-dim observation, 6 actions in [-1, 1]), up to 1000 steps per episode."""
 
     name = "walker2d"
-    brax_name = "walker2d"
-    excluded_positions = 1
-    velocity_metric = "x_velocity"
     reward_range = (-11.0, 11.0)  # as the Hopper's
-    contexts = features.context_set("walker2d", "mass_torso")
