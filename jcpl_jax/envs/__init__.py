@@ -24,7 +24,6 @@ def _ant_ignoring_context(ant_mass: str) -> ContextualEnv:
 
 
 _LOCOMOTION = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d"}  # envs.locomotion
-_LOCOMOTION_FEATURE = "mass_torso"  # their default context feature
 
 
 def _locomotion(name: str) -> Callable[[str], ContextualEnv]:
@@ -152,7 +151,7 @@ def contexts_of(name: str):
     if name in _LOCOMOTION:
         from jcpl_jax.envs import features
 
-        return features.context_set(name, _LOCOMOTION_FEATURE)
+        return features.context_set(name, features.WALKER_FEATURE)
     return context_set("ant" if name == "ant-ignore-context" else name)
 
 

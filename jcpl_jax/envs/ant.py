@@ -39,10 +39,6 @@ class Ant(MJXBody):
     reward_range = (-15.0, 15.0)
     contexts: ContextSet = CONTEXT_SETS["ant"]
 
-    def mass_factor(self, context: jax.Array) -> jax.Array:
-        """k: the torso's mass over the model's own (relative: c / CARL's default 10)."""
-        return jnp.asarray(context, jnp.float32) / CONTEXT_SETS["ant"].default
-
     def _with_mass(self, sys, body: int, c: jax.Array, default: float):
         if self.mass == "absolute":  # c kilograms, nothing else changed
             return sys.replace(body_mass=sys.body_mass.at[body].set(jnp.asarray(c, sys.body_mass.dtype)))

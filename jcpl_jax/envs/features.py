@@ -47,6 +47,10 @@ class Feature:
 
 _INF = math.inf
 
+# the MJX bodies' shared physics (envs.mjx), at the models' own values
+_GRAVITY = Feature("gravity", -9.81, -1000.0, -1e-6, "vertical gravitational acceleration", "m/s^2")
+_VISCOSITY = Feature("viscosity", 0.0, 0.0, _INF, "viscosity of the medium (MuJoCo's inertia-box fluid model)", "Pa s")
+
 FEATURES: dict[str, tuple[Feature, ...]] = {
     "pendulum": (
         # CARL bounds `max_speed` by (-inf, inf); a negative limit would clip every velocity to a sign flip
@@ -81,13 +85,16 @@ FEATURES: dict[str, tuple[Feature, ...]] = {
     # CARL's Brax Ant (carl/envs/brax/carl_ant.py) on today's MJX model: a feature not in an env's
     # context keeps the model's own value (gravity -9.81 there; CARL's -9.8 is the legacy model's)
     "ant": (
-        Feature("gravity", -9.81, -1000.0, -1e-6, "vertical gravitational acceleration", "m/s^2"),
+        _GRAVITY,
         Feature("friction", 1.0, 0.0, 100.0, "sliding friction of every geom (the model's: 1; contacts take the larger)"),
         Feature("mass_torso", 10.0, 1e-6, _INF, "torso mass, CARL's scale (relative: c/10 x the model's 0.48 kg)"),
-        Feature("viscosity", 0.0, 0.0, _INF, "viscosity of the medium (MuJoCo's inertia-box fluid model)", "Pa s"),
+        _VISCOSITY,
     ),
 }
 FEATURES["ant-ignore-context"] = FEATURES["ant"]
+
+
+WALKER_FEATURE = "mass_torso"  # HalfCheetah's, Hopper's and Walker2d's default context feature
 
 
 def _locomotion(masses: dict[str, float]) -> tuple[Feature, ...]:
@@ -96,10 +103,10 @@ def _locomotion(masses: dict[str, float]) -> tuple[Feature, ...]:
     on CARL's scale (default 10, relative to the model's torso), and every other body's mass
     (default the model's, in kg)."""
     return (
-        Feature("gravity", -9.81, -1000.0, -1e-6, "vertical gravitational acceleration", "m/s^2"),
+        _GRAVITY,
         Feature("friction", 1.0, 0.0, 100.0, "sliding friction of every geom, times the model's own"),
-        Feature("viscosity", 0.0, 0.0, _INF, "viscosity of the medium (MuJoCo's inertia-box fluid model)", "Pa s"),
-        Feature("mass_torso", 10.0, 1e-6, _INF, "torso mass, CARL's scale (relative: c/10 x the model's torso)"),
+        _VISCOSITY,
+        Feature(WALKER_FEATURE, 10.0, 1e-6, _INF, "torso mass, CARL's scale (relative: c/10 x the model's torso)"),
         *(Feature(f"mass_{body}", kg, 1e-6, _INF, f"{body.replace('_', ' ')} mass", "kg") for body, kg in masses.items()),
     )
 

@@ -20,7 +20,7 @@ class _Planar(MJXBody):
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         cls.brax_name = cls.name
-        cls.contexts = features.context_set(cls.name, "mass_torso")
+        cls.contexts = features.context_set(cls.name, features.WALKER_FEATURE)
 
 
 class HalfCheetah(_Planar):

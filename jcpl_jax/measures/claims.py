@@ -30,8 +30,9 @@ MATCH_MARGIN = 0.10  # "jcpl reaches explicit's training performance": within 10
 
 
 def _seed_scores(env_dir: str, first: int | None = None) -> dict:
-    """Per-label per-agent matrices [seeds, C] (each label's `first` agents; None: all): normalised
-    and raw, the subsets' masks and which contexts the references leave degenerate."""
+    """Per-label per-agent mean returns [seeds, C] (each label's `first` agents; None: all), the
+    random and default references' per-context IQMs [C] (`metrics.anchored`'s yardstick), the
+    subsets' masks and which contexts the references leave degenerate."""
     d = report.load_env(env_dir)
     refs = [references.load(env_dir, d["env"], kind, d["contexts"], steps, d["ant_mass"], metrics.reference_iqm)
             for kind, steps in (("random", None), ("default", d["train_steps"]))]

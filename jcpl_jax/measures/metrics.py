@@ -263,13 +263,12 @@ _BLOCK = 1 << 23  # resampled values per block of replications (64 MB of float64
 
 def _iqm_rows(x: np.ndarray) -> np.ndarray:
     """[R, ...] -> [R]: `iqm` of each replication (the same partition and mean per row)."""
-    a = x.reshape(len(x), -1)
-    low = int(0.25 * a.shape[1])
-    return np.mean(np.partition(a, (low, a.shape[1] - low - 1), axis=1)[:, low:a.shape[1] - low], axis=1)
+    return _context_iqm(x.reshape(len(x), -1, 1))[:, 0]
 
 
 def _context_iqm(x: np.ndarray) -> np.ndarray:
-    """[R, N, C] -> [R, C]: each replication's IQM over its N rows at each context (`iqm`'s partition)."""
+    """[R, N, C] -> [R, C]: each replication's IQM over its N rows at each context (scipy's
+    `trim_mean(.., 0.25)` partition: the lowest and highest int(N / 4) left out)."""
     n = x.shape[1]
     low = int(0.25 * n)
     return np.mean(np.partition(x, (low, n - low - 1), axis=1)[:, low:n - low], axis=1)
