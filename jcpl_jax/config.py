@@ -54,6 +54,12 @@ class EncoderConfig:
     identification_steps: int = _field(
         5000, "predictive two-phase: gradient steps that fit psi and D on the warm-up transitions before they "
               "are frozen (one per warm-up transition at the paper's budget)")
+    encoder_input: str = _field(
+        "transition", "what psi sees of a transition: transition (s, a, s'; the paper) or delta (s, a, s' - s: "
+                      "the change the dynamics make, which the context scales)", ("transition", "delta"))
+    encoder_norm: str = _field(
+        "none", "scaling of psi's input: none (the paper) or warmup (each input dimension standardised by its "
+                "mean and std over the warm-up transitions, then held fixed)", ("none", "warmup"))
 
 
 ENCODER_GRADS = ("critic", "both", "actor", "policy")

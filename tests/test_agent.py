@@ -138,6 +138,39 @@ def test_the_latent_is_the_mean_of_each_transitions_mlp_embedding(hidden_sizes):
     assert empty.shape == (B, 2) and float(jnp.abs(empty).max()) == 0.0
 
 
+
+def test_a_standardised_delta_encoder_is_the_papers_encoder_on_standardised_s_a_and_s_prime_minus_s():
+    """`--encoder-input delta --encoder-norm warmup`: psi with its InputNorm fitted to data equals
+    the paper's psi (the same layers) on ((s - m) / sd, (a - m) / sd, (s' - s - m) / sd), and no
+    gradient reaches the scaling."""
+    from jcpl_jax.algorithm import networks
+
+    _, lists, _ = _data(jax.random.PRNGKey(5))
+    lists = lists.replace(obs=3.0 + 10.0 * lists.obs)  # far from standard, so the scaling matters
+    plain = networks.ContextEncoder((8, 4), 2)
+    scaled = networks.ContextEncoder((8, 4), 2, delta=True, normalise=True)
+    args = (lists.obs[0], lists.action[0], lists.next_obs[0])
+    params = scaled.init(jax.random.PRNGKey(6), *args)
+    assert set(params["params"]) == {"hidden_0", "hidden_1", "out", "norm"}
+    inputs = jnp.concatenate(networks.encoder_inputs(lists.obs, lists.action, lists.next_obs, True), -1)
+    inputs = inputs.reshape(-1, inputs.shape[-1])
+    params = networks.fit_input_norm(params, inputs, jnp.ones(inputs.shape[0]))
+    m, sd = inputs.mean(0), inputs.std(0)
+    d = lists.obs.shape[-1]
+    z = (inputs - m) / sd
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-5)
+    valid = jnp.ones(B, bool)
+    layers = {k: v for k, v in params["params"].items() if k != "norm"}
+    standard = ((lists.obs - m[:d]) / sd[:d], (lists.action - m[d:-d]) / sd[d:-d],
+                (lists.next_obs - lists.obs - m[-d:]) / sd[-d:])
+    expected = plain.apply({"params": layers}, *standard, valid, method=networks.ContextEncoder.latent)
+    latent = lambda p: scaled.apply(p, lists.obs, lists.action, lists.next_obs, valid,
+                                    method=networks.ContextEncoder.latent)
+    chex.assert_trees_all_close(latent(params), expected, rtol=1e-5, atol=1e-6)
+    grads = jax.grad(lambda p: jnp.sum(latent(p) ** 2))(params)["params"]
+    assert float(jnp.abs(grads["norm"]["shift"]).max()) == 0.0 and float(jnp.abs(grads["norm"]["scale"]).max()) == 0.0
+    assert float(jnp.abs(grads["hidden_0"]["kernel"]).max()) > 0
+
 def test_policy_ignores_the_encoder_unless_the_method_uses_a_latent():
     batch, lists, valid = _data(jax.random.PRNGKey(3))
     for name, uses in (("hidden", False), ("explicit", False), ("jcpl", True), ("predictive", True)):

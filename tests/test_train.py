@@ -306,6 +306,35 @@ def test_two_phase_predictive_fits_psi_and_d_in_the_warmup_then_freezes_them(tmp
     assert curves["identification_loss"].shape == (1, 4) and curves["identification_step"].tolist() == [100, 200, 300, 400]
 
 
+def test_encoder_norm_standardises_psis_input_by_the_warmup_transitions_then_holds_it(tmp_path):
+    """`--encoder-norm warmup --encoder-input delta`: after the warm-up psi's input scaling is the
+    mean and std of (s, a, s' - s) over every stored warm-up transition; training moves psi's layers
+    but never that scaling. The paper's encoder has no scaling parameters at all."""
+    from jcpl_jax.running.checkpoint import Checkpointer
+
+    config = RunConfig(**{**TINY.__dict__, "encoder": EncoderConfig(
+        context_list_size=4, encoder_input="delta", encoder_norm="warmup")})
+    trainer, sweep, _ = _run(config, ["jcpl"], [0])
+    checkpointer = Checkpointer(str(tmp_path / "checkpoint"))
+    result = driver.run_sweep(trainer, sweep, progress=False, checkpointer=checkpointer)
+    warm = restore.restore_checkpoint(trainer, sweep, checkpointer, step=0).state
+    buffer = jax.tree.map(lambda x: np.asarray(x[0]), warm.buffer)
+    data = buffer.data
+    filled = np.arange(buffer.capacity)[None, :] < buffer.count[:, None]
+    inputs = np.concatenate([data.obs, data.action, data.next_obs - data.obs], -1)[filled]  # (M, 2d + |A|)
+    assert len(inputs) == trainer.budget.warmup_iters * trainer.budget.num_envs
+    norm = jax.tree.map(lambda x: np.asarray(x[0]), warm.agent.params.encoder)["params"]["norm"]
+    np.testing.assert_allclose(norm["shift"], inputs.mean(0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(norm["scale"], inputs.std(0), rtol=1e-4)
+    final = jax.tree.map(lambda x: np.asarray(x[0]), result.state.agent.params.encoder)["params"]
+    for name in ("shift", "scale"):
+        np.testing.assert_array_equal(final["norm"][name], norm[name])
+    trained = jax.tree.map(lambda x: np.asarray(x[0]), warm.agent.params.encoder)["params"]
+    assert not np.array_equal(final["hidden_0"]["kernel"], trained["hidden_0"]["kernel"])  # psi learned
+    paper = programs.Trainer(TINY).init(*sweep_lib.init_inputs(trainer, sweep)).agent.params.encoder
+    assert set(paper["params"]) == {"hidden_0", "hidden_1", "out"}
+
+
 UNSTABLE = ["--env", "pendulum", "--method", "hidden", "--steps", "2000", "--learning-starts", "200",
             "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--eval-episodes", "0",
             "--seeds", "2", "--critic-lr", "0.1", "--tau", "1.0"]  # no target smoothing, a huge step

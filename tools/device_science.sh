@@ -11,6 +11,10 @@
 #   antnull-gN    the null: the same on ant-ignore-context (the physics ignores the mass), jcpl and default
 #   ant300k-F-N, antnull-F-N   the same with N seeds from seed F (a bigger group: agents share a step's
 #                 fixed cost, so 24 agents train in ~1.5x the time of 8)
+#   antwhy-F-N    Ant at the paper's 30 000 steps, jcpl and default, N seeds from seed F, under five
+#                 encoder variants at once (one process each, sharing the GPU): base (the paper's),
+#                 h50, h100 (--context-list-size), norm (--encoder-norm warmup), delta-norm (also
+#                 --encoder-input delta); one folder per variant in $OUT/<job>.tgz
 #   bench-bodies  experiments/benchmark.py on HalfCheetah, Hopper and Walker2d (hidden and jcpl at
 #                 S = 1, 10; env ceiling included), JSON and table to $OUT/bench-<env>.*
 set -u
@@ -26,6 +30,21 @@ for job in ${JOBS:-paper}; do
         --instances 1 256 4096 --out "$OUT/bench-$env.json" > "$OUT/bench-$env.txt" 2>&1
       echo "== bench $env: exit $?"; tail -12 "$OUT/bench-$env.txt"
     done
+    continue
+  fi
+  if [ "${job%%-*}" = antwhy ]; then
+    n=${job##*-}; first=${job%-*}; first=${first##*-}
+    left=$(( LIMIT - SECONDS - 40 ))
+    declare -A variant=([base]="" [h50]="--context-list-size 50" [h100]="--context-list-size 100"
+                        [norm]="--encoder-norm warmup" [delta-norm]="--encoder-input delta --encoder-norm warmup")
+    for v in "${!variant[@]}"; do
+      # shellcheck disable=SC2086  # the variant's flags are words
+      ( XLA_PYTHON_CLIENT_MEM_FRACTION=0.18 timeout -k 30 "$left" python3 -m jcpl_jax.reproduce --envs ant \
+          --methods jcpl default --seeds "$n" --first-seed "$first" ${variant[$v]} --out "/tmp/science/$job/$v" \
+          > "$OUT/$job-$v.log" 2>&1; echo "== $job $v: exit $?" ) &
+    done
+    wait; tail -n 3 "$OUT/$job"-*.log
+    tar czf "$OUT/$job.tgz" --exclude=checkpoint -C /tmp/science "$job"
     continue
   fi
   case "$job" in

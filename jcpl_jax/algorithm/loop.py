@@ -8,7 +8,7 @@ update per env step) is 30 000 / N iterations. Warm-up iterations act at random 
 
 - `init(method, train_contexts, key) -> RunState`
 - `warmup(state) -> (state, (metrics, identification_loss))`: every warm-up iteration in one
-  `lax.scan`, then the two-phase predictive fit of psi and D on the warm-up transitions
+  `lax.scan`, then psi's input scaling where `--encoder-norm warmup`, then the two-phase predictive fit of psi and D on the warm-up transitions
   (`identification_steps` gradient steps; traced away for methods that have none);
 - `learn_chunk(state, start, n) -> (state, metrics)`: the first `n` of `chunk_iters` learning
   iterations in one loop of dynamic length (the last chunk may be shorter without a second
@@ -187,8 +187,20 @@ class Loop:
     def warmup(self, state: RunState) -> tuple[RunState, tuple[IterationMetrics, jax.Array]]:
         self.traces["warmup"] += 1
         state, metrics = jax.lax.scan(self._warmup_iteration, state, None, length=self.budget.warmup_iters)
+        state = self._fit_encoder_norm(state)
         state, identification_loss = self._identification(state)
         return state, (metrics, identification_loss)
+
+    def _fit_encoder_norm(self, state: RunState) -> RunState:
+        """`--encoder-norm warmup`: psi's input standardised by the statistics of every warm-up
+        transition (before the two-phase fit, which then sees the scaled input)."""
+        if self.config.encoder.encoder_norm == "none":
+            return state
+        buffer, params = state.buffer, state.agent.params
+        data = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), buffer.data)  # (K x capacity, ...)
+        filled = jnp.arange(buffer.capacity)[None, :] < buffer.count[:, None]  # (K, capacity)
+        encoder = self.agent.fit_encoder_norm(params.encoder, data, filled.reshape(-1).astype(jnp.float32))
+        return state.replace(agent=state.agent.replace(params=params.replace(encoder=encoder)))
 
     def _identification(self, state: RunState) -> tuple[RunState, jax.Array]:
         """Two-phase predictive identification (the paper's section 3.1): psi and D fitted on the

@@ -1,4 +1,4 @@
-"""Flax modules: Actor, DoubleCritic, ContextEncoder, DynamicsPredictor.
+"""Flax modules: Actor, DoubleCritic, ContextEncoder (with its optional InputNorm), DynamicsPredictor.
 
 Kernels start as PyTorch's `nn.Linear` does (the authors' code and CleanRL are PyTorch):
 U(-1/sqrt(fan_in), 1/sqrt(fan_in)), i.e. variance scaling 1/3, fan-in, uniform. Biases start at 0.
@@ -114,24 +114,65 @@ class SmallDense(nn.Dense):
         return y
 
 
+class InputNorm(nn.Module):
+    """(x - shift) / scale per input dimension, over inputs given in parts. shift and scale are
+    parameters set from data (`fit_input_norm`), never by a gradient: they enter under
+    stop_gradient, so their gradient is 0 and Adam leaves them where they are."""
+
+    @nn.compact
+    def __call__(self, *parts: jax.Array) -> tuple[jax.Array, ...]:
+        widths = [x.shape[-1] for x in parts]
+        shift = jax.lax.stop_gradient(self.param("shift", nn.initializers.zeros, (sum(widths),)))
+        scale = jax.lax.stop_gradient(self.param("scale", nn.initializers.ones, (sum(widths),)))
+        out, at = [], 0
+        for x, n in zip(parts, widths):
+            out.append((x - shift[at:at + n]) / scale[at:at + n])
+            at += n
+        return tuple(out)
+
+
+def encoder_inputs(obs: jax.Array, action: jax.Array, next_obs: jax.Array, delta: bool) -> tuple[jax.Array, ...]:
+    """What psi sees of transitions (..., d): (s, a, s'), or (s, a, s' - s) with `delta`."""
+    return obs, action, next_obs - obs if delta else next_obs
+
+
+def fit_input_norm(encoder_params: dict, inputs: jax.Array, weight: jax.Array) -> dict:
+    """`encoder_params` with the `InputNorm` set to standardise `inputs` (M, width), each row
+    weighted by `weight` (M,) (0 for empty replay slots). A dimension that barely varies
+    (std < 1e-3) is only centred: dividing it would blow its noise up to unit scale."""
+    w = weight[:, None] / jnp.maximum(jnp.sum(weight), 1.0)
+    mean = jnp.sum(w * inputs, 0)
+    std = jnp.sqrt(jnp.sum(w * (inputs - mean) ** 2, 0))
+    norm = {"shift": mean, "scale": jnp.where(std < 1e-3, 1.0, std)}
+    return {**encoder_params, "params": {**encoder_params["params"], "norm": norm}}
+
+
 class ContextEncoder(nn.Module):
     """psi: each transition (s, a, s') -> embedding (ReLU MLP); a list's latent is the mean of its
     transitions' embeddings.
 
     `latent` computes that mean with the final (linear) layer applied after averaging the hidden
     features, mean_j(W f_j + b) = W mean_j(f_j) + b: the same function. Layers are `SmallDense`.
+    `delta` feeds s' - s instead of s'; `normalise` standardises the input (`InputNorm`, whose
+    parameters exist only then, so the paper's encoder has the paper's parameters).
     """
 
     hidden_sizes: Sequence[int]
     latent_size: int
+    delta: bool = False
+    normalise: bool = False
 
     def setup(self):
         self.hidden = [SmallDense(w, kernel_init=torch_like_kernel) for w in self.hidden_sizes]
         self.out = SmallDense(self.latent_size, kernel_init=torch_like_kernel)
+        if self.normalise:
+            self.norm = InputNorm()
 
     def features(self, obs: jax.Array, action: jax.Array, next_obs: jax.Array) -> jax.Array:
         """(..., d) transitions -> (..., hidden_sizes[-1]) last hidden features."""
-        x = (obs, action, next_obs)
+        x = encoder_inputs(obs, action, next_obs, self.delta)
+        if self.normalise:
+            x = self.norm(*x)
         for layer in self.hidden:
             x = (nn.relu(layer(*x)),)
         return jnp.concatenate(x, -1)
