@@ -22,7 +22,7 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from jcpl_jax import envs, files  # noqa: E402
-from jcpl_jax.measures import analysis, claims, interventions, report  # noqa: E402
+from jcpl_jax.measures import analysis, claims, interventions, report, tables  # noqa: E402
 
 TABLES = ("table1", "table2", "table4", "claims", "interventions")
 NAMES = TABLES + tuple(f"figure:{n}" for n in report.FIGURES)
@@ -69,7 +69,7 @@ def _table4(p, args, summaries) -> str:
             s["latent_protocol"] = protocol
     note = "\n\n(Pendulum's targets: CartPole's eval tau values, as in the authors' script.)" \
         if args.pendulum_targets == "cartpole" else ""
-    return report.table4(summaries) + note
+    return tables.table4(summaries) + note
 
 
 def main(argv=None) -> int:
@@ -87,9 +87,9 @@ def main(argv=None) -> int:
         return 0
     summaries = [files.read_json(os.path.join(args.results, env, "summary.json")) for env in names]
     if args.name == "table1":
-        print(report.table1(summaries))
+        print(tables.table1(summaries))
     elif args.name == "table2":
-        print("\n\n".join(report.table2(summaries, key=k) for k in report.TABLE2_KINDS))
+        print("\n\n".join(tables.table2(summaries, key=k) for k in tables.TABLE2_KINDS))
     elif args.name == "table4":
         print(_table4(p, args, summaries))
     elif args.name == "claims":

@@ -12,7 +12,7 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from jcpl_jax import envs, files  # noqa: E402
-from jcpl_jax.measures import report  # noqa: E402
+from jcpl_jax.measures import report, tables  # noqa: E402
 
 
 def remeasure(root: str, figures: bool) -> list[str]:
@@ -31,7 +31,7 @@ def remeasure(root: str, figures: bool) -> list[str]:
         done.append(new)
     if not done:
         sys.exit(f"no env summary under {root}: make one with python -m jcpl_jax.reproduce --out {root}")
-    files.atomic_write(os.path.join(root, "summary.md"), (report.tables(done) + "\n").encode())
+    files.atomic_write(os.path.join(root, "summary.md"), (tables.tables(done) + "\n").encode())
     return [s["env"] for s in done]
 
 

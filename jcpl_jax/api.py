@@ -167,10 +167,13 @@ class Policy(struct.PyTreeNode):
         valid = jnp.ones(context_list.reward.shape[:-1], bool) & (context_list.reward.shape[-1] > 0)
         return self.agent.latent(self.params.encoder, context_list, valid)
 
-    def act(self, obs, context_list_or_latent, key, context=0.0) -> jax.Array:
+    def act(self, obs, context_list_or_latent, key, context=None) -> jax.Array:
         """A sampled action in [-1, 1] for observation `obs`. The second argument is a context list
         (see `latent`) or a latent (an array whose last axis is the latent size); `context` is the
-        true context value, which only `explicit` reads."""
+        true context (its value, or (d,) for a run of d context features), which only `explicit`
+        reads; None gives it zeros."""
+        if context is None:
+            context = jnp.zeros(jnp.shape(obs)[:-1] + ((self.agent.context_size,) if self.agent.context_size > 1 else ()))
         x = context_list_or_latent
         is_latent = not isinstance(x, Transition) and jnp.shape(x)[-1:] == (self.agent.encoder_cfg.latent_size,)
         latent = jnp.asarray(x, jnp.float32) if is_latent else self.latent(x)

@@ -99,12 +99,13 @@ class RunConfig:
                     "constants scaled alike: CARL's scale on today's model) or absolute (torso = c kg, CARL's "
                     "literal call, which pins today's 0.9 kg ant to the floor)", ("relative", "absolute"))
     context_features: tuple[str, ...] = _field(
-        (), "the CARL context feature the contexts vary (one; see jcpl_jax.envs.features), the others at their "
-            "defaults; empty means the env's paper feature")
+        (), "the CARL context features the contexts vary (`g l` or `g,l`; see jcpl_jax.envs.features), the "
+            "others at their defaults; empty means the env's paper feature")
     train_contexts: tuple[float, ...] = _field(
-        (), "C_train: the feature's training values; empty means the paper's set, or for another feature the "
-            "rule of jcpl_jax.envs.features (multiples of its default)")
-    eval_contexts: tuple[float, ...] = _field((), "C_eval: the feature's evaluation values; empty as for C_train")
+        (), "C_train: the feature's training values (several features: d values per context, in the order "
+            "of --context-features); empty means the paper's set, or the rule of jcpl_jax.envs.features "
+            "(multiples of each default; several features: their grid)")
+    eval_contexts: tuple[float, ...] = _field((), "C_eval: the evaluation values; empty and several as for C_train")
     eval_episodes: int = _field(20, "evaluation episodes per eval context at the end of training; 0 skips")
     log_every: int = _field(1000, "env steps per point of the learning curves")
     out: str = _field("", "run folder; empty means runs/<env>-<method>-seed<seed>")

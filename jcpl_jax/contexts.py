@@ -30,17 +30,37 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class ContextSet:
-    """One environment's context feature and the paper's train/eval values for it."""
+    """One environment's context feature and the paper's train/eval values for it.
+
+    Several features at once (`envs.features.context_grid`): `feature` names them joined by commas
+    ("g,l"), `description` and `unit` likewise by "; ", and `default`, each value of `train` and
+    `eval`, `lower` and `upper` are tuples with one entry per feature, in that order: a context is
+    then a (d,) vector (`dim` d), where one feature's is a () scalar (`dim` 0).
+    """
 
     env: str
-    feature: str  # CARL's name of the varied feature
+    feature: str  # CARL's name of the varied feature (several: "g,l")
     description: str  # what it is, for plots and messages
     unit: str  # physical unit ("" if dimensionless)
-    default: float  # CARL's default value: the `default` agent trains here
-    train: tuple[float, ...]  # C_train
-    eval: tuple[float, ...]  # C_eval, disjoint from C_train
-    lower: float = -math.inf  # physical range: values must be > lower (exclusive) ...
-    upper: float = math.inf  # ... and < upper
+    default: float | tuple[float, ...]  # CARL's default value: the `default` agent trains here
+    train: tuple  # C_train: floats, or (d,) tuples
+    eval: tuple  # C_eval, disjoint from C_train
+    lower: float | tuple[float, ...] = -math.inf  # physical range: values must be > lower (exclusive) ...
+    upper: float | tuple[float, ...] = math.inf  # ... and < upper
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return tuple(self.feature.split(","))
+
+    @property
+    def dim(self) -> int:
+        """0 for one feature (a context is a scalar), d for d features (a (d,) vector)."""
+        return 0 if isinstance(self.default, (int, float)) else len(self.default)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """A context's shape: () or (d,)."""
+        return (self.dim,) if self.dim else ()
 
     @property
     def label(self) -> str:
@@ -48,23 +68,30 @@ class ContextSet:
         unit = f" ({self.unit})" if self.unit else ""
         return f"{self.feature}: {self.description}{unit}"
 
-    def validate(self, values: Sequence[float], what: str = "context set") -> np.ndarray:
-        """Returns `values` as a float32 array, or raises ValueError naming env, feature and value."""
-        arr = np.asarray(values, dtype=np.float64).reshape(-1)
+    def validate(self, values: Sequence, what: str = "context set") -> np.ndarray:
+        """Returns `values` as a float32 array ((n,) or (n, d)), or raises ValueError naming env,
+        feature and value."""
+        arr = np.asarray(values, dtype=np.float64).reshape((-1,) + self.shape)
         if arr.size == 0:
             raise ValueError(f"{self.env}: the {what} of context feature '{self.feature}' is empty")
-        for v in arr:
-            if not np.isfinite(v):
-                raise ValueError(
-                    f"{self.env}: context feature '{self.feature}' ({self.description}) "
-                    f"must be finite, got {v} in the {what}"
-                )
-            if not (self.lower < v < self.upper):
-                raise ValueError(
-                    f"{self.env}: context feature '{self.feature}' ({self.description}) must lie in "
-                    f"({self.lower}, {self.upper}), got {v} in the {what}"
-                )
+        columns = arr.reshape(len(arr), -1).T
+        for name, description, lower, upper, column in zip(
+                self.features, self.description.split("; "), np.broadcast_to(self.lower, len(columns)),
+                np.broadcast_to(self.upper, len(columns)), columns):
+            for v in column:
+                if not np.isfinite(v):
+                    raise ValueError(f"{self.env}: context feature '{name}' ({description}) "
+                                     f"must be finite, got {v} in the {what}")
+                if not (lower < v < upper):
+                    raise ValueError(f"{self.env}: context feature '{name}' ({description}) must lie in "
+                                     f"({lower}, {upper}), got {v} in the {what}")
         return arr.astype(np.float32)
+
+
+def format_context(value) -> str:
+    """A context for tables, ticks and messages: "0.5" for a scalar, "(5, 0.5)" for a vector."""
+    v = np.asarray(value, np.float64)
+    return f"{float(v):g}" if v.ndim == 0 else "(" + ", ".join(f"{x:g}" for x in v) + ")"
 
 
 CONTEXT_SETS: dict[str, ContextSet] = {
@@ -120,15 +147,20 @@ def context_set(env: str) -> ContextSet:
         ) from None
 
 
-def interpolation_mask(eval_values: Sequence[float], train_values: Sequence[float]) -> np.ndarray:
-    """Boolean mask over `eval_values`: True where min(C_train) <= c <= max(C_train).
+def interpolation_mask(eval_values: Sequence, train_values: Sequence) -> np.ndarray:
+    """Boolean mask over `eval_values`: True where min(C_train) <= c <= max(C_train); for vector
+    contexts ((n, d) values) in every feature: inside C_train's bounding box.
 
     True marks the *interpolation* subset, False the *extrapolation* subset (paper, Sec. 4).
     """
-    ev = np.asarray(eval_values, dtype=np.float64).reshape(-1)
-    tr = np.asarray(train_values, dtype=np.float64).reshape(-1)
+    tr = np.asarray(train_values, dtype=np.float64)
     if tr.size == 0:
         raise ValueError("the train context set is empty: interpolation is undefined")
+    if tr.ndim == 2:
+        ev = np.asarray(eval_values, dtype=np.float64).reshape(-1, tr.shape[1])
+        return np.all((ev >= tr.min(0)) & (ev <= tr.max(0)), -1)
+    ev = np.asarray(eval_values, dtype=np.float64).reshape(-1)
+    tr = tr.reshape(-1)
     return (ev >= tr.min()) & (ev <= tr.max())
 
 

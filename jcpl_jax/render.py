@@ -19,8 +19,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 
+import numpy as np  # noqa: E402
+
 from jcpl_jax import api, cli, envs  # noqa: E402
 from jcpl_jax.config import OneLineParser  # noqa: E402
+from jcpl_jax.contexts import format_context  # noqa: E402
 from jcpl_jax.measures import frames as rendering  # noqa: E402
 from jcpl_jax.running import guard, restore  # noqa: E402
 
@@ -32,10 +35,11 @@ def _parser() -> OneLineParser:
     p.add_argument("run_dir", help="a run folder written by `python -m jcpl_jax.train` (or a grid's <env>/train)")
     p.add_argument("--method", default=None, help="the run's method label (default: the folder's only one)")
     p.add_argument("--seed", type=int, default=None, help="the run's seed (default: the folder's only one)")
-    p.add_argument("--context", type=float, default=None,
-                   help="the context value to act in, inside C_eval or not (default: the env's default)")
+    p.add_argument("--context", type=float, nargs="+", default=None, metavar="C",
+                   help="the context to act in, inside C_eval or not: its value, or d values for a run of d "
+                        "context features (default: the env's default)")
     p.add_argument("--compare", type=float, nargs="+", default=None, metavar="C",
-                   help="one clip per context, side by side (instead of --context)")
+                   help="one clip per context, side by side (instead of --context); d values each for d features")
     p.add_argument("--episodes", type=int, default=1, help="episodes, one file each (default: %(default)s)")
     p.add_argument("--out", default=None,
                    help=f"output file, by extension: {', '.join(rendering.FORMATS)} (default: <run>/render.gif)")
@@ -56,9 +60,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             config, _, _ = restore.read_run(args.run_dir)
             env = envs.from_config(config)
-            contexts = args.compare or [env.contexts.default if args.context is None else args.context]
-            for c in contexts:
-                env.contexts.validate([c], "--context")
+            given = args.compare or args.context or list(np.ravel(env.contexts.default))
+            d = max(1, env.contexts.dim)
+            if len(given) % d or (args.compare is None and len(given) != d):
+                parser.error(f"{'--compare' if args.compare else '--context'} takes {d} value(s) per context "
+                             f"({env.contexts.feature}), got {len(given)}")
+            contexts = list(env.contexts.validate(given, "--context" if args.compare is None else "--compare"))
             policy = api.load_policy(args.run_dir, method=args.method, seed=args.seed)
         except (FileNotFoundError, ValueError) as err:
             parser.error(str(err))
@@ -83,7 +90,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             except OSError as err:
                 return cli.fail(PROG, f"cannot write {path}: {err.strerror or err}", cli.EXIT_FAILED)
             for c in clips:
-                print(f"{env.name} {policy.label} seed {policy.seed} at {env.contexts.feature} = {c.context:g}: "
+                print(f"{env.name} {policy.label} seed {policy.seed} at {env.contexts.feature} = "
+                      f"{format_context(c.context)}: "
                       f"return {c.episode_return:.1f}", file=sys.stderr)
     print("wrote " + ", ".join(written), file=sys.stderr)
     return cli.EXIT_OK

@@ -243,12 +243,12 @@ def test_random_forest_recovers_an_informative_latent_and_not_noise():
 
 
 def test_table4_of_a_grid_without_latents_says_so():
-    from jcpl_jax.measures import report
+    from jcpl_jax.measures import tables
 
     mse = {"jcpl": {"mean": 0.1234}, "hidden-x": {"mean": 2.0}}
-    text = report.table4([{"env": "pendulum", "latent_mse": mse}])
+    text = tables.table4([{"env": "pendulum", "latent_mse": mse}])
     assert text.splitlines()[2:] == ["| env | jcpl | hidden-x |", "| --- | --- | --- |", "| pendulum | 0.1234 | 2 |"]
-    empty = report.table4([{"env": "pendulum", "latent_mse": {}}])  # a grid of hidden and default
+    empty = tables.table4([{"env": "pendulum", "latent_mse": {}}])  # a grid of hidden and default
     assert empty.startswith("**Table 4.**") and "no method with a latent" in empty and "|" not in empty
 
 

@@ -52,6 +52,6 @@ def test_notebook_executes(name, tmp_path, monkeypatch):
     else:
         text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
         assert "environments: ['cartpole', 'pendulum', 'mountaincar', 'ant']" in text, text[-2000:]
-        # every figure of every env, but the forward velocity (Ant's alone) and the interventions
-        # (the committed grid was evaluated without them)
-        assert len(images) == 4 * (len(report.FIGURES) - 1) - 3, f"{name} drew {len(images)} figures"
+        # every figure of every env, but the forward velocity (Ant's alone), the interventions (the
+        # committed grid was evaluated without them) and the two heatmaps (one context feature each)
+        assert len(images) == 4 * (len(report.FIGURES) - 3) - 3, f"{name} drew {len(images)} figures"

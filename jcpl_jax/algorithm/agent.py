@@ -79,15 +79,17 @@ class AgentDef:
     sac: SACConfig
     encoder_cfg: EncoderConfig
     action_scale: float = 1.0  # the env applies action_scale * a; log pi is in those units
+    context_size: int = 1  # the context's slot in the input: 1 for a () context, d for a (d,) one
 
     @classmethod
     def for_env(cls, env, sac: SACConfig, encoder_cfg: EncoderConfig) -> "AgentDef":
-        return cls(env.observation_size, env.action_size, sac, encoder_cfg, env.action_scale)
+        return cls(env.observation_size, env.action_size, sac, encoder_cfg, env.action_scale,
+                   max(1, env.contexts.dim))
 
     @property
     def input_size(self) -> int:
-        """Augmented state: obs + context feature (1) + latent."""
-        return self.obs_size + 1 + self.encoder_cfg.latent_size
+        """Augmented state: obs + context features (1 or d) + latent."""
+        return self.obs_size + self.context_size + self.encoder_cfg.latent_size
 
     @property
     def target_entropy(self) -> float:
@@ -129,14 +131,15 @@ class AgentDef:
     # ---- the augmented state -----------------------------------------------------------------
 
     def augment(self, obs: jax.Array, context: jax.Array, latent: jax.Array, method: Method) -> jax.Array:
-        """(..., obs) + (...,) + (..., latent) -> (..., input_size); unused parts are zeros."""
-        feature = method.use_context * method.context_scale * context[..., None]
+        """(..., obs) + (...,) or (..., d) + (..., latent) -> (..., input_size); unused parts are zeros."""
+        slot = context[..., None] if self.context_size == 1 else context  # (..., 1 or d)
+        feature = method.use_context * method.context_scale * slot
         return jnp.concatenate([obs, feature, method.use_latent * latent], -1)
 
     def input_mask(self, method: Method) -> jax.Array:
         """(input_size,) 1 where the method feeds something, 0 where it feeds zeros."""
         return jnp.concatenate([
-            jnp.ones((self.obs_size,)), method.use_context[None],
+            jnp.ones((self.obs_size,)), jnp.broadcast_to(method.use_context, (self.context_size,)),
             jnp.broadcast_to(method.use_latent, (self.encoder_cfg.latent_size,))])
 
     def latent(self, encoder_params, lists: Transition, valid: jax.Array) -> jax.Array:

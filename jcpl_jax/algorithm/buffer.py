@@ -36,7 +36,7 @@ class Transition:
     reward: jax.Array  # (...,)
     next_obs: jax.Array  # (..., obs_size): s', the final observation if the episode ended
     terminated: jax.Array  # (...,) bool: no bootstrap from s'
-    context: jax.Array  # (...,) the context value the transition was collected in
+    context: jax.Array  # (...,) or (..., d) the context the transition was collected in
 
 
 # Packing order: s, a, s' adjacent (the encoder's input), then the rest.

@@ -52,7 +52,7 @@ class RunState:
     env: EnvState  # (N,) env instances
     key: jax.Array
     method: Method
-    contexts: jax.Array  # (N,) context value of each env instance
+    contexts: jax.Array  # (N,) or (N, d) context of each env instance
 
 
 class IterationMetrics(NamedTuple):
@@ -150,7 +150,7 @@ class Loop:
         o = jnp.zeros((self.env.observation_size,), jnp.float32)
         example = Transition(obs=o, action=jnp.zeros((self.env.action_size,), jnp.float32),
                              reward=jnp.float32(0), next_obs=o, terminated=jnp.bool_(False),
-                             context=jnp.float32(0))
+                             context=jnp.zeros(self.env.contexts.shape, jnp.float32))
         return RunState(
             agent=agent_lib.init(self.agent, k_agent, method),
             buffer=replay.init(example, self.budget.num_partitions, self.budget.capacity),

@@ -78,7 +78,7 @@ class Method:
     """One run's method, as () float32 flags (1 on, 0 off), or Python floats (`specialise`)."""
 
     use_context: jax.Array  # policy/critic input includes the context value (explicit)
-    context_scale: jax.Array  # multiplies that value: 1 (raw) or 1 / default (normalised)
+    context_scale: jax.Array  # multiplies that value: 1 (raw) or 1 / default (normalised); (d,) for d features
     use_latent: jax.Array  # policy/critic input includes the latent (predictive, jcpl)
     critic_trains_encoder: jax.Array  # critic loss reaches the encoder
     actor_trains_encoder: jax.Array  # actor loss reaches the encoder
@@ -107,9 +107,10 @@ def make_method(
             raise ValueError(f"unknown {option} {value!r}; valid: {', '.join(valid)}")
     jcpl = name == "jcpl"
     predictive = name == "predictive"
+    default = np.asarray(contexts.default, np.float64)  # () or (d,): one scale per context feature
     flags = dict(
         use_context=name == "explicit",
-        context_scale=1.0 / contexts.default if explicit_context == "normalised" else 1.0,
+        context_scale=1.0 / default if explicit_context == "normalised" else np.ones_like(default),
         use_latent=jcpl or predictive,
         critic_trains_encoder=jcpl and encoder_grad in ("both", "critic", "policy"),
         actor_trains_encoder=jcpl and encoder_grad in ("both", "actor", "policy"),
@@ -122,14 +123,15 @@ def make_method(
 
 
 def train_contexts(name: str, contexts: ContextSet) -> np.ndarray:
-    """(K,) context of each training partition: C_train, or the default |C_train| times for `default`.
+    """(K,) or (K, d) context of each training partition: C_train, or the default |C_train| times
+    for `default`.
 
     `default` keeps K partitions (and so the same env instances and budget as every other
     method), all at the default context.
     """
     k = len(contexts.train)
     if name == "default":
-        return np.full((k,), contexts.default, np.float32)
+        return np.array(np.broadcast_to(np.asarray(contexts.default, np.float32), (k,) + contexts.shape))
     return np.asarray(contexts.train, np.float32)
 
 
@@ -144,7 +146,7 @@ def specialise(method: Method) -> Method:
     Traced flags let one program serve every method (a multi-method sweep); static flags let
     tracing drop what the method never uses (the encoder of `hidden`, the predictor of `jcpl`).
     """
-    return jax.tree.map(float, method)
+    return jax.tree.map(lambda x: float(x) if np.ndim(x) == 0 else np.asarray(x, np.float32), method)
 
 
 # ---- flags, static or traced: the one place that tells them apart -----------------------------

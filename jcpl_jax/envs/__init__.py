@@ -118,8 +118,8 @@ def make(name: str, ant_mass: str = "relative", contexts: ContextSet | None = No
     if name in _REGISTERED:
         raise ValueError(f"{name} is a registered env: its contexts are the ones registered")
     if dataclasses.is_dataclass(env):  # the classic envs
-        return dataclasses.replace(env, context_features=(contexts.feature,), contexts=contexts)
-    return type(env)(ant_mass, context_features=(contexts.feature,), contexts=contexts)
+        return dataclasses.replace(env, context_features=contexts.features, contexts=contexts)
+    return type(env)(ant_mass, context_features=contexts.features, contexts=contexts)
 
 
 def contexts_for(config) -> ContextSet:
@@ -129,15 +129,19 @@ def contexts_for(config) -> ContextSet:
 
     if not (config.context_features or config.train_contexts or config.eval_contexts):
         return contexts_of(config.env)
-    if len(config.context_features) > 1:
-        raise ValueError(f"--context-features {' '.join(config.context_features)}: several features at once are not "
-                         f"supported yet; give one")
     if config.env in _REGISTERED:
         raise ValueError(f"{config.env} is a registered env: its contexts are the ones registered, not "
                          f"--context-features / --train-contexts / --eval-contexts")
     contexts_of(config.env)  # an unknown env named as such
-    feature = config.context_features[0] if config.context_features else contexts_of(config.env).feature
-    return features.context_set(config.env, feature, config.train_contexts, config.eval_contexts)
+    names = feature_names(config) or (contexts_of(config.env).feature,)
+    if len(names) > 1:
+        return features.context_grid(config.env, names, config.train_contexts, config.eval_contexts)
+    return features.context_set(config.env, names[0], config.train_contexts, config.eval_contexts)
+
+
+def feature_names(config) -> tuple[str, ...]:
+    """`--context-features` as names: "g l" and "g,l" alike."""
+    return tuple(n for item in config.context_features for n in item.split(",") if n)
 
 
 def contexts_of(name: str):
@@ -161,4 +165,5 @@ def from_config(config) -> ContextualEnv:
 
 
 __all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_for", "contexts_of",
+           "feature_names",
            "from_config", "make", "register", "registered", "reset_for_step", "step_auto_reset"]

@@ -10,17 +10,24 @@ its default; with one feature its context is a () scalar, as the paper's envs ha
     features.defaults("pendulum")      # {name: default}
     features.check("pendulum", ("g", "l"))   # the names as a tuple, or ValueError naming the bad one
     features.context_set("pendulum", "g")    # C_train and C_eval for g by the rule below
+    features.context_grid("pendulum", ("g", "l"))   # both at once: the grid of their sets
 
 Context sets for any feature (`context_set`): C_train = default x 2^(-1.5, -0.5, 0.5, 1.5) and
 C_eval = default x 2^(-3, -2, -1, 0, 1, 2, 3), so C_eval holds the default, three interpolation
 values (|exponent| <= 1) and four extrapolation values, disjoint from C_train; values outside the
 feature's bounds are dropped. Either set can be given instead (`--train-contexts`,
 `--eval-contexts`); a feature whose default is 0 has no multiples and needs both.
+
+Several features at once (`context_grid`, `--context-features g l`): C_train and C_eval are the
+grids of each feature's sets (Pendulum's g and l: 4 x 5 training and 7 x 10 eval contexts), a
+context is interpolation when every feature lies within C_train's range, and the given sets are
+flat lists of d values per context.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from typing import Sequence
 
@@ -205,6 +212,40 @@ def context_set(env: str, feature: str, train: Sequence[float] = (), eval: Seque
     below, above = np.nextafter(f.lower, -np.inf), np.nextafter(f.upper, np.inf)  # ContextSet's bounds are open
     return ContextSet(env=env, feature=name, description=f.description, unit=f.unit, default=f.default,
                       train=sets["C_train"], eval=sets["C_eval"], lower=float(below), upper=float(above))
+
+
+def context_grid(env: str, names: Sequence[str], train: Sequence[float] = (), eval: Sequence[float] = ()):
+    """The `contexts.ContextSet` of `env` varying the features `names` (two or more) at once:
+    C_train and C_eval are the grids (row-major, the first feature slowest) of each feature's own
+    sets by `context_set`'s rule, so the interpolation region is C_train's box; `train` / `eval`
+    given replace a grid with their vectors, a flat list of d values per context. ValueError names a
+    value out of its feature's bounds, or a list whose length is not a multiple of d."""
+    from jcpl_jax.contexts import ContextSet
+
+    names = check(env, names)
+    d = len(names)
+    by_name = {f.name: f for f in of(env)}
+    sets = [] if train and eval else [context_set(env, n) for n in names]  # each feature's rule (or paper) sets
+    grids = {}
+    for what, given, rule in (("C_train", train, lambda cs: cs.train), ("C_eval", eval, lambda cs: cs.eval)):
+        if given:
+            if len(given) % d:
+                raise ValueError(f"{env}: --{'train' if what == 'C_train' else 'eval'}-contexts lists {len(given)} "
+                                 f"values for {d} features ({', '.join(names)}): give {d} per context")
+            rows = [tuple(float(v) for v in given[i:i + d]) for i in range(0, len(given), d)]
+            for row in rows:
+                for n, v in zip(names, row):
+                    by_name[n].check(v, env)
+        else:
+            rows = [tuple(float(v) for v in row) for row in itertools.product(*(rule(cs) for cs in sets))]
+        grids[what] = tuple(rows)
+    feats = [by_name[n] for n in names]
+    open_bounds = lambda x, to: float(np.nextafter(x, to))  # ContextSet's bounds are open
+    return ContextSet(env=env, feature=",".join(names), description="; ".join(f.description for f in feats),
+                      unit="; ".join(f.unit for f in feats), default=tuple(f.default for f in feats),
+                      train=grids["C_train"], eval=grids["C_eval"],
+                      lower=tuple(open_bounds(f.lower, -np.inf) for f in feats),
+                      upper=tuple(open_bounds(f.upper, np.inf) for f in feats))
 
 
 def vector(env: str, names: Sequence[str], values: dict[str, float]) -> np.ndarray:

@@ -86,7 +86,7 @@ def _episode_end_tasks(latents: np.ndarray, contexts: np.ndarray, folds: int = 5
 
     latents = np.asarray(latents, np.float64)
     seeds, num_contexts, episodes, size = latents.shape
-    y = np.repeat(np.asarray(contexts, np.float64), episodes)
+    y = np.repeat(np.asarray(contexts, np.float64), episodes, axis=0)  # (C x episodes,) or (C x episodes, d)
     xs = [latents[s].reshape(num_contexts * episodes, size) for s in range(seeds)]
     folds = min(folds, num_contexts * episodes)  # a tiny grid (fewer latents than folds): leave-one-out
     return _seed_tasks(xs, [y] * seeds, lambda r: KFold(n_splits=folds, shuffle=True, random_state=r),
@@ -99,7 +99,7 @@ def _authors_tasks(latent_steps: np.ndarray, contexts: np.ndarray, splits: int =
 
     latent_steps = np.asarray(latent_steps, np.float64)
     seeds, num_contexts, steps, size = latent_steps.shape
-    y = np.repeat(np.asarray(contexts, np.float64), steps)
+    y = np.repeat(np.asarray(contexts, np.float64), steps, axis=0)
     xs = [latent_steps[s].reshape(num_contexts * steps, size) for s in range(seeds)]
     keep = [np.all(np.isfinite(x), 1) for x in xs]
     return _seed_tasks([x[k] for x, k in zip(xs, keep)], [y[k] for k in keep],

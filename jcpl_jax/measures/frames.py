@@ -21,6 +21,8 @@ import shutil
 
 import numpy as np
 
+from jcpl_jax.contexts import format_context
+
 FORMATS = (".gif", ".mp4", ".png", ".html")
 
 
@@ -31,7 +33,7 @@ class Clip:
     env: object  # the ContextualEnv
     label: str
     seed: int
-    context: float
+    context: float | tuple[float, ...]  # a vector's values for several context features
     episode_return: float
     physics: object  # pytree, leading axis = frames (before the first step, then after each)
 
@@ -46,7 +48,8 @@ def episode_clip(policy, env, context: float, key, max_frames: int | None = None
     if max_frames and n > max_frames:
         keep = np.unique(np.linspace(0, n - 1, max_frames).round().astype(int))
         physics = jax.tree.map(lambda x: x[keep], physics)
-    return Clip(env, policy.label, policy.seed, float(context), float(ep.episode_return), physics)
+    value = float(context) if np.ndim(context) == 0 else tuple(float(v) for v in np.ravel(context))
+    return Clip(env, policy.label, policy.seed, value, float(ep.episode_return), physics)
 
 
 def _frames(clip: Clip) -> int:
@@ -72,6 +75,9 @@ def _note(ax, text: str) -> None:
 def _feature_note(clip: Clip) -> str:
     """The context written out, for a run that varies a feature other than the paper's."""
     cs = clip.env.contexts
+    if cs.dim:
+        return f"{cs.feature} = {format_context(clip.context)} ({cs.unit})" if cs.unit.strip("; ") else \
+            f"{cs.feature} = {format_context(clip.context)}"
     return f"{cs.feature} = {clip.context:g}{' ' + cs.unit if cs.unit else ''} ({cs.description})"
 
 
@@ -205,7 +211,8 @@ def gl_problem() -> str | None:
 
 def _title(clip: Clip) -> str:
     cs = clip.env.contexts
-    return f"{clip.env.name} | {clip.label} seed {clip.seed} | {cs.feature} = {clip.context:g} | return {clip.episode_return:.1f}"
+    return (f"{clip.env.name} | {clip.label} seed {clip.seed} | {cs.feature} = {format_context(clip.context)} | "
+            f"return {clip.episode_return:.1f}")
 
 
 def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> list[np.ndarray]:
@@ -239,12 +246,14 @@ def render_frames(clips: list[Clip], height: int = 240, width: int = 320) -> lis
     return out
 
 
-def context_key(key, context: float):
-    """The episode key of one context: `key` folded with the context's float32 bits (not its
-    position in a comparison)."""
+def context_key(key, context):
+    """The episode key of one context: `key` folded with the context's float32 bits, each value's
+    in turn for a vector (not its position in a comparison)."""
     import jax
 
-    return jax.random.fold_in(key, int(np.float32(context).view(np.uint32)))
+    for value in np.ravel(np.asarray(context, np.float32)):
+        key = jax.random.fold_in(key, int(value.view(np.uint32)))
+    return key
 
 
 def check_out(path: str) -> None:

@@ -43,7 +43,11 @@ def probe_r2(latents: np.ndarray, contexts: np.ndarray, folds: int = 5, seed: in
     shuffled folds clipped to the training contexts' range, 1 - SSE / SST (below 0 where the probe
     predicts worse than the contexts' mean). Dimensions that barely move are left out and the rest
     standardised under a ridge, so that a latent which barely varies gives a probe near 0, not the
-    exploding coefficients of least squares on it. NaN for a constant latent (`hidden`'s zeros)."""
+    exploding coefficients of least squares on it. NaN for a constant latent (`hidden`'s zeros).
+    Vector contexts (C, d): the mean over the features of each one's R^2."""
+    if np.ndim(contexts) == 2:
+        return np.mean([probe_r2(latents, np.asarray(contexts)[:, j], folds, seed)
+                        for j in range(np.shape(contexts)[1])], 0)
     from sklearn.linear_model import RidgeCV
     from sklearn.model_selection import KFold
     from sklearn.pipeline import make_pipeline

@@ -15,7 +15,7 @@ from matplotlib.colors import LogNorm, Normalize
 from matplotlib.patches import Patch
 from PIL import Image  # matplotlib's own dependency
 
-from jcpl_jax.contexts import ContextSet
+from jcpl_jax.contexts import ContextSet, format_context
 
 COLOURS = {"hidden": "#7f7f7f", "explicit": "#2ca02c", "predictive": "#1f77b4", "jcpl": "#d62728",
            "default": "#9467bd", "random": "#bcbd22"}
@@ -46,8 +46,19 @@ def palette(image):
     return image.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT)
 
 
+MAX_WIDTH = 24.0  # inches: a figure over many eval contexts (a 2-feature grid) stays drawable
+
+
 def _context_ticks(contexts) -> list[str]:
-    return [f"{c:g}" for c in contexts]
+    return [format_context(c) for c in contexts]
+
+
+def _set_context_ticks(ax, contexts, **kwargs) -> None:
+    """Ticks at each eval context's index; upright labels only where there are few (vectors, or more
+    than 12 contexts, are turned on their side)."""
+    side = len(contexts) > 12 or np.ndim(contexts) == 2
+    ax.set_xticks(np.arange(len(contexts)), _context_ticks(contexts), rotation=90 if side else 0,
+                  **({"fontsize": "x-small"} if side else {}) | kwargs)
 
 
 def violins(returns: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndarray,
@@ -55,7 +66,8 @@ def violins(returns: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndarray
     """Raw returns [seeds, contexts, episodes] per method, one violin per (context, method)."""
     labels = list(returns)
     width = 0.8 / len(labels)
-    fig, ax = plt.subplots(layout="constrained", figsize=(max(8, 1.1 * len(contexts) * max(1, len(labels) / 3)), 4.5))
+    fig, ax = plt.subplots(layout="constrained",
+                           figsize=(min(MAX_WIDTH, max(8, 1.1 * len(contexts) * max(1, len(labels) / 3))), 4.5))
     for i in np.flatnonzero(interpolation):
         ax.axvspan(i - 0.5, i + 0.5, color="0.93", zorder=0)
     for j, label in enumerate(labels):
@@ -67,7 +79,7 @@ def violins(returns: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndarray
             body.set_facecolor(colour(label, j))
             body.set_alpha(0.7)
         parts["cmedians"].set_color("black")
-    ax.set_xticks(np.arange(len(contexts)), _context_ticks(contexts))
+    _set_context_ticks(ax, contexts)
     ax.set_xlabel(f"{cs.label} (grey: interpolation, inside C_train)")
     ax.set_ylabel("episodic return (zero-shot)")
     ax.set_title(f"{cs.env}: zero-shot returns per eval context")
@@ -132,12 +144,12 @@ def per_context(values: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndar
                 ylabel: str, what: str):
     """A zero-shot measure [seeds, contexts, episodes] per method: each agent's mean over its
     episodes, then the mean over agents per eval context with a 95% CI band."""
-    fig, ax = plt.subplots(layout="constrained", figsize=(max(6.5, 0.6 * len(contexts)), 4))
+    fig, ax = plt.subplots(layout="constrained", figsize=(min(MAX_WIDTH, max(6.5, 0.6 * len(contexts))), 4))
     for i in np.flatnonzero(interpolation):
         ax.axvspan(i - 0.5, i + 0.5, color="0.93", zorder=0)
     for j, label in enumerate(values):
         _band(ax, np.arange(len(contexts)), np.asarray(values[label], np.float64).mean(2), label, j)
-    ax.set_xticks(np.arange(len(contexts)), _context_ticks(contexts))
+    _set_context_ticks(ax, contexts)
     ax.set_xlabel(f"{cs.label} (grey: interpolation, inside C_train)")
     ax.set_ylabel(ylabel)
     ax.set_title(f"{cs.env}: {what} per eval context (mean over seeds, 95% CI)")
@@ -156,7 +168,7 @@ def interventions(returns: dict[str, dict[str, np.ndarray]], cs: ContextSet, con
     that acts on what its latent carries."""
     labels = list(next(iter(returns.values())))
     fig, axes = plt.subplots(1, len(labels), layout="constrained", squeeze=False, sharey=True,
-                             figsize=(max(6.5, 0.6 * len(contexts)) * min(len(labels), 3) / 1.5, 4))
+                             figsize=(min(MAX_WIDTH, max(6.5, 0.6 * len(contexts)) * min(len(labels), 3) / 1.5), 4))
     x = np.arange(len(contexts))
     for ax, label in zip(axes[0], labels):
         for i in np.flatnonzero(interpolation):
@@ -167,7 +179,7 @@ def interventions(returns: dict[str, dict[str, np.ndarray]], cs: ContextSet, con
             mean, half = y.mean(0), 1.96 * y.std(0) / np.sqrt(n)
             ax.plot(x, mean, color=c, linestyle=style, label=condition)
             ax.fill_between(x, mean - half, mean + half, color=c, alpha=0.12)
-        ax.set_xticks(x, _context_ticks(contexts), fontsize="small")
+        _set_context_ticks(ax, contexts, fontsize="small")
         ax.set_title(label)
     fig.supxlabel(f"{cs.label} (grey: interpolation, inside C_train)", fontsize="medium")
     axes[0][0].set_ylabel("zero-shot return (mean over seeds, 95% CI)")
@@ -206,18 +218,74 @@ def loss_curves(step: np.ndarray, losses: dict[str, dict[str, np.ndarray]], env:
 
 
 def latent_scatter(latents: dict[str, np.ndarray], contexts: np.ndarray, cs: ContextSet, seed_index: int = 0):
-    """2-D latents at the end of each eval episode, coloured by context; one panel per method."""
+    """2-D latents at the end of each eval episode, coloured by context; one panel per method (and,
+    for vector contexts, one row per feature, coloured by it)."""
     labels = list(latents)
-    fig, axes = plt.subplots(1, len(labels), figsize=(4.5 * len(labels), 4), squeeze=False, layout="constrained")
     contexts = np.asarray(contexts, np.float64)
-    positive = np.all(contexts > 0) and contexts.max() / contexts.min() > 50
-    norm = LogNorm(contexts.min(), contexts.max()) if positive else Normalize(contexts.min(), contexts.max())
+    columns = contexts.reshape(len(contexts), -1)  # (C, 1) or (C, d)
+    rows = columns.shape[1]
+    fig, axes = plt.subplots(rows, len(labels), figsize=(4.5 * len(labels), 4 * rows), squeeze=False,
+                             layout="constrained")
+    for row, (feature, unit, values) in enumerate(zip(cs.features, cs.unit.split("; "), columns.T)):
+        positive = np.all(values > 0) and values.max() / values.min() > 50
+        norm = LogNorm(values.min(), values.max()) if positive else Normalize(values.min(), values.max())
+        for ax, label in zip(axes[row], labels):
+            z = np.asarray(latents[label])[seed_index]  # (C, E, 2)
+            c = np.broadcast_to(values[:, None], z.shape[:2])
+            sc = ax.scatter(z[..., 0].ravel(), z[..., 1].ravel(), c=c.ravel(), cmap="viridis", norm=norm, s=10)
+            ax.set_xlabel("latent 1")
+            ax.set_ylabel("latent 2")
+            ax.set_title(f"{cs.env} {label} (seed index {seed_index})")
+        fig.colorbar(sc, ax=axes[row].tolist(), label=cs.label if rows == 1 else
+                     f"{feature}{f' ({unit})' if unit else ''}")
+    return fig
+
+
+def grid_axes(contexts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """For (C, 2) contexts that form a full grid: (the first feature's values, the second's, (C,)
+    flat index of each context's cell in the (n1, n2) grid); None otherwise."""
+    contexts = np.asarray(contexts, np.float64)
+    if contexts.ndim != 2 or contexts.shape[1] != 2:
+        return None
+    a, ia = np.unique(contexts[:, 0], return_inverse=True)
+    b, ib = np.unique(contexts[:, 1], return_inverse=True)
+    cell = ia * len(b) + ib
+    if len(a) * len(b) != len(contexts) or len(np.unique(cell)) != len(contexts):
+        return None
+    return a, b, cell
+
+
+def heatmap(values: dict[str, np.ndarray], cs: ContextSet, contexts: np.ndarray, interpolation: np.ndarray,
+            what: str, centre: bool = False):
+    """A per-context measure over a 2-feature grid of eval contexts, one panel per method:
+    `values` label -> [C] (e.g. the IQM over agents of their mean return); the interpolation
+    cells (inside C_train's box) outlined. `centre`: a diverging scale around 0 (a difference)."""
+    a, b, cell = grid_axes(contexts)
+    labels = list(values)
+    grids = {l: np.full(len(a) * len(b), np.nan) for l in labels}
+    for l in labels:
+        grids[l][cell] = np.asarray(values[l], np.float64)
+    finite = np.concatenate([g[np.isfinite(g)] for g in grids.values()] + [np.zeros(0)])
+    lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+    if centre:
+        span = max(abs(lo), abs(hi), 1e-12)
+        lo, hi = -span, span
+    inside = np.zeros(len(a) * len(b), bool)
+    inside[cell] = np.asarray(interpolation, bool)
+    (f1, f2), (u1, u2) = cs.features, cs.unit.split("; ")
+    fig, axes = plt.subplots(1, len(labels), figsize=(0.45 * len(b) * len(labels) + 2.5, 0.4 * len(a) + 2),
+                             squeeze=False, layout="constrained")
     for ax, label in zip(axes[0], labels):
-        z = np.asarray(latents[label])[seed_index]  # (C, E, 2)
-        c = np.broadcast_to(contexts[:, None], z.shape[:2])
-        sc = ax.scatter(z[..., 0].ravel(), z[..., 1].ravel(), c=c.ravel(), cmap="viridis", norm=norm, s=10)
-        ax.set_xlabel("latent 1")
-        ax.set_ylabel("latent 2")
-        ax.set_title(f"{cs.env} {label} (seed index {seed_index})")
-    fig.colorbar(sc, ax=axes[0].tolist(), label=cs.label)
+        image = ax.imshow(grids[label].reshape(len(a), len(b)), origin="lower", aspect="auto", vmin=lo, vmax=hi,
+                          cmap="RdBu" if centre else "viridis")
+        for k in np.flatnonzero(inside):
+            i, j = divmod(k, len(b))
+            ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="white", linewidth=1.2))
+        ax.set_xticks(np.arange(len(b)), [f"{v:g}" for v in b], fontsize="small", rotation=90)
+        ax.set_yticks(np.arange(len(a)), [f"{v:g}" for v in a], fontsize="small")
+        ax.set_xlabel(f"{f2} ({u2})" if u2 else f2)
+        ax.set_ylabel(f"{f1} ({u1})" if u1 else f1)
+        ax.set_title(label)
+    fig.colorbar(image, ax=axes[0].tolist(), label=what)
+    fig.suptitle(f"{cs.env}: {what} over ({f1}, {f2}) (outlined: interpolation, inside C_train)", fontsize="medium")
     return fig

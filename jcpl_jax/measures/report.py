@@ -5,9 +5,10 @@ An env folder (as `python -m jcpl_jax.reproduce` writes it):
     <env dir>/train/          the sweep of every method: config.json, curves.npz, scores.npz, latents.npz
     <env dir>/references/     random.npz, default.npz (see `references`)
     <env dir>/summary.json    the measures (written by `env_report`)
-    <env dir>/tables.md       Tables 1, 2 and 4 of the paper for this env
+    <env dir>/tables.md       Tables 1, 2 and 4 of the paper for this env (`tables`)
     <env dir>/figures/        violins, IQM bars, profiles, learning and loss curves, latents, Ant's
-                              forward velocity per mass (PNG + PDF)
+                              forward velocity per mass, return and own - swapped over a 2-feature
+                              grid of contexts (PNG + PDF)
 """
 
 from __future__ import annotations
@@ -19,10 +20,10 @@ import numpy as np
 
 from jcpl_jax import files
 from jcpl_jax.measures import interventions as interventions_lib
-from jcpl_jax.measures import analysis, metrics, nonfinite, plots, references, scores_file
+from jcpl_jax.measures import analysis, metrics, nonfinite, plots, references, scores_file, tables
+from jcpl_jax.measures.tables import with_latents
 
 
-PAPER_METHODS = ("hidden", "explicit", "predictive", "jcpl")  # the columns of the paper's tables
 
 
 def group_by_label(array: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
@@ -99,7 +100,7 @@ def latent_mses(d: dict, protocol: str = "episode-end", targets=None, jobs: int 
         raise ValueError("these results hold no per-step latents (made before the authors' protocol existed): "
                          "re-evaluate with python -m jcpl_jax.evaluate")
     latents = d["latent_steps"] if protocol == "authors" else d["latents"]
-    return analysis.latent_mse_by_label(_with_latents(latents), y, protocol, jobs=jobs, pool=pool)  # it names a bad protocol
+    return analysis.latent_mse_by_label(with_latents(latents), y, protocol, jobs=jobs, pool=pool)  # it names a bad protocol
 
 
 def iqm_measures(returns: dict[str, np.ndarray], rand: np.ndarray, default: np.ndarray, subsets: dict,
@@ -207,7 +208,7 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
     if d["interventions"] is not None:
         summary["interventions"] = interventions_measures(d, reps)
     files.write_json(os.path.join(env_dir, "summary.json"), summary)
-    files.atomic_write(os.path.join(env_dir, "tables.md"), (tables([summary]) + "\n").encode())
+    files.atomic_write(os.path.join(env_dir, "tables.md"), (tables.tables([summary]) + "\n").encode())
     if figures:
         summary["figures"] = make_figures(env_dir, d=d, summary=summary, pool=pool)
         files.write_json(os.path.join(env_dir, "summary.json"), summary)
@@ -217,8 +218,8 @@ def _env_report(env_dir: str, reps: int, figures: bool, min_span_fraction: float
 
 def interventions_measures(d: dict, reps: int = 2000) -> dict:
     """`interventions.measures` of the labels with a latent, from `load_env`'s dict."""
-    returns = {c: _with_latents(r) for c, r in d["interventions"].items()}
-    return interventions_lib.measures(returns, _with_latents(d["latents"]), d["contexts"], reps)
+    returns = {c: with_latents(r) for c, r in d["interventions"].items()}
+    return interventions_lib.measures(returns, with_latents(d["latents"]), d["contexts"], reps)
 
 
 def run_interventions(run_dir: str, reps: int = 2000) -> dict:
@@ -242,11 +243,6 @@ def run_interventions(run_dir: str, reps: int = 2000) -> dict:
     if measured:
         plots.save(_fig_interventions(d, summary, run_dir), os.path.join(run_dir, "figures", "interventions"))
     return measured
-
-
-def _with_latents(per_label: dict) -> dict:
-    """The labels whose method has a latent (predictive, jcpl and their variants)."""
-    return {l: v for l, v in per_label.items() if l.split("-")[0] in ("predictive", "jcpl")}
 
 
 # ---- the paper's figures: name -> function(d, summary, env_dir) -> Figure or None --------------
@@ -279,7 +275,7 @@ def _fig_losses(d, summary, env_dir):
 
 
 def _fig_latents(d, summary, env_dir):
-    latents = _with_latents(d["latents"])
+    latents = with_latents(d["latents"])
     return plots.latent_scatter(latents, d["contexts"], d["context_set"]) if latents else None
 
 
@@ -293,13 +289,31 @@ def _fig_velocity(d, summary, env_dir):  # Ant's: do the agents walk, and how fa
 def _fig_interventions(d, summary, env_dir):  # does the policy act on what the latent carries?
     if not summary.get("interventions"):
         return None
-    returns = {c: _with_latents(r) for c, r in d["interventions"].items()}
+    returns = {c: with_latents(r) for c, r in d["interventions"].items()}
     return plots.interventions(returns, d["context_set"], d["contexts"], d["interpolation"])
+
+
+def _fig_heatmap(d, summary, env_dir):  # two context features: return over their grid
+    if plots.grid_axes(d["contexts"]) is None:
+        return None
+    iqm = {l: metrics.reference_iqm(r) for l, r in d["returns"].items()}  # [C] IQM over agents of their means
+    return plots.heatmap(iqm, d["context_set"], d["contexts"], d["interpolation"],
+                         "zero-shot return (IQM over agents of their mean)")
+
+
+def _fig_heatmap_interventions(d, summary, env_dir):  # ... and own - swapped over it
+    if plots.grid_axes(d["contexts"]) is None or not summary.get("interventions"):
+        return None
+    own, swapped = (with_latents(d["interventions"][c]) for c in ("own", "swapped"))
+    gap = {l: (np.asarray(own[l], np.float64) - swapped[l]).mean((0, 2)) for l in own}  # [C] mean over agents
+    return plots.heatmap(gap, d["context_set"], d["contexts"], d["interpolation"],
+                         "own - swapped latent: return (mean over agents)", centre=True)
 
 
 FIGURES = {"violins": _fig_violins, "iqm": _fig_iqm, "profiles": _fig_profiles,
            "learning_curves": _fig_learning_curves, "losses": _fig_losses, "latents": _fig_latents,
-           "velocity": _fig_velocity, "interventions": _fig_interventions}
+           "velocity": _fig_velocity, "interventions": _fig_interventions, "heatmap": _fig_heatmap,
+           "heatmap_interventions": _fig_heatmap_interventions}
 
 
 def make_figures(env_dir: str, names=tuple(FIGURES), d: dict | None = None, summary: dict | None = None,
@@ -318,102 +332,3 @@ def _draw(env_dir: str, name: str, d: dict | None, summary: dict) -> list[str]:
     """The files of figure `name` (none where the env has no such figure)."""
     fig = FIGURES[name](load_env(env_dir) if d is None else d, summary, env_dir)
     return [] if fig is None else plots.save(fig, os.path.join(env_dir, "figures", name))
-
-
-# ---- the paper's tables, as Markdown -------------------------------------------------------------
-
-def _columns(summaries: list[dict], key: str, preferred=PAPER_METHODS, keep=lambda label: True) -> list[str]:
-    """The labels of `key` in any summary, and those `keep` accepts whose every seed was lost (`_cell`)."""
-    seen = dict.fromkeys([l for s in summaries for l in s[key]] + [l for s in summaries for l in _lost(s, key) if keep(l)])
-    return [m for m in preferred if m in seen] + [m for m in seen if m not in preferred and m != "default"]
-
-
-def _lost(summary: dict, key: str) -> list[str]:
-    """Labels of `summary` absent from its `key` because every seed went non-finite (`nonfinite`)."""
-    return [l for l, seeds in summary.get("nonfinite", {}).items() if seeds and l not in summary[key]]
-
-
-def _cell(summary: dict, key: str, label: str, fmt: str) -> str:
-    """summary[key][label]['mean'] formatted; 'n/a' where every seed was lost, blank where not run."""
-    if label in summary[key]:
-        return format(summary[key][label]["mean"], fmt)
-    return "n/a (non-finite)" if label in _lost(summary, key) else ""
-
-
-def table1(summaries: list[dict]) -> str:
-    """Table 1: area under the training curve of episodic return, mean over seeds."""
-    cols = _columns(summaries, "auc")
-    lines = ["**Table 1.** Area under the training curve of episodic return (return x 1000 env steps; "
-             "mean over seeds).", "", "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
-    for s in summaries:
-        cells = [_cell(s, "auc", c, ".1f") for c in cols]
-        lines.append(f"| {s['env']} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-TABLE2_KINDS = {  # summary key -> title
-    "iqm": "**Table 2.** IQM of normalised zero-shot scores [95% stratified-bootstrap CI over seeds x episodes] "
-           "(1 = default agent, 0 = random; degenerate contexts left out).",
-    "iqm_seed": "**Table 2 (seed level).** IQM of per-seed mean normalised scores [95% bootstrap CI over "
-                "trained agents, each resampled with its scores on every context] (1 = default agent, "
-                "0 = random; degenerate contexts left out).",
-    "iqm_raw": "**Table 2 (raw returns).** IQM of raw zero-shot returns, no normalisation, every eval context "
-               "[95% CI over seeds x episodes].",
-    "iqm_raw_seed": "**Table 2 (raw returns, seed level).** IQM of per-seed mean raw returns [95% CI over "
-                    "trained agents].",
-}
-
-
-def _method_cell(summary: dict, label: str) -> str:
-    """The method's label, marked where some of its runs' Q diverged (`divergence`) or went
-    non-finite and were left out (`nonfinite`)."""
-    lost = summary.get("nonfinite", {}).get(label, [])
-    total = summary["seeds"].get(label, 0) + len(lost)
-    marks = [f"Q diverged: {len(bad)}/{total} seeds" for bad in [summary.get("diverged", {}).get(label, [])] if bad]
-    marks += [f"non-finite: {len(lost)}/{total} seeds, left out"] if lost else []
-    return f"{label} ({'; '.join(marks)})" if marks else label
-
-
-def table2(summaries: list[dict], seed_level: bool = False, key: str | None = None) -> str:
-    """Table 2: IQM with 95% CIs on interpolation / extrapolation / all.
-
-    `key` picks the kind (TABLE2_KINDS): the paper's normalised scores and CI (`iqm`), its seed-level
-    CI (`iqm_seed`, also `seed_level=True`), or raw returns (`iqm_raw`, `iqm_raw_seed`).
-    """
-    key = key or ("iqm_seed" if seed_level else "iqm")
-    lines = [TABLE2_KINDS[key], "", "| env | method | interpolation | extrapolation | all |",
-             "| --- | --- | --- | --- | --- |"]
-    for s in summaries:
-        if key not in s:  # a summary written before this kind existed
-            continue
-        for m in _columns([s], key, PAPER_METHODS + ("default",)):
-            cells = [metrics.format_interval(s[key][m].get(sub)) if m in s[key] else "n/a" for sub in metrics.SUBSETS]
-            lines.append(f"| {s['env']} | {_method_cell(s, m)} | " + " | ".join(cells) + " |")
-        if key == "iqm" and s.get("degenerate_contexts"):
-            lines.append(f"| {s['env']} | degenerate contexts (left out) | "
-                         f"{', '.join(f'{c:g}' for c in s['degenerate_contexts'])} | | |")
-    return "\n".join(lines)
-
-
-def tables(summaries: list[dict]) -> str:
-    """Tables 1, 2 (the paper's CIs, seed-level ones, raw returns) and 4, and the interventions
-    table where the summaries hold one, as Markdown."""
-    parts = [table1(summaries)] + [table2(summaries, key=k) for k in TABLE2_KINDS] + [table4(summaries)]
-    return "\n\n".join(parts + [t for t in [interventions_lib.table(summaries)] if t])
-
-
-def table4(summaries: list[dict]) -> str:
-    """Table 4: random-forest MSE of predicting the context from the latent, mean over seeds."""
-    cols = _columns(summaries, "latent_mse", ("predictive", "jcpl"), keep=lambda l: l in _with_latents({l: 0}))
-    protocols = {s.get("latent_protocol", "episode-end") for s in summaries}
-    how = {"episode-end": "the latent at the end of each eval episode, 5-fold CV",
-           "authors": "20 per-step latents of one episode per context, 5 random 80/20 splits (the authors' script)"}
-    title = "**Table 4.** Mean squared error of a random forest predicting the context from the latent"
-    if not cols:  # e.g. a grid of hidden and default only
-        return f"{title}: no method with a latent (predictive, jcpl or a variant of them) was run."
-    lines = [f"{title} ({'; '.join(how[p] for p in sorted(protocols))}; mean over seeds; context in its raw unit).",
-             "", "| env | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
-    for s in summaries:
-        cells = [_cell(s, "latent_mse", c, ".4g") for c in cols]
-        lines.append(f"| {s['env']} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)

@@ -34,6 +34,7 @@ import numpy as np
 from jcpl_jax import faults, files
 from jcpl_jax.config import RunConfig
 from jcpl_jax.measures import nonfinite, references, report
+from jcpl_jax.measures import tables as tables_lib
 from jcpl_jax.running import sweep as sweep_lib
 from jcpl_jax.running import driver, evaluate_runs, folder_lock, guard, parallel, restore, run_folder, timeline
 from jcpl_jax.running.programs import Trainer
@@ -297,7 +298,7 @@ def _run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard)
 def write_overview(out: str, summaries: list[dict], timings: dict, total: float, spans: list[dict] = ()) -> str:
     """<out>/summary.md (every env's tables), <out>/timings.json and, given the job's `timeline`
     spans, <out>/timeline.{json,png}; returns the tables."""
-    tables = report.tables(summaries)
+    tables = tables_lib.tables(summaries)
     files.atomic_write(os.path.join(out, "summary.md"), (tables + "\n").encode())
     files.write_json(os.path.join(out, "timings.json"), {**timings, "total": total})
     if spans:

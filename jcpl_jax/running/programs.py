@@ -209,7 +209,7 @@ class Trainer:
         if state is None:
             state = jax.eval_shape(self.init, *self._example_inputs(rows))  # shapes only: no trace kept
         params, method = jax.tree.map(leaf, state.agent.params), jax.tree.map(leaf, state.method)
-        contexts = jax.ShapeDtypeStruct((len(self.contexts.eval),), jnp.float32)
+        contexts = jax.ShapeDtypeStruct((len(self.contexts.eval),) + self.contexts.shape, jnp.float32)
         held = jax.ShapeDtypeStruct((rows, len(self.contexts.eval), self.agent.encoder_cfg.latent_size), jnp.float32)
         sharded = self.runs.abstract((params, method, jax.ShapeDtypeStruct((rows, 2), jnp.uint32),
                                       jax.ShapeDtypeStruct((rows,), jnp.bool_)) + ((held,) if hold_latent else ()))
@@ -218,7 +218,8 @@ class Trainer:
 
     def _example_inputs(self, rows: int):
         method = methods.make_method("hidden", self.contexts)
-        return (methods.stack([method] * rows), jnp.zeros((rows, self.budget.num_partitions), jnp.float32),
+        return (methods.stack([method] * rows),
+                jnp.zeros((rows, self.budget.num_partitions) + self.contexts.shape, jnp.float32),
                 jnp.zeros((rows, 2), jnp.uint32))
 
     def compiled_evaluator(self, episodes: int, rows: int, hold_latent: bool = False):

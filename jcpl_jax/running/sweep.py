@@ -46,7 +46,7 @@ class Sweep:
     labels: list[str]  # method label of each run
     seeds: list[int]
     methods: Method  # stacked, leading axis = runs + padding
-    train_contexts: np.ndarray  # (runs + padding, K)
+    train_contexts: np.ndarray  # (runs + padding, K) or (runs + padding, K, d)
     padding: int = 0
 
     @property
