@@ -128,11 +128,12 @@ def _peak_memory() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def env_ceiling(env_name: str, instances: list[int], steps: int) -> list[dict]:
-    env = envs.make(env_name)
+def env_ceiling(config: RunConfig, instances: list[int], steps: int) -> list[dict]:
+    env = envs.from_config(config)
     rows = []
     for n in instances:
-        ctx = jnp.resize(jnp.asarray(env.contexts.train, jnp.float32), (n,))
+        train = jnp.asarray(env.contexts.train, jnp.float32)  # (K,) or (K, d)
+        ctx = train[jnp.arange(n) % len(train)]
 
         @jax.jit
         def rollout(key):
@@ -173,9 +174,10 @@ def update_ceiling(config: RunConfig, seeds: int, updates: int, profile: bool = 
         pool = 16  # distinct random batches, cycled (no data loading in the ceiling)
         data = Transition(obs=jax.random.normal(k[0], (pool, b, o)), action=jax.random.uniform(k[1], (pool, b, a)),
                           reward=jax.random.normal(k[2], (pool, b)), next_obs=jax.random.normal(k[3], (pool, b, o)),
-                          terminated=jnp.zeros((pool, b), bool), context=jnp.ones((pool, b)))
+                          terminated=jnp.zeros((pool, b), bool), context=jnp.ones((pool, b) + env.contexts.shape))
         lists = Transition(obs=jnp.zeros((b, h, o)), action=jnp.zeros((b, h, a)), reward=jnp.zeros((b, h)),
-                           next_obs=jnp.zeros((b, h, o)), terminated=jnp.zeros((b, h), bool), context=jnp.zeros((b, h)))
+                           next_obs=jnp.zeros((b, h, o)), terminated=jnp.zeros((b, h), bool),
+                           context=jnp.zeros((b, h) + env.contexts.shape))
 
         def body(state, g):  # `size` updates
             losses = []
@@ -301,6 +303,8 @@ def _peer_fresh(who: str, seeds: int, steps: int, learning_starts: int) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="pendulum")
+    p.add_argument("--context-features", nargs="+", default=[], metavar="NAME",
+                   help="the context features the runs vary (default: the env's paper feature); several: their grid")
     p.add_argument("--methods", nargs="+", default=["hidden", "jcpl"])
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 10, 50])
     p.add_argument("--instances", nargs="+", type=int, default=[1, 16, 256, 1024, 4096])
@@ -319,7 +323,8 @@ def main(argv=None) -> int:
     p.add_argument("--skip-sac", action="store_true", help="only the peer comparison")
     p.add_argument("--per-update-cond", action="store_true",
                    help="the programs' updates each with a lax.cond around the actor steps (the layout before "
-                        "2026-12-18; only envs whose updates per iteration are a multiple of the policy frequency differ)")
+                        "grouped updates; only envs whose updates per iteration are a multiple of the policy frequency "
+                        "differ)")
     p.add_argument("--out", default=None, help="JSON file of every number")
     args = p.parse_args(argv)
     loop.GROUPED_UPDATES = not args.per_update_cond
@@ -327,12 +332,15 @@ def main(argv=None) -> int:
         jax.devices()  # the backend's start is no part of either side's wall time
         print(json.dumps(PEERS[args.peer_one](args.peer_seeds[0], args.peer_steps, args.peer_learning_starts)))
         return 0
-    config = RunConfig(env=args.env, log_every=args.chunk_steps)
+    config = RunConfig(env=args.env, log_every=args.chunk_steps, context_features=tuple(args.context_features))
     device = jax.devices()[0]
     info = {"device": getattr(device, "device_kind", str(device)), "backend": jax.default_backend(),
-            "jax": jax.__version__, "env": args.env, "host": platform.node(),
+            "jax": jax.__version__, "env": args.env, "context_features": list(args.context_features),
+            "num_envs": programs.Trainer(config).budget.num_envs, "host": platform.node(),
             "date": time.strftime("%Y-%m-%d")}
-    print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}", flush=True)
+    print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}"
+          f"{' (' + ' x '.join(args.context_features) + ')' if args.context_features else ''}, "
+          f"{info['num_envs']} env instances per run", flush=True)
     if args.profile and info["backend"] != "gpu":  # a CPU trace holds host thunks, no device kernels
         print(f"--profile skipped: it counts GPU kernels per update, and this backend ({info['backend']}) "
               "launches none", flush=True)
@@ -354,7 +362,7 @@ def main(argv=None) -> int:
                           f"{r['env_steps_per_s']:10.0f} env-steps/s  wall {r['wall_s']:7.1f} s", flush=True)
     if args.skip_sac:
         args.methods, args.seeds, args.no_env_ceiling = [], [], True
-    ceiling_env = [] if args.no_env_ceiling else env_ceiling(args.env, args.instances, args.env_steps)
+    ceiling_env = [] if args.no_env_ceiling else env_ceiling(config, args.instances, args.env_steps)
     for r in ceiling_env:
         print(f"env ceiling  {r['instances']:>5d} instances  {r['env_steps_per_s']:>12.0f} env-steps/s", flush=True)
     ceilings = {}

@@ -174,3 +174,25 @@ def test_two_features_run_the_grid_evaluate_and_render_to_a_heatmap(tmp_path, ca
         render.main([str(env / "train"), "--method", "jcpl", "--context", "10", "--out", str(tmp_path / "x.png")])
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and "takes 2 value(s) per context" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_context_vector_is_data_other_values_run_in_the_same_programs():
+    """Two sweeps of one 2-feature config whose training context vectors differ: the second runs in
+    the first's programs (each traced once) and its runs see the other physics."""
+    from jcpl_jax.config import EncoderConfig, SACConfig
+    from jcpl_jax.running import driver, programs
+    from jcpl_jax.running import sweep as sweep_lib
+
+    config = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100, context_features=("g", "l"),
+                       train_contexts=(5.0, 0.5, 20.0, 1.5), eval_contexts=(10.0, 1.0, 40.0, 4.0),
+                       sac=SACConfig(batch_size=16, learning_starts=100, hidden_sizes=(16, 16)),
+                       encoder=EncoderConfig(context_list_size=4))
+    trainer = programs.Trainer(config)
+    sweep = sweep_lib.for_trainer(config, ["jcpl"], [0], trainer)
+    first = driver.run_sweep(trainer, sweep, progress=False)
+    assert sweep.train_contexts.shape == (1, 2, 2)
+    other = dataclasses.replace(sweep, train_contexts=np.asarray([[[2.0, 0.3], [30.0, 2.5]]], np.float32))
+    second = driver.run_sweep(trainer, other, progress=False)
+    assert trainer.traces == {"warmup": 1, "learn_chunk": 1, "learn_iteration": 1, "env_step": 1}
+    np.testing.assert_array_equal(np.asarray(second.state.contexts)[0], other.train_contexts[0])
+    assert not np.allclose(first.metrics.update.critic_loss, second.metrics.update.critic_loss)

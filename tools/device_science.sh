@@ -15,8 +15,9 @@
 #                 encoder variants at once (one process each, sharing the GPU): base (the paper's),
 #                 h50, h100 (--context-list-size), norm (--encoder-norm warmup), delta-norm (also
 #                 --encoder-input delta); one folder per variant in $OUT/<job>.tgz
-#   bench-bodies  experiments/benchmark.py on HalfCheetah, Hopper and Walker2d (hidden and jcpl at
-#                 S = 1, 10; env ceiling included), JSON and table to $OUT/bench-<env>.*
+#   bench-bodies  experiments/benchmark.py, hidden and jcpl at S = 10 (the env alone at 256 instances,
+#                 the bare update at S = 10): Pendulum on its paper feature and on g x l, then
+#                 HalfCheetah, Hopper, Walker2d, JSON and table to $OUT/bench-<env>.*
 set -u
 LIMIT=${LIMIT:-580}
 export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-science PYTHONUNBUFFERED=1
@@ -24,11 +25,13 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader > "$OUT/device.
 ANT_METHODS="hidden jcpl predictive predictive-concurrent explicit-normalised default"
 for job in ${JOBS:-paper}; do
   if [ "$job" = bench-bodies ]; then
-    for env in halfcheetah hopper walker2d; do
-      left=$(( LIMIT - SECONDS - 20 )); [ "$left" -gt 60 ] || { echo "== bench $env: no time left"; break; }
-      timeout -k 10 "$left" python3 experiments/benchmark.py --env "$env" --methods hidden jcpl --seeds 1 10 \
-        --instances 1 256 4096 --out "$OUT/bench-$env.json" > "$OUT/bench-$env.txt" 2>&1
-      echo "== bench $env: exit $?"; tail -12 "$OUT/bench-$env.txt"
+    for spec in "pendulum" "pendulum --context-features g l" "halfcheetah" "hopper" "walker2d"; do
+      name=$(echo "$spec" | tr -s ' ' '-' | sed 's/-context-features-/-/')
+      left=$(( LIMIT - SECONDS - 20 )); [ "$left" -gt 60 ] || { echo "== bench $name: no time left"; break; }
+      # shellcheck disable=SC2086  # the spec's flags are words
+      timeout -k 10 "$left" python3 experiments/benchmark.py --env $spec --methods hidden jcpl --seeds 10 \
+        --instances 256 --out "$OUT/bench-$name.json" > "$OUT/bench-$name.txt" 2>&1
+      echo "== bench $name: exit $?"; tail -6 "$OUT/bench-$name.txt"
     done
     continue
   fi
