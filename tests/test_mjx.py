@@ -341,19 +341,22 @@ def test_a_mujoco_that_mjx_cannot_read_is_named_with_the_pin(monkeypatch):
         mjx_lib.brax_env.cache_clear()  # the next test builds the real Ant again
 
 
-def test_halfcheetah_trains_and_evaluates_on_a_carl_feature_from_the_command_line(tmp_path):
-    """`train --env halfcheetah --context-features friction`: a tiny run trains, evaluates on the
-    rule's C_eval and records every episode's forward velocity, as the Ant's runs do."""
+def test_halfcheetah_trains_and_evaluates_on_two_carl_features_from_the_command_line(tmp_path):
+    """`train --env halfcheetah --context-features mass_torso,friction`: a tiny run trains on the
+    grid of both features' sets (4 x 4 instances), evaluates on the 7 x 7 grid of their C_eval and
+    records every episode's forward velocity, as the Ant's runs do."""
     from jcpl_jax import train
 
     out = tmp_path / "run"
-    assert train.main(["--env", "halfcheetah", "--context-features", "friction", "--steps", "400",
-                       "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16",
-                       "--log-every", "200", "--eval-episodes", "1", "--out", str(out)]) == 0
+    assert train.main(["--env", "halfcheetah", "--context-features", "mass_torso,friction", "--steps", "640",
+                       "--learning-starts", "320", "--hidden-sizes", "16", "16", "--batch-size", "16",
+                       "--log-every", "320", "--eval-episodes", "1", "--out", str(out)]) == 0
     with np.load(out / "scores.npz") as f:
-        assert str(f["feature"]) == "friction" and str(f["env"]) == "halfcheetah"
-        np.testing.assert_allclose(f["contexts"], 2.0 ** np.arange(-3, 4))
-        assert f["returns"].shape == f["forward_velocity"].shape == (1, 7, 1)
+        assert str(f["feature"]) == "mass_torso,friction" and str(f["env"]) == "halfcheetah"
+        grid = [(m, r) for m in 10.0 * 2.0 ** np.arange(-3, 4) for r in 2.0 ** np.arange(-3, 4)]
+        np.testing.assert_allclose(f["contexts"], grid)
+        assert f["train_contexts"].shape == (16, 2) and f["interpolation"].sum() == 9
+        assert f["returns"].shape == f["forward_velocity"].shape == (1, 49, 1)
         assert np.isfinite(f["forward_velocity"]).all() and np.abs(f["forward_velocity"]).max() > 0
 
 
