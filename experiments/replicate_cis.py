@@ -57,7 +57,7 @@ def main() -> int:
             cells = " | ".join(f"{x[0]:.1f} [{x[1]:.1f}, {x[2]:.1f}] | {y[0]:.1f}{'' if h else ' **out**'}"
                                for x, y, h in zip(first, second, hits))
             print(f"| {env} | {method} | {cells} |")
-    print(f"\nsecond's IQM inside the first's CI (calibrated: ~83%): "
+    print("\nsecond's IQM inside the first's CI (calibrated: ~83%): "
           + ", ".join(f"{k} {i}/{total}" for k, i in zip(KINDS, inside)))
     print("the two replicates' CIs overlap (calibrated: ~99%): "
           + ", ".join(f"{k} {o}/{total}" for k, o in zip(KINDS, overlap)))

@@ -13,7 +13,6 @@ Three fresh processes over one temporary cache: compile (JAX's cache written), c
 """
 
 import os
-import pickle
 import subprocess
 import sys
 import tempfile
