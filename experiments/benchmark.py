@@ -340,7 +340,7 @@ def main(argv=None) -> int:
             "date": time.strftime("%Y-%m-%d")}
     print(f"# {info['device']} ({info['backend']}), jax {info['jax']}, env {args.env}"
           f"{' (' + ' x '.join(args.context_features) + ')' if args.context_features else ''}, "
-          f"{info['num_envs']} env instances per run", flush=True)
+          f"{info['num_envs']} instances of the env per run", flush=True)
     if args.profile and info["backend"] != "gpu":  # a CPU trace holds host thunks, no device kernels
         print(f"--profile skipped: it counts GPU kernels per update, and this backend ({info['backend']}) "
               "launches none", flush=True)
