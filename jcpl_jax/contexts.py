@@ -55,7 +55,7 @@ class ContextSet:
     @property
     def dim(self) -> int:
         """0 for one feature (a context is a scalar), d for d features (a (d,) vector)."""
-        return 0 if isinstance(self.default, (int, float)) else len(self.default)
+        return 0 if np.ndim(self.default) == 0 else len(self.default)
 
     @property
     def shape(self) -> tuple[int, ...]:

@@ -83,3 +83,13 @@ def test_every_registered_env_has_a_context_set():
         else:
             assert envs.contexts_of(name) == features.context_set(name, "mass_torso")
             assert envs.contexts_of(name).train == (3.536, 7.071, 14.14, 28.28) and 10.0 in envs.contexts_of(name).eval
+
+
+def test_a_context_sets_shape_is_that_of_its_default():
+    one = contexts.ContextSet("toy", "k", "a constant", "", np.float32(1.0), (0.5, 2.0), (0.25, 4.0))
+    assert one.dim == 0 and one.shape == () and one.features == ("k",)
+    two = contexts.ContextSet("toy", "k,m", "a constant; a mass", "; kg", (1.0, 2.0), ((0.5, 1.0), (2.0, 4.0)),
+                              ((0.25, 0.5), (4.0, 8.0)), lower=(0.0, 0.0))
+    assert two.dim == 2 and two.shape == (2,) and two.validate(two.eval).shape == (2, 2)
+    with pytest.raises(ValueError, match="'m' \\(a mass\\) must lie in \\(0.0, inf\\), got -1.0"):
+        two.validate([(1.0, -1.0)])
