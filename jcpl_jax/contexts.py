@@ -156,12 +156,9 @@ def interpolation_mask(eval_values: Sequence, train_values: Sequence) -> np.ndar
     tr = np.asarray(train_values, dtype=np.float64)
     if tr.size == 0:
         raise ValueError("the train context set is empty: interpolation is undefined")
-    if tr.ndim == 2:
-        ev = np.asarray(eval_values, dtype=np.float64).reshape(-1, tr.shape[1])
-        return np.all((ev >= tr.min(0)) & (ev <= tr.max(0)), -1)
-    ev = np.asarray(eval_values, dtype=np.float64).reshape(-1)
-    tr = tr.reshape(-1)
-    return (ev >= tr.min()) & (ev <= tr.max())
+    tr = tr.reshape(-1, tr.shape[-1] if tr.ndim == 2 else 1)  # (K, 1) or (K, d)
+    ev = np.asarray(eval_values, dtype=np.float64).reshape(-1, tr.shape[1])
+    return np.all((ev >= tr.min(0)) & (ev <= tr.max(0)), -1)
 
 
 def split(eval_values: Sequence[float], train_values: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:

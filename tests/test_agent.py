@@ -154,7 +154,7 @@ def test_a_standardised_delta_encoder_is_the_papers_encoder_on_standardised_s_a_
     assert set(params["params"]) == {"hidden_0", "hidden_1", "out", "norm"}
     inputs = jnp.concatenate(networks.encoder_inputs(lists.obs, lists.action, lists.next_obs, True), -1)
     inputs = inputs.reshape(-1, inputs.shape[-1])
-    params = networks.fit_input_norm(params, inputs, jnp.ones(inputs.shape[0]))
+    params = networks.fit_input_norm(params, inputs)
     m, sd = inputs.mean(0), inputs.std(0)
     d = lists.obs.shape[-1]
     z = (inputs - m) / sd

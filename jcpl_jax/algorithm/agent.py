@@ -110,14 +110,10 @@ class AgentDef:
         return networks.ContextEncoder(enc.encoder_hidden_sizes, enc.latent_size, delta=enc.encoder_input == "delta",
                                        normalise=enc.encoder_norm == "warmup")
 
-    def fit_encoder_norm(self, encoder_params: dict, data: Transition, weight: jax.Array) -> dict:
-        """psi's `InputNorm` (`--encoder-norm warmup`) fitted to transitions `data` (fields (M, ...)),
-        each weighted by `weight` (M,); the parameters unchanged without one."""
-        if not self.encoder.normalise:
-            return encoder_params
-        delta = self.encoder.delta
-        inputs = jnp.concatenate(networks.encoder_inputs(data.obs, data.action, data.next_obs, delta), -1)
-        return networks.fit_input_norm(encoder_params, inputs, weight)
+    def fit_encoder_norm(self, encoder_params: dict, data: Transition) -> dict:
+        """psi's `InputNorm` (`--encoder-norm warmup`) fitted to transitions `data` (fields (M, ...))."""
+        inputs = networks.encoder_inputs(data.obs, data.action, data.next_obs, self.encoder.delta)
+        return networks.fit_input_norm(encoder_params, jnp.concatenate(inputs, -1))
 
     @property
     def predictor(self) -> networks.DynamicsPredictor:

@@ -8,8 +8,9 @@ update per env step) is 30 000 / N iterations. Warm-up iterations act at random 
 
 - `init(method, train_contexts, key) -> RunState`
 - `warmup(state) -> (state, (metrics, identification_loss))`: every warm-up iteration in one
-  `lax.scan`, then psi's input scaling where `--encoder-norm warmup`, then the two-phase predictive fit of psi and D on the warm-up transitions
-  (`identification_steps` gradient steps; traced away for methods that have none);
+  `lax.scan`, then psi's input scaling where `--encoder-norm warmup`, then the two-phase
+  predictive fit of psi and D on the warm-up transitions (`identification_steps` gradient steps;
+  traced away for methods that have none);
 - `learn_chunk(state, start, n) -> (state, metrics)`: the first `n` of `chunk_iters` learning
   iterations in one loop of dynamic length (the last chunk may be shorter without a second
   program); metrics are `chunk_iters` long, 0 after the `n`th.
@@ -194,12 +195,13 @@ class Loop:
     def _fit_encoder_norm(self, state: RunState) -> RunState:
         """`--encoder-norm warmup`: psi's input standardised by the statistics of every warm-up
         transition (before the two-phase fit, which then sees the scaled input)."""
-        if self.config.encoder.encoder_norm == "none":
+        if not self.agent.encoder.normalise:
             return state
-        buffer, params = state.buffer, state.agent.params
-        data = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), buffer.data)  # (K x capacity, ...)
-        filled = jnp.arange(buffer.capacity)[None, :] < buffer.count[:, None]  # (K, capacity)
-        encoder = self.agent.fit_encoder_norm(params.encoder, data, filled.reshape(-1).astype(jnp.float32))
+        b, buffer, params = self.budget, state.buffer, state.agent.params
+        # every partition's filled slots, known when tracing: N / K per warm-up iteration, up to capacity
+        filled = min(b.capacity, b.warmup_iters * (b.num_envs // b.num_partitions))
+        rows = buffer.rows[:, :filled].reshape(-1, buffer.rows.shape[-1])  # (K x filled, width)
+        encoder = self.agent.fit_encoder_norm(params.encoder, replay.unpack(buffer.layout, rows))
         return state.replace(agent=state.agent.replace(params=params.replace(encoder=encoder)))
 
     def _identification(self, state: RunState) -> tuple[RunState, jax.Array]:

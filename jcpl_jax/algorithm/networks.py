@@ -136,14 +136,11 @@ def encoder_inputs(obs: jax.Array, action: jax.Array, next_obs: jax.Array, delta
     return obs, action, next_obs - obs if delta else next_obs
 
 
-def fit_input_norm(encoder_params: dict, inputs: jax.Array, weight: jax.Array) -> dict:
-    """`encoder_params` with the `InputNorm` set to standardise `inputs` (M, width), each row
-    weighted by `weight` (M,) (0 for empty replay slots). A dimension that barely varies
-    (std < 1e-3) is only centred: dividing it would blow its noise up to unit scale."""
-    w = weight[:, None] / jnp.maximum(jnp.sum(weight), 1.0)
-    mean = jnp.sum(w * inputs, 0)
-    std = jnp.sqrt(jnp.sum(w * (inputs - mean) ** 2, 0))
-    norm = {"shift": mean, "scale": jnp.where(std < 1e-3, 1.0, std)}
+def fit_input_norm(encoder_params: dict, inputs: jax.Array) -> dict:
+    """`encoder_params` with the `InputNorm` set to standardise `inputs` (M, width). A dimension
+    that barely varies (std < 1e-3) is only centred: dividing it would blow its noise up to unit scale."""
+    std = jnp.std(inputs, 0)
+    norm = {"shift": jnp.mean(inputs, 0), "scale": jnp.where(std < 1e-3, 1.0, std)}
     return {**encoder_params, "params": {**encoder_params["params"], "norm": norm}}
 
 

@@ -133,15 +133,10 @@ def contexts_for(config) -> ContextSet:
         raise ValueError(f"{config.env} is a registered env: its contexts are the ones registered, not "
                          f"--context-features / --train-contexts / --eval-contexts")
     contexts_of(config.env)  # an unknown env named as such
-    names = feature_names(config) or (contexts_of(config.env).feature,)
-    if len(names) > 1:
-        return features.context_grid(config.env, names, config.train_contexts, config.eval_contexts)
-    return features.context_set(config.env, names[0], config.train_contexts, config.eval_contexts)
-
-
-def feature_names(config) -> tuple[str, ...]:
-    """`--context-features` as names: "g l" and "g,l" alike."""
-    return tuple(n for item in config.context_features for n in item.split(",") if n)
+    # `--context-features g l` and `g,l` alike
+    names = tuple(n for item in config.context_features for n in item.split(",") if n)
+    return features.context_sets(config.env, names or (contexts_of(config.env).feature,), config.train_contexts,
+                                 config.eval_contexts)
 
 
 def contexts_of(name: str):
@@ -165,5 +160,4 @@ def from_config(config) -> ContextualEnv:
 
 
 __all__ = ["ANT_MASS_MODES", "ContextualEnv", "EnvState", "PAPER_ENVS", "REGISTRY", "contexts_for", "contexts_of",
-           "feature_names",
            "from_config", "make", "register", "registered", "reset_for_step", "step_auto_reset"]

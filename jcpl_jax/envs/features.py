@@ -248,6 +248,13 @@ def context_grid(env: str, names: Sequence[str], train: Sequence[float] = (), ev
                       upper=tuple(open_bounds(f.upper, np.inf) for f in feats))
 
 
+def context_sets(env: str, names: Sequence[str], train: Sequence[float] = (), eval: Sequence[float] = ()):
+    """The context sets of `env` varying `names`: `context_set` for one feature, `context_grid` for several."""
+    if len(names) > 1:
+        return context_grid(env, names, train, eval)
+    return context_set(env, names[0], train, eval)
+
+
 def vector(env: str, names: Sequence[str], values: dict[str, float]) -> np.ndarray:
     """The context vector (float32, (len(names),), or () for one name) of `values` ({name: value},
     others at their default), each checked against its bounds."""

@@ -76,8 +76,7 @@ def _feature_note(clip: Clip) -> str:
     """The context written out, for a run that varies a feature other than the paper's."""
     cs = clip.env.contexts
     if cs.dim:
-        return f"{cs.feature} = {format_context(clip.context)} ({cs.unit})" if cs.unit.strip("; ") else \
-            f"{cs.feature} = {format_context(clip.context)}"
+        return f"{cs.feature} = {format_context(clip.context)}" + (f" ({cs.unit})" if cs.unit.strip("; ") else "")
     return f"{cs.feature} = {clip.context:g}{' ' + cs.unit if cs.unit else ''} ({cs.description})"
 
 

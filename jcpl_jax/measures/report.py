@@ -24,8 +24,6 @@ from jcpl_jax.measures import analysis, metrics, nonfinite, plots, references, s
 from jcpl_jax.measures.tables import with_latents
 
 
-
-
 def group_by_label(array: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
     """Rows of `array` grouped by run label, in first-seen order."""
     labels = [str(l) for l in labels]

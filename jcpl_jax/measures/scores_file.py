@@ -27,8 +27,5 @@ def context_set(scores: dict):
     env = str(scores["env"])
     if "feature" not in scores or str(scores["feature"]) == envs.contexts_of(env).feature:
         return envs.contexts_of(env)
-    names = str(scores["feature"]).split(",")
     train, eval_ = ([float(v) for v in np.ravel(scores[k])] for k in ("train_contexts", "contexts"))
-    if len(names) > 1:
-        return features.context_grid(env, names, train, eval_)
-    return features.context_set(env, names[0], train, eval_)
+    return features.context_sets(env, str(scores["feature"]).split(","), train, eval_)
