@@ -18,14 +18,17 @@
 #   bench-bodies  experiments/benchmark.py, hidden and jcpl at S = 10 (the env alone at 256 instances,
 #                 the bare update at S = 10): Pendulum on its paper feature and on g x l, then
 #                 HalfCheetah, Hopper, Walker2d, JSON and table to $OUT/bench-<env>.*
+#   bench-ENV     the same for one env (an MJX body's benchmark takes 4-5 minutes)
 set -u
 LIMIT=${LIMIT:-580}
 export JCPL_COMPILE_CACHE=/tmp/jcpl-cache-science PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader > "$OUT/device.txt"
 ANT_METHODS="hidden jcpl predictive predictive-concurrent explicit-normalised default"
 for job in ${JOBS:-paper}; do
-  if [ "$job" = bench-bodies ]; then
-    for spec in "pendulum" "pendulum --context-features g l" "halfcheetah" "hopper" "walker2d"; do
+  if [ "${job%%-*}" = bench ]; then
+    specs=("${job#bench-}")
+    [ "$job" = bench-bodies ] && specs=("pendulum" "pendulum --context-features g l" "halfcheetah" "hopper" "walker2d")
+    for spec in "${specs[@]}"; do
       name=$(echo "$spec" | tr -s ' ' '-' | sed 's/-context-features-/-/')
       left=$(( LIMIT - SECONDS - 20 )); [ "$left" -gt 60 ] || { echo "== bench $name: no time left"; break; }
       # shellcheck disable=SC2086  # the spec's flags are words
