@@ -96,26 +96,19 @@ def test_random_reference_rows_of_the_sweeps_evaluation_equal_the_reference_alon
                                rtol=1e-5)
 
 
-def test_ant_evaluation_records_forward_velocity_per_episode(tmp_path):
-    """scores.npz carries each Ant episode's mean forward velocity (m/s), to tell walking from standing."""
-    from jcpl_jax.algorithm import agent as agent_lib
-
-    env = envs.make("ant")
-    agent = agent_lib.AgentDef.for_env(env, CONFIG.sac, CONFIG.encoder)
-    method = methods.make_method("hidden", env.contexts)
-    params = jax.vmap(lambda k: agent_lib.init(agent, k, method).params)(jax.random.split(jax.random.PRNGKey(0), 1))
-    ev = jax.jit(evaluation.make_evaluator(env, agent, 1, 4, static_method=method))
-    out = ev(params, methods.stack([method]), jnp.asarray([1.0, 100.0]), evaluation.eval_keys([0]), jnp.ones(1, bool))
-    velocity = np.asarray(out.info["forward_velocity"])
-    assert velocity.shape == (1, 2, 1) and np.isfinite(velocity).all() and np.abs(velocity).max() > 0
-    assert np.abs(velocity).max() < 5.0  # a random policy does not run (m/s)
-    full = dict(out._asdict(), returns=np.zeros((1, 11, 2)), lengths=np.ones((1, 11, 2)),
-                latents=np.zeros((1, 11, 2, 2)), info={"forward_velocity": np.zeros((1, 11, 2))})
-    evaluate_runs.write_scores(str(tmp_path), "ant", evaluation.Evaluation(**full), ["hidden"], [0], 2, 100)
+def test_scores_carry_an_mjx_bodys_forward_velocity_and_the_ant_mass_mode(tmp_path):
+    """scores.npz carries each MJX episode's mean forward velocity (m/s) beside its returns, and the
+    Ant's mass mode; the classic envs report no extra measure. (An MJX body's evaluation measures
+    the velocity: tests/test_mjx.py's HalfCheetah run through the command line.)"""
+    full = evaluation.Evaluation(returns=np.zeros((1, 11, 2)), lengths=np.ones((1, 11, 2)),
+                                 latents=np.zeros((1, 11, 2, 2)), trace=None,
+                                 info={"forward_velocity": np.full((1, 11, 2), 0.5)}, latent_steps=np.zeros((1, 11, 3, 2)))
+    evaluate_runs.write_scores(str(tmp_path), "ant", full, ["hidden"], [0], 2, 100)
     with np.load(tmp_path / "scores.npz") as f:
         assert f["forward_velocity"].shape == (1, 11, 2) and str(f["ant_mass"]) == "relative"
+        np.testing.assert_array_equal(f["forward_velocity"], 0.5)
     pendulum = _evaluate(STATE)
-    assert pendulum.info == {}  # the classic envs report no extra measure
+    assert pendulum.info == {}
 
 
 def test_the_evaluate_command_runs_the_interventions_into_the_run_folder(tmp_path, capsys):

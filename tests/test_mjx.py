@@ -267,33 +267,46 @@ def test_reset_for_step_is_reset_as_the_step_sees_it(name):
                 np.testing.assert_array_equal(y, x, err_msg=f"{name} at mass {mass}")
 
 
-def test_random_policy_scores_differently_at_masses_1_and_100(ant):
-    """The context acts on what is scored: with today's model read relative to CARL's default, a
-    light torso (c = 1) and a heavy one (c = 100) give the random policy different returns."""
-    n, steps = 64, 300
-    keys = jax.random.split(jax.random.PRNGKey(5), n)
+@functools.cache
+def _random_episodes(steps=300):
+    """The Ant under uniform random actions through the auto-reset step that training uses, in one
+    vmapped call: 64 instances at torso mass 1, 64 at 100 and 33 over every eval mass. -> masses (161,),
+    first-episode returns (161,), and per step (steps, 161) forward velocity and whether the observation
+    and reward are finite."""
+    ant = envs.make("ant")
+    masses = jnp.concatenate([jnp.full((64,), 1.0), jnp.full((64,), 100.0),
+                              jnp.resize(jnp.asarray(ant.contexts.eval, jnp.float32), (33,))])
+    n = masses.shape[0]
 
     @jax.jit
-    def returns(mass):
-        masses = jnp.full((n,), mass)
-        state = jax.vmap(ant.reset)(keys, masses)
+    def run(masses):
+        state = jax.vmap(ant.reset)(jax.random.split(jax.random.PRNGKey(5), n), masses)
 
         def body(carry, key):
             state, ret, alive = carry
-            a = jax.random.uniform(key, (n, ant.action_size), minval=-1, maxval=1)
-            state = jax.vmap(ant.step)(state, a, masses)
-            ret = ret + jnp.where(alive, state.reward, 0.0)
-            return (state, ret, alive & ~state.done), state.info["forward_velocity"]
-        (_, ret, _), velocity = jax.lax.scan(body, (state, jnp.zeros(n), jnp.ones(n, bool)),
-                                             jax.random.split(jax.random.PRNGKey(6), steps))
-        return ret, velocity
+            ka, kr = jax.random.split(key)
+            a = jax.random.uniform(ka, (n, ant.action_size), minval=-1, maxval=1)
+            state, reached = jax.vmap(functools.partial(envs.step_auto_reset, ant))(
+                state, a, masses, jax.random.split(kr, n))
+            ret = ret + jnp.where(alive, reached.reward, 0.0)
+            finite = jnp.isfinite(reached.obs).all(-1) & jnp.isfinite(reached.reward)
+            return (state, ret, alive & ~reached.done), (reached.info["forward_velocity"], finite)
+        (_, ret, _), (velocity, finite) = jax.lax.scan(body, (state, jnp.zeros(n), jnp.ones(n, bool)),
+                                                      jax.random.split(jax.random.PRNGKey(6), steps))
+        return ret, velocity, finite
 
-    light, v_light = returns(jnp.float32(1.0))
-    heavy, v_heavy = returns(jnp.float32(100.0))
-    diff = float(jnp.mean(light) - jnp.mean(heavy))
-    spread = float(jnp.sqrt(jnp.var(light) / n + jnp.var(heavy) / n))
-    assert abs(diff) > 4 * spread, (float(jnp.mean(light)), float(jnp.mean(heavy)), spread)
-    assert np.isfinite(np.asarray(v_light)).all() and float(jnp.std(v_light)) > 0  # a velocity is reported
+    return (np.asarray(masses),) + tuple(np.asarray(x) for x in run(masses))
+
+
+def test_random_policy_scores_differently_at_masses_1_and_100():
+    """The context acts on what is scored: with today's model read relative to CARL's default, a
+    light torso (c = 1) and a heavy one (c = 100) give the random policy different returns."""
+    masses, returns, velocity, _ = _random_episodes()
+    light, heavy = returns[masses == 1.0], returns[masses == 100.0]
+    diff = light.mean() - heavy.mean()
+    spread = np.sqrt(light.var() / light.size + heavy.var() / heavy.size)
+    assert abs(diff) > 4 * spread, (light.mean(), heavy.mean(), spread)
+    assert np.isfinite(velocity).all() and velocity[:, masses == 1.0].std() > 0  # a velocity is reported
 
 
 def test_control_env_ignores_the_context():
@@ -302,24 +315,9 @@ def test_control_env_ignores_the_context():
 
 
 def test_finite_for_every_eval_context_under_vmap(ant):
-    n = 64
-    masses = jnp.resize(jnp.asarray(ant.contexts.eval, jnp.float32), (n,))
-    keys = jax.random.split(jax.random.PRNGKey(3), n)
-
-    @jax.jit
-    def run(keys, masses):
-        state = jax.vmap(ant.reset)(keys, masses)
-
-        def body(state, key):
-            ka, kr = jax.random.split(key)
-            a = jax.random.uniform(ka, (n, ant.action_size), minval=-1, maxval=1)
-            state, reached = jax.vmap(lambda s, a, c, k: envs.step_auto_reset(ant, s, a, c, k))(
-                state, a, masses, jax.random.split(kr, n))
-            return state, (reached.obs, reached.reward)
-        return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(4), 10))[1]
-
-    obs, rew = run(keys, masses)
-    assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(rew)).all()
+    """Every eval mass in one vmapped call, episodes ending and restarting (the auto-reset) on the way."""
+    masses, _, _, finite = _random_episodes()
+    assert set(masses) >= set(ant.contexts.eval) and finite.all()
 
 
 def test_a_mujoco_that_mjx_cannot_read_is_named_with_the_pin(monkeypatch):
@@ -357,7 +355,8 @@ def test_halfcheetah_trains_and_evaluates_on_two_carl_features_from_the_command_
         np.testing.assert_allclose(f["contexts"], grid)
         assert f["train_contexts"].shape == (16, 2) and f["interpolation"].sum() == 9
         assert f["returns"].shape == f["forward_velocity"].shape == (1, 49, 1)
-        assert np.isfinite(f["forward_velocity"]).all() and np.abs(f["forward_velocity"]).max() > 0
+        # each episode's mean forward velocity (m/s): a barely trained policy moves, but does not run
+        assert np.isfinite(f["forward_velocity"]).all() and 0 < np.abs(f["forward_velocity"]).max() < 5.0
 
 
 def test_loading_brax_bodies_leaves_no_mujoco_log_in_the_working_directory(tmp_path, monkeypatch):

@@ -28,13 +28,14 @@ def test_wheel_and_sdist_install_and_run(tmp_path):
         # twice: `--system-site-packages` alone would reach the base Python's, not this venv's, so a
         # .pth names this interpreter's site-packages folders (never the checkout, which an editable
         # install puts on sys.path too)
-        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+        # (without a pip of its own: this interpreter's pip installs into it)
+        subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
         python = venv / "bin" / "python"
         purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                                  capture_output=True, text=True, check=True, timeout=60).stdout.strip()
         (Path(purelib) / "borrowed.pth").write_text("\n".join(SITE_PACKAGES) + "\n")
-        install = subprocess.run([str(python), "-m", "pip", "install", "-q", "--no-deps", str(artefact)],
-                                 capture_output=True, text=True, timeout=600)
+        install = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-deps",
+                                  str(artefact)], capture_output=True, text=True, timeout=600)
         assert install.returncode == 0, install.stderr[-2000:]
         run = subprocess.run([str(python), "-m", "jcpl_jax.train", "--help"], capture_output=True, text=True,
                              timeout=300, cwd=str(tmp_path))  # not the checkout: the installed package
