@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jcpl_jax import envs
 from jcpl_jax.config import EncoderConfig, RunConfig, SACConfig
 from jcpl_jax.algorithm import evaluation, methods, networks
 from jcpl_jax.running import sweep as sweep_lib
