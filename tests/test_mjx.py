@@ -268,11 +268,11 @@ def test_reset_for_step_is_reset_as_the_step_sees_it(name):
 
 
 @functools.cache
-def _random_episodes(steps=300):
+def _random_episodes():
     """The Ant under uniform random actions through the auto-reset step that training uses, in one
-    vmapped call: 64 instances at torso mass 1, 64 at 100 and 33 over every eval mass. -> masses (161,),
-    first-episode returns (161,), and per step (steps, 161) forward velocity and whether the observation
-    and reward are finite."""
+    vmapped call: 64 instances at torso mass 1, 64 at 100 and 33 over every eval mass, 300 steps.
+    -> masses (161,), first-episode returns (161,), and per step (300, 161) forward velocity and
+    whether the observation and reward are finite."""
     ant = envs.make("ant")
     masses = jnp.concatenate([jnp.full((64,), 1.0), jnp.full((64,), 100.0),
                               jnp.resize(jnp.asarray(ant.contexts.eval, jnp.float32), (33,))])
@@ -292,7 +292,7 @@ def _random_episodes(steps=300):
             finite = jnp.isfinite(reached.obs).all(-1) & jnp.isfinite(reached.reward)
             return (state, ret, alive & ~reached.done), (reached.info["forward_velocity"], finite)
         (_, ret, _), (velocity, finite) = jax.lax.scan(body, (state, jnp.zeros(n), jnp.ones(n, bool)),
-                                                      jax.random.split(jax.random.PRNGKey(6), steps))
+                                                      jax.random.split(jax.random.PRNGKey(6), 300))
         return ret, velocity, finite
 
     return (np.asarray(masses),) + tuple(np.asarray(x) for x in run(masses))

@@ -27,8 +27,7 @@ def test_wheel_and_sdist_install_and_run(tmp_path):
         # a fresh venv that borrows this interpreter's (large) dependencies, so nothing is downloaded
         # twice: `--system-site-packages` alone would reach the base Python's, not this venv's, so a
         # .pth names this interpreter's site-packages folders (never the checkout, which an editable
-        # install puts on sys.path too)
-        # (without a pip of its own: this interpreter's pip installs into it)
+        # install puts on sys.path too); it gets no pip of its own: this interpreter's pip installs into it
         subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
         python = venv / "bin" / "python"
         purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
