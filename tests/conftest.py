@@ -45,12 +45,19 @@ def pytest_collection_modifyitems(items):
 
 
 @pytest.fixture(autouse=True)
-def _program_cache_off_between_tests():
-    """A command run in-process (`reproduce.main`, `train.main`) turns the program cache on for the
-    rest of its process (`cli.launch`); each test starts with it off, as the API has it, so that
-    what a test traces does not depend on which tests its worker ran before."""
+def _program_cache(request):
+    """Each test starts with the program cache (`program_cache`) in the run's compilation cache, as
+    the commands have it, so a program any test or subprocess compiled is loaded untraced (a tiny
+    Pendulum sweep traces and lowers its programs for ~7 s of host time on the 2-core CPU). Off for a
+    test that counts traces (`traces` marker) or that monkeypatches: a patch can change a program
+    without changing the source its key is made from. JCPL_TEST_PROGRAMS=0 keeps it off throughout
+    (an A/B of the suite's time)."""
     from jcpl_jax.running import program_cache
 
-    program_cache.disable()
+    if os.environ.get("JCPL_TEST_PROGRAMS") == "0" or "monkeypatch" in request.fixturenames \
+            or request.node.get_closest_marker("traces"):
+        program_cache.disable()
+    else:
+        program_cache.enable(os.path.join(os.environ["JCPL_COMPILE_CACHE"], program_cache.SUBDIR))
     yield
     program_cache.disable()

@@ -176,6 +176,7 @@ def test_two_features_run_the_grid_evaluate_and_render_to_a_heatmap(tmp_path, ca
     assert exit_.value.code == 2 and "takes 2 value(s) per context" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.traces
 def test_a_context_vector_is_data_other_values_run_in_the_same_programs():
     """Two sweeps of one 2-feature config whose training context vectors differ: the second runs in
     the first's programs (each traced once) and its runs see the other physics."""

@@ -1,6 +1,7 @@
 """Every fenced Python block of README.md runs verbatim (in a fresh folder, blocks in order, one
 namespace), so the README cannot drift from the API."""
 
+import contextlib
 import pathlib
 import re
 
@@ -19,11 +20,11 @@ def test_the_readme_has_python_blocks_and_they_are_found():
     assert python_blocks("x\n```python\na = 1\n```\n```bash\nls\n```\n```python\nb = 2\n```\n") == ["a = 1\n", "b = 2\n"]
 
 
-def test_every_python_block_of_the_readme_runs_verbatim(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+def test_every_python_block_of_the_readme_runs_verbatim(tmp_path):
     namespace: dict = {}
-    for i, block in enumerate(python_blocks(README.read_text())):
-        exec(compile(block, f"README.md python block {i}", "exec"), namespace)
+    with contextlib.chdir(tmp_path):  # not monkeypatch's: a test that monkeypatches runs without the program cache
+        for i, block in enumerate(python_blocks(README.read_text())):
+            exec(compile(block, f"README.md python block {i}", "exec"), namespace)
     # what the API snippet promises, so that running it is not its only check
     config = namespace["config"]
     runs = 2 * 2  # two methods x two seeds

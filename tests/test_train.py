@@ -64,6 +64,7 @@ def test_mixed_method_sweep_equals_specialised_runs():
                                    rtol=1e-3, atol=1e-4, err_msg=name)
 
 
+@pytest.mark.traces
 def test_each_program_is_traced_once_and_the_actor_branch_is_a_real_cond():
     config = RunConfig(**{**TINY.__dict__, "log_every": 50})  # several chunks
     trainer, _, result = _run(config, ["jcpl"], [0])
