@@ -101,10 +101,13 @@ def test_every_cli_rejects_a_bad_threefry_setting(capsys, monkeypatch, tmp_path,
     assert not (tmp_path / "new").exists()
 
 
-def test_a_bad_compile_nice_is_named_before_anything_runs(capsys, monkeypatch, tmp_path):
-    monkeypatch.setenv("JCPL_COMPILE_NICE", "-5")
-    _expect_failure(capsys, "train", TINY + ["--out", str(tmp_path / "new")],
-                    "JCPL_COMPILE_NICE must be a nice value from 0 to 19, got '-5'")
+@pytest.mark.parametrize("var, value, message", [
+    ("JCPL_COMPILE_NICE", "-5", "JCPL_COMPILE_NICE must be a nice value from 0 to 19, got '-5'"),
+    ("JCPL_PEER_TIMEOUT_S", "0", "JCPL_PEER_TIMEOUT_S must be a whole number of seconds >= 1, got '0'"),
+])
+def test_a_bad_launch_variable_is_named_before_anything_runs(capsys, monkeypatch, tmp_path, var, value, message):
+    monkeypatch.setenv(var, value)
+    _expect_failure(capsys, "train", TINY + ["--out", str(tmp_path / "new")], message)
     assert not (tmp_path / "new").exists()
 
 

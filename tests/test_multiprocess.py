@@ -26,6 +26,7 @@ TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "4", "--steps", "120
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--checkpoint-every", "300",
         "--eval-episodes", "2", "--no-tensorboard"]
 TIMEOUT = 300  # seconds a launch may take before the test fails (and kills what is left)
+PEER_TIMEOUT = "5"  # JCPL_PEER_TIMEOUT_S of the launches: a lost peer noticed in seconds, not the default 20
 
 
 _PORTS = random.Random(os.getpid())  # each pytest worker draws its own sequence
@@ -54,7 +55,7 @@ def _free_port() -> int:
 def _env(devices: int, **extra) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROC", "JAX_PROCESS"))}
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags, **extra)
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags, JCPL_PEER_TIMEOUT_S=PEER_TIMEOUT, **extra)
     env.pop("JCPL_FAULT", None)
     return env
 
@@ -175,13 +176,14 @@ def test_a_process_lost_inside_a_checkpoint_stops_the_others_within_a_minute(job
 
     out = tmp_path / "lost-saving"
     # process 1 dies while orbax writes the first checkpoint: process 0 waits in one of orbax's
-    # barriers, which would wait 300 s; the guard's heartbeat notices the lost peer instead
+    # barriers, which would wait 300 s; the guard's heartbeat notices the lost peer instead, within
+    # the heartbeat's first 10 s and two peer timeouts (5 s) of the death
     start = time.monotonic()
     (rc0, err0), (rc1, _) = _wait(_launch("train", TINY + ["--out", str(out)],
                                           faults={1: "checkpoint-write:SIGKILL"}, cache=job_cache))
     waited = time.monotonic() - start
     assert rc1 == -signal.SIGKILL and rc0 == 1, err0[-2000:]
-    assert waited < 150, f"process 0 took {waited:.0f} s to stop"
+    assert waited < 60, f"process 0 took {waited:.0f} s to stop"
     assert err0.strip().splitlines()[-1] == ("python -m jcpl_jax.train: error: lost process 1 of the 2-process "
                                              "job (noticed at warm-up, where this process waited for it)")
     status = run_folder.read_status(str(out))
@@ -197,6 +199,7 @@ def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(
     from jcpl_jax.running import guard, parallel
 
     clock, exits = [100.0], []
+    monkeypatch.setenv("JCPL_PEER_TIMEOUT_S", "7")  # the grace the guard leaves: 7 s
     monkeypatch.setattr(guard.time, "monotonic", lambda: clock[0])
     monkeypatch.setattr(guard.os, "_exit", exits.append)
     monkeypatch.setattr(files, "stop_writes", lambda wait=True: None)  # process-wide: not in a test
@@ -207,13 +210,13 @@ def test_the_guard_stops_for_a_peer_lost_past_the_grace_but_not_for_one_leaving(
     g.track(str(tmp_path))
     monkeypatch.setattr(parallel, "_LEAVING", [True])  # parallel.finish: the peers leave the job
     g._check_peers()
-    clock[0] += 2 * guard.LOST_GRACE_S
+    clock[0] += 2 * 7
     g._check_peers()
     assert exits == [] and run_folder.get_status(str(tmp_path)) == "running"
     parallel._LEAVING[0] = False
     g.set_phase("learning")
     g._check_peers()  # first seen lost
-    clock[0] += guard.LOST_GRACE_S - 1
+    clock[0] += 7 - 1
     g._check_peers()
     assert exits == []  # the main thread's own failure still has time to report it
     clock[0] += 1

@@ -23,8 +23,9 @@ anything is compiled. It owns the `status` file of each run folder it tracks:
 - **Lost peers.** In a job of several processes a lost process normally makes this one's next
   collective fail, and the command ends with a `failed: lost process ...` status. But an orbax
   checkpoint's barriers do not fail: they wait 300 s for the lost peer. So the heartbeat thread also
-  asks the coordination service which processes it has lost; one still lost `LOST_GRACE_S` later
-  (the main thread has not failed by itself) ends the command the same way from here: statuses,
+  asks the coordination service which processes it has lost (every `HEARTBEAT_S`, or every half
+  `parallel.peer_timeout()` where that is sooner); one still lost a `peer_timeout()` later (the
+  main thread has not failed by itself) ends the command the same way from here: statuses,
   one error line, exit status 1 (an unfinished checkpoint stays an orbax temporary folder, which a
   resume deletes).
 """
@@ -46,7 +47,6 @@ from jcpl_jax.running import run_folder
 HEARTBEAT_S = 10.0
 POLLED_PHASES = ("learning",)  # the driver handles a first signal itself, at a chunk boundary
 REPEAT_S = 0.5  # a signal this soon after the one before is the same request delivered again
-LOST_GRACE_S = 20.0  # seconds a lost peer is left for the main thread's own failure to report it
 
 
 class Interrupted(Exception):
@@ -213,13 +213,17 @@ class RunGuard:
                 self.finish(folder, "failed", f"{reason}; resume with: {self.resume(folder)}")
 
     def _beat(self) -> None:
-        while not self._stop.wait(HEARTBEAT_S):
+        from jcpl_jax.running import parallel
+
+        # in a job, often enough to notice a lost peer within about twice its timeout
+        interval = lambda: min(HEARTBEAT_S, parallel.peer_timeout() / 2) if parallel.joined() else HEARTBEAT_S
+        while not self._stop.wait(interval()):
             self._heartbeat()
             if self.hard_exit:
                 self._check_peers()
 
     def _check_peers(self) -> None:
-        """Ends the command if a peer of its job has been lost for `LOST_GRACE_S` (see the module
+        """Ends the command if a peer of its job has been lost for `parallel.peer_timeout()` (see the module
         docstring); nothing outside a job of several processes or once it is being left."""
         from jcpl_jax.running import parallel
 
@@ -229,7 +233,7 @@ class RunGuard:
             return
         now = time.monotonic()
         self._lost_since = self._lost_since or now
-        if now - self._lost_since < LOST_GRACE_S:
+        if now - self._lost_since < parallel.peer_timeout():
             return
         reason = parallel.lost_message(lost, f"noticed at {self.phase}, where this process waited for it")
         # exit status 1 (cli.EXIT_FAILED), as when the main thread notices the loss itself; no wait

@@ -14,7 +14,7 @@ JAX_NUM_PROCESSES, JAX_PROCESS_ID, and with none of them set to JAX's cluster au
 the same command; inputs are built identically on each and placed with
 `make_array_from_callback`, host reads gather across processes (`process_allgather`), per-device
 queries ask this process's own devices, and only process 0 writes files. A process that dies is
-noticed by the others' coordination-service heartbeat (`HEARTBEAT_S`): their collectives fail and
+noticed by the others' coordination-service heartbeat (`peer_timeout`): their collectives fail and
 the command ends with a `failed:` status naming the lost process.
 """
 
@@ -32,10 +32,21 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 AXIS = "runs"
 
 
-HEARTBEAT_S = 20  # seconds without a heartbeat after which the job counts a process as lost
+PEER_TIMEOUT_S = 20  # seconds without a heartbeat after which the job counts a process as lost (default)
 LEAVE_S = 30  # seconds process 0 waits at the end for the others to leave the job
 
 _ENV = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES", "process_id": "JAX_PROCESS_ID"}
+
+
+def peer_timeout() -> int:
+    """Seconds without a heartbeat after which the job counts a process as lost (JAX's coordination
+    service), and that the guard then leaves the main thread to notice it by itself: JCPL_PEER_TIMEOUT_S,
+    else `PEER_TIMEOUT_S`. Shorter notices a dead peer sooner, at the risk of counting one lost that
+    only stalled (a host under swap, a long host-side pause) for that long."""
+    value = os.environ.get("JCPL_PEER_TIMEOUT_S", "") or str(PEER_TIMEOUT_S)
+    if not (value.isdigit() and int(value) >= 1):
+        raise ValueError(f"JCPL_PEER_TIMEOUT_S must be a whole number of seconds >= 1, got {value!r}")
+    return int(value)
 
 
 def launch_settings(coordinator: str | None = None, num_processes: int | None = None,
@@ -71,6 +82,7 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                process_id: int | None = None) -> None:
     """Joins the job of several processes (see the module docstring); ValueError names what is wrong."""
     settings = launch_settings(coordinator, num_processes, process_id)
+    timeout = peer_timeout()
     # gloo carries the CPU backend's collectives between processes (harmless on GPUs, which use NCCL)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     # a lost process must not make JAX abort the others from its error poller: their next collective
@@ -78,10 +90,10 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     jax.config.update("jax_enable_recoverability", True)
     try:
         if settings is None:
-            jax.distributed.initialize(heartbeat_timeout_seconds=HEARTBEAT_S)
+            jax.distributed.initialize(heartbeat_timeout_seconds=timeout)
         else:
             jax.distributed.initialize(settings["coordinator"], settings["num_processes"], settings["process_id"],
-                                       heartbeat_timeout_seconds=HEARTBEAT_S)
+                                       heartbeat_timeout_seconds=timeout)
     except (ValueError, RuntimeError) as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         if settings is None:
@@ -134,6 +146,12 @@ def describe_failure(err: BaseException) -> str:
 
 def is_distributed() -> bool:
     return jax.process_count() > 1
+
+
+def joined() -> bool:
+    """Whether this process joined a job of several processes (`initialize`). Safe from any thread
+    at any time: it never initialises JAX's backends."""
+    return _client() is not None
 
 
 _LEAVING = [False]
