@@ -26,7 +26,10 @@ TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "4", "--steps", "120
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--checkpoint-every", "300",
         "--eval-episodes", "2", "--no-tensorboard"]
 TIMEOUT = 300  # seconds a launch may take before the test fails (and kills what is left)
-PEER_TIMEOUT = "5"  # JCPL_PEER_TIMEOUT_S of the launches: a lost peer noticed in seconds, not the default 20
+# JCPL_PEER_TIMEOUT_S of the launches that kill a process: its loss noticed in seconds, not the
+# default 20 (the other launches keep the default: a 2-core machine under the whole suite's load
+# must not count a live process lost)
+PEER_TIMEOUT = "5"
 
 
 _PORTS = random.Random(os.getpid())  # each pytest worker draws its own sequence
@@ -55,7 +58,7 @@ def _free_port() -> int:
 def _env(devices: int, **extra) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROC", "JAX_PROCESS"))}
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags, JCPL_PEER_TIMEOUT_S=PEER_TIMEOUT, **extra)
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags, **extra)
     env.pop("JCPL_FAULT", None)
     return env
 
@@ -74,6 +77,8 @@ def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = 
         else:
             extra, env = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes),
                           "--process-id", str(i)], _env(2)
+        if faults:
+            env["JCPL_PEER_TIMEOUT_S"] = PEER_TIMEOUT
         if faults and i in faults:
             env["JCPL_FAULT"] = faults[i]
         procs.append(subprocess.Popen([sys.executable, "-m", f"jcpl_jax.{command}", *args, "--distributed", *extra],

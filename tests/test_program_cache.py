@@ -76,6 +76,9 @@ def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_ar
     assert key(TINY, one_shot=True) != base
     assert programs.Trainer(TINY)._program_key(("learn_chunk", 2), (jax.ShapeDtypeStruct((2, 4), np.float32),),
                                                False) != base
+    for how_it_runs in ("JCPL_FAULT", "JCPL_COMPILE_NICE", "JCPL_PEER_TIMEOUT_S"):  # change no program
+        monkeypatch.setenv(how_it_runs, "5")
+    assert key(TINY) == base
     monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "off")
     assert key(TINY) != base
     monkeypatch.delenv("JCPL_THREEFRY_KERNEL")

@@ -108,11 +108,15 @@ def _version(name: str) -> str:
         return "absent"
 
 
+# the JCPL_* variables that change no program: how a process runs, not what it compiles
+_NOT_IN_PROGRAMS = ("JCPL_FAULT", "JCPL_COMPILE_CACHE", "JCPL_COMPILE_NICE", "JCPL_PEER_TIMEOUT_S")
+
+
 def process_fingerprint() -> str:
     """The process's side of every key (computed per call: settings may change between programs)."""
     settings = {k: v for k, v in jax.config.values.items() if "cache" not in k}
     variables = {k: v for k, v in os.environ.items()
-                 if k == "XLA_FLAGS" or (k.startswith("JCPL_") and k not in ("JCPL_FAULT", "JCPL_COMPILE_CACHE", "JCPL_COMPILE_NICE"))}
+                 if k == "XLA_FLAGS" or (k.startswith("JCPL_") and k not in _NOT_IN_PROGRAMS)}
     devices = [(d.platform, d.device_kind, d.id, d.process_index, d.client.platform_version) for d in jax.devices()]
     return _digest(_source(), sys.version, [(p, _version(p)) for p in _PACKAGES], sorted(settings.items()),
                    sorted(variables.items()), devices, jax.process_index(), _cpu_features())
