@@ -29,14 +29,17 @@ import jax  # noqa: E402  (after JAX_PLATFORMS, which jax reads when imported)
 jax.config.update("jax_compilation_cache_dir", os.environ["JCPL_COMPILE_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-# The test files in the order the two workers take them, the longest first (one worker's seconds on
-# the 2-core CI machine: faults 512, multiprocess 461, train 460, mjx 225, notebooks 224
-# before it read the committed grid, reproduce 148, api 127, sharding 124; every other file under
-# 120): xdist's own order (`--dist loadfile` sorts files by their number of tests unless
-# `--no-loadscope-reorder`) left the notebooks and sharding files, three tests and ~350 s, to the end
-# while the other worker idled. Files not named keep their collection order after these.
-_LONGEST_FIRST = ("test_faults.py", "test_multiprocess.py", "test_train.py", "test_mjx.py",
-                  "test_notebooks.py", "test_reproduce.py", "test_api.py", "test_sharding.py")
+# The test files in the order the two workers take them, the longest first (a greedy longest-first
+# schedule: no long file is left for the end while the other worker idles). One worker's seconds on
+# the 2-core CI machine: multiprocess ~190, faults 160, mjx 140, reproduce 110, train 85, context
+# features 85, render 60, reliability 50, evaluate 45, notebooks 45, custom env 40, agent 40,
+# sharding 38 (one test), metrics 24, readme 22, api 21; every other file under 17. (`--dist
+# loadfile` sorts files by their number of tests unless `--no-loadscope-reorder`.) Files not named
+# keep their collection order after these.
+_LONGEST_FIRST = ("test_multiprocess.py", "test_faults.py", "test_mjx.py", "test_reproduce.py", "test_train.py",
+                  "test_context_features.py", "test_render.py", "test_reliability.py", "test_evaluate.py",
+                  "test_notebooks.py", "test_custom_env.py", "test_agent.py", "test_sharding.py", "test_metrics.py",
+                  "test_readme.py", "test_api.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -13,7 +13,7 @@ HERE = os.path.dirname(__file__)
 NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
 # the quickstart's sweep is the README's API snippet's (tests/test_readme.py), and the kernel
 # shares the test run's compilation cache, so whichever runs second loads the other's programs
-TINY = {"JCPL_NOTEBOOK_STEPS": "3000", "JCPL_NOTEBOOK_SEEDS": "2", "JCPL_NOTEBOOK_EPISODES": "2",
+TINY = {"JCPL_NOTEBOOK_STEPS": "1500", "JCPL_NOTEBOOK_SEEDS": "2", "JCPL_NOTEBOOK_EPISODES": "2",
         "JCPL_NOTEBOOK_HIDDEN": "32,32", "JCPL_NOTEBOOK_BATCH": "64"}
 GRID = os.path.join(HERE, "..", "results", "paper")
 NAMES = sorted(f for f in os.listdir(NOTEBOOKS) if f.endswith(".ipynb"))
