@@ -65,8 +65,8 @@ def test_the_grid_and_evaluate_vary_the_feature_and_draw_it(tmp_path, capsys):
 
     args = ["--methods", "jcpl", "default", "--seeds", "1", "--steps", "600", "--learning-starts", "200",
             "--episodes", "1", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
-            "--bootstrap-reps", "50", "--workers", "0", "--context-features", "g"]
-    assert reproduce.main(["--envs", "pendulum", "--out", str(tmp_path / "grid")] + args) == 0
+            "--bootstrap-reps", "50", "--workers", "0", "--context-features", "g", "--no-interventions"]
+    assert reproduce.main(["--envs", "pendulum", "--out", str(tmp_path / "grid")] + args) == 0  # evaluate adds them
     env = tmp_path / "grid" / "pendulum"
     g = features.context_set("pendulum", "g")
     np.testing.assert_allclose(json.load(open(env / "summary.json"))["contexts"], g.eval)

@@ -151,7 +151,8 @@ def test_reproduce_resumes_a_stale_grid_and_evaluate_names_it(tmp_path):
     the same reproduce command resumes it to the numbers of an uninterrupted grid."""
     args = ["--envs", "pendulum", "--methods", "hidden", "default", "--seeds", "1", "--steps", "1200",
             "--learning-starts", "400", "--episodes", "2", "--hidden-sizes", "32", "32", "--batch-size", "32",
-            "--log-every", "100", "--checkpoint-every", "300", "--bootstrap-reps", "50", "--workers", "0"]
+            "--log-every", "100", "--checkpoint-every", "300", "--bootstrap-reps", "50", "--workers", "0",
+            "--no-interventions"]
     reproduce = lambda out, fault=None: subprocess.run(
         [sys.executable, "-m", "jcpl_jax.reproduce", *args, "--out", str(out)], capture_output=True, text=True,
         timeout=600, cwd=ROOT, env={**{k: v for k, v in os.environ.items() if k != "JCPL_FAULT"},
