@@ -53,8 +53,9 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     from jcpl_jax import files
 
     try:
-        xla_options.threefry_kernel()  # a bad JCPL_THREEFRY_KERNEL, JCPL_COMPILE_NICE or
-        xla_options.compile_nice()     # JCPL_PEER_TIMEOUT_S, named before anything runs
+        # a bad JCPL_THREEFRY_KERNEL, JCPL_COMPILE_NICE or JCPL_PEER_TIMEOUT_S, named before anything runs
+        xla_options.threefry_kernel()
+        xla_options.compile_nice()
         parallel.peer_timeout()
     except ValueError as err:
         parser.error(str(err))

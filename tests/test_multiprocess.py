@@ -79,8 +79,8 @@ def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = 
                           "--process-id", str(i)], _env(2)
         if faults:
             env["JCPL_PEER_TIMEOUT_S"] = PEER_TIMEOUT
-        if faults and i in faults:
-            env["JCPL_FAULT"] = faults[i]
+            if i in faults:
+                env["JCPL_FAULT"] = faults[i]
         procs.append(subprocess.Popen([sys.executable, "-m", f"jcpl_jax.{command}", *args, "--distributed", *extra],
                                       env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     return procs

@@ -213,18 +213,22 @@ class RunGuard:
                 self.finish(folder, "failed", f"{reason}; resume with: {self.resume(folder)}")
 
     def _beat(self) -> None:
-        from jcpl_jax.running import parallel
-
-        # in a job, often enough to notice a lost peer within about twice its timeout
-        interval = lambda: min(HEARTBEAT_S, parallel.peer_timeout() / 2) if parallel.joined() else HEARTBEAT_S
-        while not self._stop.wait(interval()):
+        while not self._stop.wait(self._interval()):
             self._heartbeat()
             if self.hard_exit:
                 self._check_peers()
 
+    @staticmethod
+    def _interval() -> float:
+        """Seconds between beats: `HEARTBEAT_S`, in a job at most half the peer timeout (a lost peer
+        is then noticed within about twice its timeout)."""
+        from jcpl_jax.running import parallel
+
+        return min(HEARTBEAT_S, parallel.peer_timeout() / 2) if parallel.joined() else HEARTBEAT_S
+
     def _check_peers(self) -> None:
-        """Ends the command if a peer of its job has been lost for `parallel.peer_timeout()` (see the module
-        docstring); nothing outside a job of several processes or once it is being left."""
+        """Ends the command if a peer of its job has been lost for `parallel.peer_timeout()` (see the
+        module docstring); nothing outside a job of several processes or once it is being left."""
         from jcpl_jax.running import parallel
 
         lost = None if parallel.leaving() else parallel.lost_processes()
