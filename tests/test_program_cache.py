@@ -1,7 +1,8 @@
 """The program cache (`jcpl_jax.program_cache`): a second sweep of the same shape neither traces nor
 lowers its programs and gives the same bits; what a program is made of is in its key; a damaged
 entry is deleted and the program built afresh; an executable JAX's own cache served is stored only
-on platforms where it serializes whole (GPUs), not on the CPU."""
+on platforms where it serializes whole (GPUs), not on the CPU; a program that calls LAPACK (as
+MJX's do) runs when a fresh process loads it."""
 
 import dataclasses
 import os
@@ -168,3 +169,32 @@ def test_compile_threads_take_the_nice_value_asked_for_and_the_driver_keeps_its_
     monkeypatch.setenv("JCPL_COMPILE_NICE", "7")
     assert key() == base  # the same programs: the setting is not in their key
 
+
+
+_LAPACK_PROGRAM = r"""
+import sys
+import jax, jax.numpy as jnp, numpy as np
+from jcpl_jax.running import program_cache
+program_cache.enable(sys.argv[1])
+a = np.eye(4, dtype=np.float32) * 2 + 0.5
+# a Cholesky and a solve: LAPACK's kernels on the CPU, as MJX's constraint solver calls them
+build = lambda: (jax.jit(lambda a: jnp.linalg.solve(jnp.linalg.cholesky(a), jnp.ones(4))).lower(a).compile(), None)
+program = program_cache.get("lapack", build, jax.devices()[:1])
+print(repr(float(program(a).sum())))
+"""
+
+
+def test_a_program_calling_lapack_runs_when_a_fresh_process_loads_it(tmp_path):
+    """The first process compiles and stores the program; the second loads it and never lowers a
+    LAPACK op, which is where JAX binds those kernels (unbound, the call segfaults: every MJX body's
+    programs on the CPU did, on a second run of the same command)."""
+    import subprocess
+    import sys
+
+    # a key that JAX's persistent cache cannot serve (it is off here): the first process compiles it
+    env = {k: v for k, v in os.environ.items() if k != "JCPL_COMPILE_CACHE"}
+    runs = [subprocess.run([sys.executable, "-c", _LAPACK_PROGRAM, str(tmp_path)], env=env, capture_output=True,
+                           text=True, timeout=120) for _ in range(2)]
+    assert [r.returncode for r in runs] == [0, 0], runs[1].stderr[-2000:]
+    assert len(list(tmp_path.glob("*.pkl"))) == 1  # the second process loaded it, compiled nothing
+    assert runs[0].stdout == runs[1].stdout

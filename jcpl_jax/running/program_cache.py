@@ -195,6 +195,19 @@ def get(k: str, build, devices):
     return compiled
 
 
+@functools.cache
+def _bind_lapack() -> None:
+    """Binds jaxlib's LAPACK kernels, which a CPU program calls for a Cholesky or a linear solve
+    (MJX's constraint solver, so every MJX body's programs). JAX binds them when it lowers such an
+    op; a process that only loads a serialized executable never does, and the executable's first
+    call of one jumps to a null pointer (a segfault; jax-ml/jax#29610)."""
+    try:
+        from jax._src.lax import linalg
+        linalg.initialize_lapack()
+    except (ImportError, AttributeError):  # a JAX that binds them another way
+        pass
+
+
 def load(k: str, devices):
     """(compiled, info) of entry `k` for `devices`, or None (no cache, no entry, or one that no
     longer loads, which is deleted)."""
@@ -203,6 +216,7 @@ def load(k: str, devices):
     path = _path(k)
     if path is None or not os.path.isfile(path):
         return None
+    _bind_lapack()
     try:
         with open(path, "rb") as f:
             entry = pickle.load(f)
