@@ -27,7 +27,7 @@ os.environ.setdefault("JCPL_COMPILE_CACHE", tempfile.mkdtemp(prefix="jcpl-test-x
 import jax  # noqa: E402  (after JAX_PLATFORMS, which jax reads when imported)
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JCPL_COMPILE_CACHE"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # every compile, as the commands
 
 # The test files in the order the two workers take them, the longest first (a greedy longest-first
 # schedule: no long file is left for the end while the other worker idles). One worker's seconds on

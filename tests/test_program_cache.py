@@ -25,14 +25,10 @@ TINY = RunConfig(env="pendulum", method="jcpl", steps=400, log_every=100, eval_e
 
 @pytest.fixture
 def cache(tmp_path):
-    # every compile into JAX's cache, however short: the suite's 0.5 s threshold made a program that
-    # compiled faster than that (an idle host) miss JAX's cache, compile again and be stored
-    minimum = jax.config.jax_persistent_cache_min_compile_time_secs
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0  # every compile in JAX's cache
     program_cache.enable(str(tmp_path / "programs"))
     yield tmp_path / "programs"
     program_cache.disable()
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", minimum)
 
 
 def _sweep(config, seeds=(0, 1)):
