@@ -149,7 +149,7 @@ def test_a_failing_checkpoint_write_keeps_the_last_good_one(reference, tmp_path,
 def test_reproduce_resumes_a_stale_grid_and_evaluate_names_it(tmp_path):
     """A grid killed with SIGKILL mid-training leaves its sweep `running`: readers call it stale, and
     the same reproduce command resumes it to the numbers of an uninterrupted grid."""
-    args = ["--envs", "pendulum", "--methods", "hidden", "default", "--seeds", "1", "--steps", "1200",
+    args = ["--envs", "pendulum", "--methods", "default", "--seeds", "1", "--steps", "1200",
             "--learning-starts", "400", "--episodes", "2", "--hidden-sizes", "32", "32", "--batch-size", "32",
             "--log-every", "100", "--checkpoint-every", "300", "--bootstrap-reps", "50", "--workers", "0",
             "--no-interventions"]

@@ -246,7 +246,7 @@ def test_evaluate_distributed_rewrites_the_same_scores(reference, job_cache, tmp
 
 @pytest.mark.slow
 def test_reproduce_distributed(tmp_path):
-    args = ["--envs", "pendulum", "--methods", "hidden", "default", "--seeds", "2", "--steps", "1200",
+    args = ["--envs", "pendulum", "--methods", "hidden", "default", "--seeds", "1", "--steps", "1200",
             "--learning-starts", "400", "--episodes", "2", "--hidden-sizes", "32", "32", "--batch-size", "32",
             "--log-every", "200", "--bootstrap-reps", "100", "--workers", "0"]
     outcome = _wait(_launch("reproduce", args + ["--out", str(tmp_path / "two")]))

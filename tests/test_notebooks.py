@@ -39,7 +39,7 @@ def test_notebook_executes(name, tmp_path, monkeypatch):
         shutil.copytree(GRID, tmp_path / "grid")  # the notebook redraws each env's figures into its folder
     for k, v in {**TINY, "JCPL_NOTEBOOK_FIGURES": str(tmp_path / "figures"), "JCPL_RESULTS": str(tmp_path / "grid"),
                  "JAX_COMPILATION_CACHE_DIR": os.environ["JCPL_COMPILE_CACHE"],
-                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}.items():
+                 "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}.items():
         monkeypatch.setenv(k, v)
     nb = nbformat.read(os.path.join(NOTEBOOKS, name), as_version=4)
     client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
