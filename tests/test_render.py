@@ -131,7 +131,7 @@ def test_ant_renders_through_mujoco_offscreen(tmp_path):
         assert im.n_frames == 4
 
 
-def test_render_command_line(tmp_path):
+def test_render_command_line(tmp_path, capsys):
     run = tmp_path / "run"
     train = [sys.executable, "-m", "jcpl_jax.train", "--env", "pendulum", "--method", "jcpl", "--steps", "600",
              "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
@@ -149,11 +149,14 @@ def test_render_command_line(tmp_path):
                            capture_output=True, text=True, cwd=ROOT, timeout=600)
     at_one = [line for line in proc.stderr.splitlines() if "at l = 1:" in line]
     assert alone.returncode == 0 and at_one and at_one[0] in alone.stderr, (at_one, alone.stderr[-500:])
-    bad = subprocess.run(render[:4] + ["--context", "-1"], capture_output=True, text=True, cwd=ROOT, timeout=600)
-    assert bad.returncode == 2 and "must lie in (0.0, inf), got -1.0" in bad.stderr
-    assert len(bad.stderr.strip().splitlines()) == 1
+    # bad input, in this process (what the command prints and returns before it renders anything)
+    from jcpl_jax import render as render_command
+
+    with pytest.raises(SystemExit) as bad:
+        render_command.main([str(run), "--context", "-1"])
+    err = capsys.readouterr().err
+    assert bad.value.code == 2 and "must lie in (0.0, inf), got -1.0" in err and len(err.strip().splitlines()) == 1
     (tmp_path / "a-file").write_text("")  # a folder that cannot be made, even by root
-    unwritable = subprocess.run(render[:4] + ["--out", str(tmp_path / "a-file" / "x.gif")], capture_output=True,
-                                text=True, cwd=ROOT, timeout=600)
-    assert unwritable.returncode == 2 and "cannot write" in unwritable.stderr
-    assert len(unwritable.stderr.strip().splitlines()) == 1 and "Traceback" not in unwritable.stderr
+    assert render_command.main([str(run), "--out", str(tmp_path / "a-file" / "x.gif")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
