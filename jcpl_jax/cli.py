@@ -70,7 +70,7 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
         jax.config.update("jax_compilation_cache_dir", args.compile_cache)
         # every compile, however short: a process's small programs (the checkpoints' digests, the
         # host transfers) each compile in well under JAX's default threshold of a second, and every
-        # resume or rerun compiled them again (~0.5 s of a tiny warm Pendulum run's 3.5 s)
+        # resume or rerun compiled them again (~0.6 s of a tiny warm Pendulum run's 3.7 s of CPU)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         program_cache.enable(os.path.join(args.compile_cache, program_cache.SUBDIR))
     if not parallel.is_writer():  # process 0 writes every file

@@ -166,7 +166,6 @@ def test_compile_threads_take_the_nice_value_asked_for_and_the_driver_keeps_its_
     assert key() == base  # the same programs: the setting is not in their key
 
 
-
 _LAPACK_PROGRAM = r"""
 import sys
 import jax, jax.numpy as jnp, numpy as np
@@ -187,10 +186,10 @@ def test_a_program_calling_lapack_runs_when_a_fresh_process_loads_it(tmp_path):
     import subprocess
     import sys
 
-    # a key that JAX's persistent cache cannot serve (it is off here): the first process compiles it
-    env = {k: v for k, v in os.environ.items() if k != "JCPL_COMPILE_CACHE"}
-    runs = [subprocess.run([sys.executable, "-c", _LAPACK_PROGRAM, str(tmp_path)], env=env, capture_output=True,
-                           text=True, timeout=120) for _ in range(2)]
+    # JAX's persistent cache is off in these processes, so the first compiles the program itself
+    # (on the CPU only such an executable is stored)
+    runs = [subprocess.run([sys.executable, "-c", _LAPACK_PROGRAM, str(tmp_path)], capture_output=True, text=True,
+                           timeout=120) for _ in range(2)]
     assert [r.returncode for r in runs] == [0, 0], runs[1].stderr[-2000:]
     assert len(list(tmp_path.glob("*.pkl"))) == 1  # the second process loaded it, compiled nothing
     assert runs[0].stdout == runs[1].stdout
