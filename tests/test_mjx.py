@@ -12,30 +12,9 @@ import pytest
 
 from jcpl_jax import envs
 
-STEPS = 20
-
-
 @pytest.fixture(scope="module")
 def ant():
     return envs.make("ant")
-
-
-def _rollout(env, masses, key=0):
-    """Same reset key and the same actions for every instance; only the context differs."""
-    n = masses.shape[0]
-    keys = jnp.broadcast_to(jax.random.PRNGKey(key), (n, 2))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (STEPS, env.action_size), minval=-1, maxval=1)
-
-    @jax.jit
-    def run(keys, masses):
-        state = jax.vmap(env.reset)(keys, masses)
-
-        def body(state, a):
-            state = jax.vmap(env.step, (0, None, 0))(state, a, masses)
-            return state, state.obs
-        return jax.lax.scan(body, state, actions)[1]  # (STEPS, n, 27)
-
-    return np.asarray(run(keys, masses))
 
 
 def test_dimensions(ant):
@@ -90,24 +69,6 @@ ORACLE_STEPS, ORACLE_ITERATIONS = 10, 30
 ORACLE_ACTIONS = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (ORACLE_STEPS, 8), minval=-1, maxval=1))
 
 
-@pytest.fixture(scope="module")
-def mjx_rollout(ant):
-    """MJX on our model at torso mass c, both solvers converged (see the test), compiled once."""
-    from mujoco import mjx
-
-    @jax.jit
-    def rollout(c, key):
-        model = ant.model(c)
-        model = model.replace(opt=model.opt.replace(iterations=ORACLE_ITERATIONS, ls_iterations=ORACLE_ITERATIONS))
-        data = ant.reset(key, c).physics
-
-        def env_step(data, a):
-            data = jax.lax.fori_loop(0, 5, lambda i, d: mjx.step(model, d), data.replace(ctrl=a))
-            return data, data.qpos
-        return data, jax.lax.scan(env_step, data, jnp.asarray(ORACLE_ACTIONS))[1]
-    return rollout
-
-
 def _c_rollout(env, k, qpos, qvel, edit=lambda m: None, body=None, actions=ORACLE_ACTIONS):
     """qpos after each of `actions` (brax's 5 physics steps each) by mj_step on the C model of MJX
     body `env` with body `body` (default the torso) scaled by k (mj_setConst) and `edit(model)`
@@ -132,32 +93,21 @@ def _c_rollout(env, k, qpos, qvel, edit=lambda m: None, body=None, actions=ORACL
     return np.array(out)
 
 
-@pytest.mark.parametrize("mass", [1.0, 10.0, 100.0])
-def test_mjx_rollouts_follow_mujoco_c(ant, mjx_rollout, mass):
-    """10 env steps (50 physics steps) with identical actions from the same state, MJX on our model vs
-    mj_step on the C model with the same torso (mj_setConst). Both solvers are run to convergence
-    (30 Newton and line-search iterations), so what is compared is the model, not two solver
-    implementations' single iteration (the env's own setting, 1 iteration, differs between MJX and C
-    by up to ~2e-3 where a contact switches on). Float32 against float64 over 50 steps: measured
-    <= 7e-6 in qpos; tolerance 1e-4. A 20% heavier torso moves qpos by more than 1e-3."""
-    c_rollout = functools.partial(_c_rollout, ant)
-    for key in range(3):
-        start, ours = mjx_rollout(jnp.float32(mass), jax.random.PRNGKey(key))  # start: the reset's physics
-        ours = np.asarray(ours)
-        qpos, qvel = np.asarray(start.qpos, np.float64), np.asarray(start.qvel, np.float64)
-        np.testing.assert_allclose(ours, c_rollout(mass / 10, qpos, qvel), rtol=0, atol=1e-4)
-        assert np.abs(ours - c_rollout(1.2 * mass / 10, qpos, qvel)).max() > 1e-3
-
-
-FEATURE_CASES = ({}, {"gravity": -4.0}, {"friction": 0.2}, {"viscosity": 2.0},
-                 {"gravity": -15.0, "friction": 3.0, "viscosity": 0.5, "mass_torso": 40.0})
+# each feature alone, the paper's torso masses at both ends of C_eval, and all at once
+FEATURE_CASES = ({}, {"gravity": -4.0}, {"friction": 0.2}, {"viscosity": 2.0}, {"mass_torso": 1.0},
+                 {"mass_torso": 100.0}, {"gravity": -15.0, "friction": 3.0, "viscosity": 0.5, "mass_torso": 40.0})
 
 
 def test_each_carl_feature_follows_mujoco_c_and_one_vmapped_call_steps_them_all():
-    """CARL's Ant features (gravity, friction, viscosity, torso mass) as one context vector: five
-    instances, each feature changed alone and all at once, rolled out by one vmapped call (both
-    solvers converged, as above) against mj_step on the C model with the same change. Measured
-    <= 1.4e-6 in qpos over 50 physics steps; tolerance 1e-4; each change moves qpos by > 0.3."""
+    """CARL's Ant features (gravity, friction, viscosity, torso mass) as one context vector: seven
+    instances, each feature changed alone (the torso at masses 1 and 100) and all at once, rolled out
+    by one vmapped call for 10 env steps (50 physics steps) against mj_step on the C model with the
+    same change (mj_setConst for the mass) from the same state. Both solvers run to convergence (30
+    Newton and line-search iterations), so what is compared is the model, not two solver
+    implementations' single iteration (the env's own setting, 1 iteration, differs between MJX and C
+    by up to ~2e-3 where a contact switches on). Float32 against float64: measured <= 1.4e-6 in qpos;
+    tolerance 1e-4; each change moves qpos by > 0.3. (The paper's scalar torso-mass context builds
+    the same model: `test_relative_mass_model_equals_mujoco_set_const`.)"""
     from jcpl_jax.envs.ant import Ant
 
     _features_follow_mujoco_c(Ant(context_features=("gravity", "friction", "viscosity", "mass_torso")),
@@ -310,8 +260,14 @@ def test_random_policy_scores_differently_at_masses_1_and_100():
 
 
 def test_control_env_ignores_the_context():
-    obs = _rollout(envs.make("ant-ignore-context"), jnp.array([1.0, 100.0]))
-    np.testing.assert_array_equal(obs[:, 0], obs[:, 1])
+    """The control's reset and step read the context only through `model` (the one place it acts,
+    `envs.mjx`), which gives the control the same model at every torso mass and the Ant not."""
+    def same(a, b):
+        return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+    control, ant = envs.make("ant-ignore-context"), envs.make("ant")
+    assert same(control.model(jnp.float32(1.0)), control.model(jnp.float32(100.0)))
+    assert not same(ant.model(jnp.float32(1.0)), ant.model(jnp.float32(100.0)))
 
 
 def test_finite_for_every_eval_context_under_vmap(ant):
