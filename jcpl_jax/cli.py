@@ -8,6 +8,8 @@ training, 4 Q diverged with --stop-on-divergence, 128 + signal when interrupted.
 from __future__ import annotations
 
 import argparse
+import functools
+import gc
 import os
 import sys
 
@@ -43,10 +45,25 @@ def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
                        help="trace and compile every program afresh (neither cache)")
 
 
+@functools.cache
+def tune_gc() -> None:
+    """Python's garbage collector for a command's process: what exists by now (the imports) is
+    frozen, never scanned again, and a young-generation collection comes every 10 000 net
+    allocations instead of 700. Tracing and lowering a program allocate millions of short-lived
+    objects: at the defaults the collector took ~3 s of the ~15-18 s of CPU that tracing and
+    lowering six tiny Pendulum sweeps' programs took, with both ~0.4 s (2-core CPU). Once per
+    process, as frozen objects are never freed."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(10_000, *gc.get_threshold()[1:])
+
+
 def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     """Joins the job (before anything asks JAX for its devices) and turns the cache on; a bad
     launch setting is a one-line parser error."""
     import jax
+
+    tune_gc()
 
     from jcpl_jax.running import parallel, program_cache, xla_options
 

@@ -29,6 +29,10 @@ import jax  # noqa: E402  (after JAX_PLATFORMS, which jax reads when imported)
 jax.config.update("jax_compilation_cache_dir", os.environ["JCPL_COMPILE_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # every compile, as the commands
 
+from jcpl_jax import cli  # noqa: E402
+
+cli.tune_gc()  # the collector as the commands tune it: most of a worker's CPU is tracing programs
+
 # The test files in the order the two workers take them, the longest first (a greedy longest-first
 # schedule: no long file is left for the end while the other worker idles). One worker's seconds on
 # the 2-core CI machine: multiprocess ~190, faults 160, mjx 140, reproduce 110, train 85, context

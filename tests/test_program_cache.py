@@ -5,6 +5,7 @@ on platforms where it serializes whole (GPUs), not on the CPU; a program that ca
 MJX's do) runs when a fresh process loads it."""
 
 import dataclasses
+import json
 import os
 
 import jax
@@ -177,6 +178,25 @@ build = lambda: (jax.jit(lambda a: jnp.linalg.solve(jnp.linalg.cholesky(a), jnp.
 program = program_cache.get("lapack", build, jax.devices()[:1])
 print(repr(float(program(a).sum())))
 """
+
+
+def test_a_commands_process_freezes_its_imports_once_and_collects_young_objects_less_often():
+    """`cli.launch` tunes the garbage collector once per process (`cli.tune_gc`): checked in a fresh
+    process, since this one's conftest tuned it already."""
+    import subprocess
+    import sys
+
+    code = ("import gc, json; from jcpl_jax import cli, train; p = train._parser(); "
+            "a = p.parse_args(['--no-compile-cache']); counts = [(gc.get_threshold()[0], gc.get_freeze_count())]; "
+            "cli.launch(a, p); counts.append((gc.get_threshold()[0], gc.get_freeze_count())); "
+            "objects = [[] for _ in range(1000)]; cli.launch(a, p); "
+            "counts.append((gc.get_threshold()[0], gc.get_freeze_count())); print(json.dumps(counts))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (t0, frozen0), (t1, frozen1), (t2, frozen2) = json.loads(out.stdout)
+    assert (t0, frozen0) == (700, 0)  # Python's defaults before
+    assert t1 == t2 == 10_000 and frozen1 > 10_000  # the imports' objects frozen
+    assert frozen2 <= frozen1  # the second launch froze nothing more (not the 1000 new lists)
 
 
 def test_a_program_calling_lapack_runs_when_a_fresh_process_loads_it(tmp_path):
