@@ -28,14 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jcpl_jax import files
+from jcpl_jax import faults, files
 from jcpl_jax.config import RunConfig
 from jcpl_jax.algorithm import evaluation, methods
 from jcpl_jax.algorithm.agent import AgentDef, AgentParams
 from jcpl_jax.algorithm.buffer import Transition
 from jcpl_jax.algorithm.methods import Method
 from jcpl_jax.running import sweep as sweep_lib
-from jcpl_jax.running import driver, evaluate_runs, folder_lock, guard, restore, run_folder
+from jcpl_jax.running import driver, evaluate_runs, folder_lock, guard, parallel, restore, run_folder
 from jcpl_jax.running.programs import Trainer, validate
 from jcpl_jax.running.sweep import SweepResult
 
@@ -74,6 +74,8 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
     seeds = list(range(config.seed, config.seed + config.seeds) if seeds is None else seeds)
     config = dataclasses.replace(config, seeds=len(seeds))
     validate(config)
+    if out is not None:
+        faults.point("run-folder")
     if out is not None and not resume:
         with folder_lock.held(out):  # FolderBusy while another process writes into it
             if run_folder.holds_run(out):
@@ -82,6 +84,8 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
                                           f"with --resume {out}, or replace it with --overwrite")
                 aside = run_folder.move_aside(out)
                 print(f"moved the run that was in {out} aside to {aside}", file=sys.stderr)
+    if out is not None:
+        parallel.barrier("run folder judged")  # every process judged it before process 0 writes
     trainer, sweep = make_trainer(config, labels, seeds)
     with _guard() as g, (contextlib.nullcontext() if out is None else folder_lock.held(out)):
         return _train(trainer, sweep, config, g, out, checkpoint_every, resume, progress, stop_on_divergence,

@@ -64,10 +64,11 @@ def _env(devices: int, **extra) -> dict:
 
 
 def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = False,
-            faults: dict[int, str] | None = None, cache: Path | None = None) -> list[subprocess.Popen]:
+            faults: dict[int, str] | None = None, cache: Path | None = None,
+            delays: dict[int, str] | None = None) -> list[subprocess.Popen]:
     """The README's launch: the same command in each process, with its index (flags, or JAX_* variables);
-    `faults` gives process i a JCPL_FAULT (`jcpl_jax.faults`); `cache`: a compilation cache folder
-    instead of the test worker's."""
+    `faults` gives process i a JCPL_FAULT (`jcpl_jax.faults`) that kills it, `delays` one that only
+    slows it (the peer timeout kept); `cache`: a compilation cache folder instead of the test worker's."""
     port, procs = _free_port(), []
     args = args + (["--compile-cache", str(cache)] if cache else [])
     for i in range(processes):
@@ -81,6 +82,8 @@ def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = 
             env["JCPL_PEER_TIMEOUT_S"] = PEER_TIMEOUT
             if i in faults:
                 env["JCPL_FAULT"] = faults[i]
+        if delays and i in delays:
+            env["JCPL_FAULT"] = delays[i]
         procs.append(subprocess.Popen([sys.executable, "-m", f"jcpl_jax.{command}", *args, "--distributed", *extra],
                                       env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     return procs
@@ -145,7 +148,10 @@ def reference(tmp_path_factory):
 
 def test_two_processes_give_each_run_what_one_process_gives(reference, job_cache, tmp_path):
     out = tmp_path / "two"
-    (rc0, err0), (rc1, err1) = _wait(_launch("train", TINY + ["--out", str(out)], cache=job_cache))
+    # process 1 comes 3 s late to judging the run folder, by when process 0 alone would have written
+    # its config and status there: every process judges it before process 0 writes (`parallel.barrier`)
+    (rc0, err0), (rc1, err1) = _wait(_launch("train", TINY + ["--out", str(out)], cache=job_cache,
+                                             delays={1: "run-folder:SLEEP3"}))
     assert rc0 == 0 and rc1 == 0, err0[-2000:] + err1[-2000:]
     # each process kept its own init, warm-up, learning chunk and evaluator (`program_cache`): the
     # later launches of this config (the lost process's job and its resume, below) load them untraced

@@ -249,7 +249,9 @@ def run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) 
 
 def _run_grid(configs: dict[str, RunConfig], s: GridSettings, g: guard.RunGuard) -> tuple[list[dict], dict]:
     timings: dict[str, float] = {}
+    faults.point("run-folder")
     jobs = [plan(env, config, s) for env, config in configs.items()]  # GridError before anything runs
+    parallel.barrier("grid planned")  # every process read the env folders before process 0 writes
     prep = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jcpl-prepare")
     workers = _measure_workers(s.workers) if parallel.is_writer() else 0
     pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),

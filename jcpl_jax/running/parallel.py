@@ -34,6 +34,8 @@ AXIS = "runs"
 
 PEER_TIMEOUT_S = 20  # seconds without a heartbeat after which the job counts a process as lost (default)
 LEAVE_S = 30  # seconds process 0 waits at the end for the others to leave the job
+BARRIER_MS = 30 * 60 * 1000  # how long a barrier waits (a peer lost meanwhile: the guard stops it sooner)
+_BARRIERS = [0]  # barriers this process has passed: every process passes the same ones in order
 
 _ENV = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES", "process_id": "JAX_PROCESS_ID"}
 
@@ -180,6 +182,19 @@ def finish() -> None:
             while lost_processes() not in (others, None) and time.monotonic() < deadline:
                 time.sleep(0.05)
     jax.distributed.shutdown()
+
+
+def barrier(name: str) -> None:
+    """In a job of several processes, waits until every process reaches it (the coordination
+    service's barrier, no program to compile); nothing in one process. Where every process reads
+    a run folder that process 0 then writes, a barrier between the reads and the first write makes
+    every process judge the folder as it was: a process that read it after process 0 had begun to
+    write found a run there and refused to train into it."""
+    client = _client()
+    if client is None or not is_distributed():
+        return
+    _BARRIERS[0] += 1
+    client.wait_at_barrier(f"jcpl_jax: {name} #{_BARRIERS[0]}", BARRIER_MS)
 
 
 def is_writer() -> bool:
