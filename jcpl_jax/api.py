@@ -76,15 +76,14 @@ def train_sweep(config: RunConfig, methods: Sequence[str] | None = None, seeds: 
     validate(config)
     if out is not None:
         faults.point("run-folder")
-    if out is not None and not resume:
-        with folder_lock.held(out):  # FolderBusy while another process writes into it
-            if run_folder.holds_run(out):
-                if not overwrite:
-                    raise RunFolderExists(f"{out} holds a run ({run_folder.describe_status(out)}): continue it "
-                                          f"with --resume {out}, or replace it with --overwrite")
-                aside = run_folder.move_aside(out)
-                print(f"moved the run that was in {out} aside to {aside}", file=sys.stderr)
-    if out is not None:
+        if not resume:
+            with folder_lock.held(out):  # FolderBusy while another process writes into it
+                if run_folder.holds_run(out):
+                    if not overwrite:
+                        raise RunFolderExists(f"{out} holds a run ({run_folder.describe_status(out)}): continue "
+                                              f"it with --resume {out}, or replace it with --overwrite")
+                    aside = run_folder.move_aside(out)
+                    print(f"moved the run that was in {out} aside to {aside}", file=sys.stderr)
         parallel.barrier("run folder judged")  # every process judged it before process 0 writes
     trainer, sweep = make_trainer(config, labels, seeds)
     with _guard() as g, (contextlib.nullcontext() if out is None else folder_lock.held(out)):

@@ -63,11 +63,11 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     launch setting is a one-line parser error."""
     import jax
 
-    tune_gc()
-
     from jcpl_jax.running import parallel, program_cache, xla_options
 
     from jcpl_jax import files
+
+    tune_gc()
 
     try:
         # a bad JCPL_THREEFRY_KERNEL, JCPL_COMPILE_NICE or JCPL_PEER_TIMEOUT_S, named before anything runs

@@ -12,6 +12,7 @@ import pytest
 
 from jcpl_jax import envs
 
+
 @pytest.fixture(scope="module")
 def ant():
     return envs.make("ant")
