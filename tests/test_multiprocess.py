@@ -58,7 +58,7 @@ def _free_port() -> int:
 def _env(devices: int, **extra) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROC", "JAX_PROCESS"))}
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags, **extra)
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags, PYTHONFAULTHANDLER="1", **extra)  # SIGABRT: every thread's stack
     env.pop("JCPL_FAULT", None)
     return env
 
@@ -91,7 +91,8 @@ def _launch(command: str, args: list[str], processes: int = 2, env_vars: bool = 
 
 def _wait(procs) -> list[tuple[int, str]]:
     """(returncode, stderr) of each process; one that outlives TIMEOUT fails the test with what every
-    process had written to stderr (a hung job is otherwise a bare TimeoutExpired)."""
+    process had written to stderr, ending with each thread's stack where it hung (a hung job is
+    otherwise a bare TimeoutExpired)."""
     out = []
     try:
         for p in procs:
@@ -99,9 +100,16 @@ def _wait(procs) -> list[tuple[int, str]]:
             out.append((p.returncode, err))
     except subprocess.TimeoutExpired:
         for p in procs:
-            p.kill()
-        errs = [err for _, err in out] + [p.communicate()[1] for p in procs[len(out):]]
-        tails = [f"process {i} (exit {p.returncode}): ...{(err or '')[-3000:]}"
+            if p.poll() is None:
+                p.send_signal(signal.SIGABRT)  # PYTHONFAULTHANDLER: the stacks, then the process ends
+        errs = [err for _, err in out]
+        for p in procs[len(out):]:
+            try:
+                errs.append(p.communicate(timeout=30)[1])
+            except subprocess.TimeoutExpired:
+                p.kill()
+                errs.append(p.communicate()[1])
+        tails = [f"process {i} (exit {p.returncode}): ...{(err or '')[-6000:]}"
                  for i, (p, err) in enumerate(zip(procs, errs))]
         pytest.fail(f"the job outlived {TIMEOUT} s:\n" + "\n".join(tails))
     finally:
