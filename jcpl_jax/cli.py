@@ -70,9 +70,11 @@ def launch(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     tune_gc()
 
     try:
-        # a bad JCPL_THREEFRY_KERNEL, JCPL_COMPILE_NICE or JCPL_PEER_TIMEOUT_S, named before anything runs
+        # a bad JCPL_THREEFRY_KERNEL, JCPL_COMPILE_NICE, JCPL_CPU_OPT_LEVEL or JCPL_PEER_TIMEOUT_S,
+        # named before anything runs
         xla_options.threefry_kernel()
         xla_options.compile_nice()
+        xla_options.cpu_level()
         parallel.peer_timeout()
     except ValueError as err:
         parser.error(str(err))

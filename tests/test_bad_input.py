@@ -104,6 +104,7 @@ def test_every_cli_rejects_a_bad_threefry_setting(capsys, monkeypatch, tmp_path,
 @pytest.mark.parametrize("var, value, message", [
     ("JCPL_COMPILE_NICE", "-5", "JCPL_COMPILE_NICE must be a nice value from 0 to 19, got '-5'"),
     ("JCPL_PEER_TIMEOUT_S", "0", "JCPL_PEER_TIMEOUT_S must be a whole number of seconds >= 1, got '0'"),
+    ("JCPL_CPU_OPT_LEVEL", "4", "JCPL_CPU_OPT_LEVEL must be an XLA optimisation level from 0 to 3, got '4'"),
 ])
 def test_a_bad_launch_variable_is_named_before_anything_runs(capsys, monkeypatch, tmp_path, var, value, message):
     monkeypatch.setenv(var, value)

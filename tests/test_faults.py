@@ -18,6 +18,10 @@ import pytest
 
 from jcpl_jax.running import run_folder
 
+# each case runs TINY in two processes (and shares its programs with test_reliability's TINY):
+# they compile at XLA's level 1 (tests/conftest.py)
+pytestmark = pytest.mark.optimised
+
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 TINY = ["--env", "pendulum", "--method", "jcpl", "--seeds", "2", "--steps", "1200", "--learning-starts", "400",
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "100", "--checkpoint-every", "300",

@@ -229,7 +229,6 @@ def _random_episodes():
                               jnp.resize(jnp.asarray(ant.contexts.eval, jnp.float32), (33,))])
     n = masses.shape[0]
 
-    @jax.jit
     def run(masses):
         state = jax.vmap(ant.reset)(jax.random.split(jax.random.PRNGKey(5), n), masses)
 
@@ -246,7 +245,9 @@ def _random_episodes():
                                                       jax.random.split(jax.random.PRNGKey(6), 300))
         return ret, velocity, finite
 
-    return (np.asarray(masses),) + tuple(np.asarray(x) for x in run(masses))
+    # 300 steps of 161 instances: compiled at XLA's level 1, not the suite's 0 (tests/conftest.py)
+    compiled = jax.jit(run).lower(masses).compile(compiler_options={"xla_backend_optimization_level": 1})
+    return (np.asarray(masses),) + tuple(np.asarray(x) for x in compiled(masses))
 
 
 def test_random_policy_scores_differently_at_masses_1_and_100():
@@ -296,6 +297,7 @@ def test_a_mujoco_that_mjx_cannot_read_is_named_with_the_pin(monkeypatch):
         mjx_lib.brax_env.cache_clear()  # the next test builds the real Ant again
 
 
+@pytest.mark.optimised  # its MJX evaluation, 49 000 steps: 214 s with programs at XLA's level 0, 52 s at level 1
 def test_halfcheetah_trains_and_evaluates_on_two_carl_features_from_the_command_line(tmp_path):
     """`train --env halfcheetah --context-features mass_torso,friction`: a tiny run trains on the
     grid of both features' sets (4 x 4 instances), evaluates on the 7 x 7 grid of their C_eval and

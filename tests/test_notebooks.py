@@ -9,6 +9,9 @@ import pytest
 
 from jcpl_jax.measures import report
 
+# the quickstart trains 4 runs of 1500 steps: their programs compile at XLA's level 1 (tests/conftest.py)
+pytestmark = pytest.mark.optimised
+
 HERE = os.path.dirname(__file__)
 NOTEBOOKS = os.path.join(HERE, "..", "notebooks")
 # the quickstart's sweep is the README's API snippet's (tests/test_readme.py), and the kernel

@@ -77,9 +77,11 @@ def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_ar
     for how_it_runs in ("JCPL_FAULT", "JCPL_COMPILE_NICE", "JCPL_PEER_TIMEOUT_S"):  # change no program
         monkeypatch.setenv(how_it_runs, "5")
     assert key(TINY) == base
-    monkeypatch.setenv("JCPL_THREEFRY_KERNEL", "off")
-    assert key(TINY) != base
-    monkeypatch.delenv("JCPL_THREEFRY_KERNEL")
+    for what_it_compiles in ("JCPL_THREEFRY_KERNEL=off", "JCPL_CPU_OPT_LEVEL=1"):
+        name, value = what_it_compiles.split("=")
+        monkeypatch.setenv(name, value)
+        assert key(TINY) != base, name
+        monkeypatch.delenv(name)
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_fast_math=false")
     assert key(TINY) != base
     monkeypatch.undo()

@@ -6,6 +6,11 @@ import pathlib
 import re
 
 import numpy as np
+import pytest
+
+# the README's examples train and evaluate at length: their programs compile at XLA's level 1
+# (tests/conftest.py)
+pytestmark = pytest.mark.optimised
 
 README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 

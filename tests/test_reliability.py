@@ -17,6 +17,10 @@ from jcpl_jax.running import sweep as sweep_lib
 from jcpl_jax.running import driver, programs, restore, run_folder
 from jcpl_jax.running.checkpoint import Checkpointer
 
+# runs of 1200 steps trained, resumed and trained again: their programs compile at XLA's level 1
+# (tests/conftest.py)
+pytestmark = pytest.mark.optimised
+
 
 TINY = ["--steps", "1200", "--learning-starts", "400", "--hidden-sizes", "32", "32", "--batch-size", "32",
         "--log-every", "100", "--checkpoint-every", "100", "--eval-episodes", "2", "--seeds", "2"]

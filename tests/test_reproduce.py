@@ -14,6 +14,9 @@ import pytest
 from jcpl_jax.algorithm import evaluation
 from jcpl_jax.measures import metrics
 
+# its grids train 10 runs of 2100 steps: their programs compile at XLA's level 1 (tests/conftest.py)
+pytestmark = pytest.mark.optimised
+
 HERE = os.path.dirname(__file__)
 TINY = ["--seeds", "2", "--steps", "2100", "--learning-starts", "500", "--episodes", "3",
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--log-every", "250", "--bootstrap-reps", "200"]

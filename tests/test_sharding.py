@@ -60,7 +60,7 @@ def test_four_devices_match_one():
     # difference can flip a ReLU or the twin critics' min for one sample, and the runs then drift
     # apart (measured: 2 of 6 runs by ~1e-3 of the kernels' scale after 300 updates); 200
     # stochastic evaluation steps carry that into the returns (measured ~8e-3 of their scale).
-    # The drift reaches the critic losses too: on a Zen 5 EPYC (AVX-512) at the tests' XLA level 1
+    # The drift reaches the critic losses too: on a Zen 5 EPYC (AVX-512) at XLA's level 1
     # the two runs' losses differ by up to 2.0e-4 of their scale, the other four by <= 3.5e-7.
     # A run given another run's data or key differs by the scale itself.
     assert r["critic_diff_median_run"] <= 1e-5 * max(1.0, r["critic_scale"]), r

@@ -88,7 +88,7 @@ def test_grouped_updates_have_no_cond_and_equal_a_cond_per_update(monkeypatch):
     known when tracing: the learning chunk has no `cond`, and its runs are those of a `lax.cond`
     per update (the layout CartPole's and Pendulum's 5 updates keep): to the bit at XLA's default
     optimisation level (3000 steps of Pendulum and MountainCar: every curve, score and latent), to
-    the last bits of a metric here (the tests compile at level 1)."""
+    the last bits of a metric here (the tests compile at level 0)."""
     config = RunConfig(**{**TINY.__dict__, "env": "mountaincar", "steps": 600, "log_every": 120})
 
     def train():
@@ -125,6 +125,23 @@ def test_cpu_programs_compile_without_ynnpack_fusions_unless_asked(monkeypatch):
     monkeypatch.setenv("JCPL_XLA_DEFAULTS", "1")
     assert xla_options.compiler_options() is None
     assert "__ynn_fusion" in xla_options.compile(f, a, a).as_text()
+
+
+def test_a_cpu_opt_level_is_an_option_of_the_sweeps_compiles_alone(monkeypatch):
+    """JCPL_CPU_OPT_LEVEL (xla_options.cpu_level): XLA's optimisation level for the sweeps' programs,
+    passed to their compiles as an option XLA takes; unset, the process's level (XLA_FLAGS')."""
+    from jcpl_jax.running import xla_options
+
+    monkeypatch.delenv("JCPL_CPU_OPT_LEVEL", raising=False)
+    base = xla_options.compiler_options()
+    assert "xla_backend_optimization_level" not in base
+    monkeypatch.setenv("JCPL_CPU_OPT_LEVEL", "1")
+    assert xla_options.compiler_options() == {**base, "xla_backend_optimization_level": 1}
+    f = jax.jit(lambda x: 2.0 * jax.numpy.tanh(x))
+    assert float(xla_options.compile(f, np.float32(0.5))(np.float32(0.5))) == pytest.approx(2 * np.tanh(0.5))
+    monkeypatch.setenv("JCPL_CPU_OPT_LEVEL", "fast")
+    with pytest.raises(ValueError, match="JCPL_CPU_OPT_LEVEL must be an XLA optimisation level from 0 to 3, got 'fast'"):
+        xla_options.compiler_options()
 
 
 def test_threefry_kernel_only_in_init_and_the_evaluator_and_off_when_asked(monkeypatch):
@@ -175,6 +192,7 @@ def test_episodes_and_curves_have_the_right_shape():
 
 
 @pytest.mark.slow
+@pytest.mark.optimised  # 15 000 steps
 def test_sac_learns_pendulum_at_the_default_context():
     """15 000 steps (5 000 of them random) of SAC at l = 1 m leave a policy that swings up and holds
     (random actions score ~-1200). 64x64 networks, not the defaults' 256x256: on the 2-core CPU

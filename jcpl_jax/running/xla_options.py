@@ -15,6 +15,10 @@
   A lowering option, not an XLA one: it changes the program JAX hands XLA, and only for GPUs.
 
 - `compile_nice` (JCPL_COMPILE_NICE): the compile threads' nice value, 0 by default, for an A/B.
+- `cpu_level` (JCPL_CPU_OPT_LEVEL): XLA's CPU optimisation level (0-3) for these programs alone,
+  unset by default (XLA_FLAGS' level, else XLA's 3). For processes whose programs are small and run
+  briefly, as the test suite's: it compiles everything at level 0 (building, not running, is most
+  of its time) and sets level 1 here where a test's programs run long enough to repay it.
 
 An XLA that does not know an option keeps its defaults (probed once per backend), and
 JCPL_XLA_DEFAULTS=1 turns every option off, for A/B measurements.
@@ -45,7 +49,19 @@ def compiler_options() -> dict | None:
     backend = jax.default_backend()
     if os.environ.get("JCPL_XLA_DEFAULTS") == "1" or backend not in _OPTIONS or not _supported(backend):
         return None
-    return dict(_OPTIONS[backend])
+    level = cpu_level() if backend == "cpu" else None
+    return dict(_OPTIONS[backend], **({} if level is None else {"xla_backend_optimization_level": level}))
+
+
+def cpu_level() -> int | None:
+    """XLA's CPU optimisation level for these programs: JCPL_CPU_OPT_LEVEL (0 to 3), or None (unset:
+    the process's own)."""
+    value = os.environ.get("JCPL_CPU_OPT_LEVEL", "")
+    if value == "":
+        return None
+    if value not in ("0", "1", "2", "3"):
+        raise ValueError(f"JCPL_CPU_OPT_LEVEL must be an XLA optimisation level from 0 to 3, got {value!r}")
+    return int(value)
 
 
 def threefry_kernel() -> bool:
