@@ -142,11 +142,14 @@ def make_evaluator(env, agent: agent_lib.AgentDef, episodes: int, list_size: int
     episode = make_episode(env, agent, list_size, static_method, trace, hold_latent=hold_latent)
 
     def per_run(params, method, contexts, key, random, *held):  # held: (C, latent) with hold_latent, else none
-        def per_context(i, context, *held_here):
-            keys = jax.vmap(lambda e: episode_key(key, i, e, episodes))(jnp.arange(episodes))
-            return jax.vmap(episode, (None, None, None, 0, None) + (None,) * len(held_here))(
-                params, method, context, keys, random, *held_here)
-        return jax.vmap(per_context)(jnp.arange(contexts.shape[0]), contexts, *held)
+        # the C x episodes episodes as one vmapped axis, not a vmap over contexts of one over
+        # episodes: each vmap level batches the episode's scan (the env step inside) once more
+        c, e = contexts.shape[0], episodes
+        context_index, episode_index = jnp.repeat(jnp.arange(c), e), jnp.tile(jnp.arange(e), c)  # (C * E,)
+        keys = jax.vmap(lambda i, j: episode_key(key, i, j, e))(context_index, episode_index)
+        out = jax.vmap(episode, (None, None, 0, 0, None) + (0,) * len(held))(
+            params, method, contexts[context_index], keys, random, *(h[context_index] for h in held))
+        return jax.tree.map(lambda x: x.reshape((c, e) + x.shape[1:]), out)
 
     batched = (True, True, False, True, True) + ((True,) if hold_latent else ())
     over_runs = (runs_axis.map(per_run, batched) if runs_axis is not None
