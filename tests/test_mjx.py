@@ -297,23 +297,27 @@ def test_a_mujoco_that_mjx_cannot_read_is_named_with_the_pin(monkeypatch):
         mjx_lib.brax_env.cache_clear()  # the next test builds the real Ant again
 
 
-@pytest.mark.optimised  # its MJX evaluation, 49 000 steps: 214 s with programs at XLA's level 0, 52 s at level 1
 def test_halfcheetah_trains_and_evaluates_on_two_carl_features_from_the_command_line(tmp_path):
     """`train --env halfcheetah --context-features mass_torso,friction`: a tiny run trains on the
-    grid of both features' sets (4 x 4 instances), evaluates on the 7 x 7 grid of their C_eval and
-    records every episode's forward velocity, as the Ant's runs do."""
+    grid of both features' sets (4 x 4 instances), evaluates where `--eval-contexts` says (the
+    default is the 7 x 7 grid of their C_eval, 49 000 env steps at one episode each) and records
+    every episode's forward velocity, as the Ant's runs do."""
     from jcpl_jax import train
+    from jcpl_jax.config import RunConfig
 
-    out = tmp_path / "run"
+    grid = envs.contexts_for(RunConfig(env="halfcheetah", context_features=("mass_torso", "friction")))
+    np.testing.assert_allclose(grid.eval, [(m, r) for m in 10.0 * 2.0 ** np.arange(-3, 4) for r in 2.0 ** np.arange(-3, 4)])
+    out, chosen = tmp_path / "run", [(1.25, 0.125), (10.0, 1.0), (80.0, 8.0)]
     assert train.main(["--env", "halfcheetah", "--context-features", "mass_torso,friction", "--steps", "640",
                        "--learning-starts", "320", "--hidden-sizes", "16", "16", "--batch-size", "16",
-                       "--log-every", "320", "--eval-episodes", "1", "--out", str(out)]) == 0
+                       "--log-every", "320", "--eval-episodes", "1", "--out", str(out),
+                       "--eval-contexts", *[str(x) for c in chosen for x in c]]) == 0
     with np.load(out / "scores.npz") as f:
         assert str(f["feature"]) == "mass_torso,friction" and str(f["env"]) == "halfcheetah"
-        grid = [(m, r) for m in 10.0 * 2.0 ** np.arange(-3, 4) for r in 2.0 ** np.arange(-3, 4)]
-        np.testing.assert_allclose(f["contexts"], grid)
-        assert f["train_contexts"].shape == (16, 2) and f["interpolation"].sum() == 9
-        assert f["returns"].shape == f["forward_velocity"].shape == (1, 49, 1)
+        np.testing.assert_allclose(f["contexts"], chosen)
+        np.testing.assert_allclose(f["train_contexts"], grid.train)
+        assert f["train_contexts"].shape == (16, 2) and f["interpolation"].tolist() == [False, True, False]
+        assert f["returns"].shape == f["forward_velocity"].shape == (1, 3, 1)
         # each episode's mean forward velocity (m/s): a barely trained policy moves, but does not run
         assert np.isfinite(f["forward_velocity"]).all() and 0 < np.abs(f["forward_velocity"]).max() < 5.0
 
