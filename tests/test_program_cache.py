@@ -64,11 +64,11 @@ def test_a_second_sweep_loads_its_programs_untraced_and_a_damaged_entry_is_built
     assert list(cache.glob("*.pkl")) == []  # the damaged entries deleted; JAX's cache's executables not stored
 
 
-def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_are_not(cache, monkeypatch):
+def test_what_makes_a_program_is_in_its_key_and_the_fields_no_program_reads_are_not(cache, monkeypatch):
     state = jax.ShapeDtypeStruct((2, 3), np.float32)
     key = lambda config, one_shot=False: programs.Trainer(config)._program_key(("learn_chunk", 2), (state,), one_shot)
     base = key(TINY)
-    assert key(dataclasses.replace(TINY, out="elsewhere", seed=7)) == base
+    assert key(dataclasses.replace(TINY, out="elsewhere", seed=7, seeds=3, method="hidden", eval_episodes=5)) == base
     assert key(dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, actor_lr=1e-4))) != base
     assert key(dataclasses.replace(TINY, steps=500)) != base
     assert key(TINY, one_shot=True) != base
@@ -87,6 +87,28 @@ def test_what_makes_a_program_is_in_its_key_and_the_run_folder_and_first_seed_ar
     monkeypatch.undo()
     monkeypatch.setattr(program_cache, "_source", lambda: "another version of jcpl_jax")
     assert key(TINY) != base
+
+
+def test_the_fields_left_out_of_the_keys_leave_the_programs_as_they_are():
+    """Every field of `programs.NOT_IN_PROGRAMS` changed at once: a traced-method Trainer lowers its
+    init, warm-up and learning chunk for the same sweep to the same text (what makes a program
+    changes it, the critic's learning rate here)."""
+    other = dataclasses.replace(TINY, out="elsewhere", seed=7, seeds=3, method="hidden", eval_episodes=5)
+    assert set(programs.NOT_IN_PROGRAMS) == {"out", "seed", "seeds", "method", "eval_episodes"}
+    faster = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, critic_lr=0.5))
+
+    def lowered(config):
+        trainer = programs.Trainer(config)
+        sweep = sweep_lib.for_trainer(config, ["jcpl", "hidden"], [0], trainer)
+        inputs = sweep_lib.init_inputs(trainer, sweep)
+        state = trainer.abstract_state(inputs)
+        i32 = jax.ShapeDtypeStruct((), np.int32)
+        return [trainer.init.lower(*inputs).as_text(), trainer.warmup.lower(state).as_text(),
+                trainer.learn_chunk.lower(state, i32, i32).as_text()]
+
+    base = lowered(TINY)
+    assert lowered(other) == base
+    assert lowered(faster)[2] != base[2]
 
 
 _SPHERES = """<mujoco><worldbody><geom type="plane" size="1 1 .1"/>{}</worldbody></mujoco>"""

@@ -56,6 +56,13 @@ def _shapes(tree) -> tuple:
     return tuple((x.shape, x.dtype) for x in jax.tree.leaves(tree))
 
 
+# RunConfig fields no program reads, blanked in the programs' keys: the run folder; the seeds (their
+# keys, and how many runs, are arguments); the method's label (a specialised method is in the key on
+# its own, a traced one is an argument); the evaluation episodes (in the evaluator's own key). So a
+# sweep that differs from an earlier one only in these loads its programs.
+NOT_IN_PROGRAMS = {"out": "", "seed": 0, "seeds": 1, "method": "", "eval_episodes": 0}
+
+
 class Trainer:
     """The compiled programs of one env and configuration; runs (methods, seeds) are data.
 
@@ -83,9 +90,8 @@ class Trainer:
         self._init_traces: dict[tuple, jax.stages.Traced] = {}
         self._init_infos: dict[tuple, RunState] = {}  # init's result shapes per input shape
         self._lock = threading.Lock()
-        # what the programs are made of besides their arguments' shapes (`program_cache`): not the
-        # run folder, nor the first seed (the seeds' keys are arguments)
-        self._fingerprint = program_cache.fingerprint(dataclasses.replace(config, out="", seed=0), self.static_method,
+        # what the programs are made of besides their arguments' shapes (`program_cache`)
+        self._fingerprint = program_cache.fingerprint(dataclasses.replace(config, **NOT_IN_PROGRAMS), self.static_method,
                                                       [str(d) for d in self.runs.devices], _env_code(config.env, self.env))
 
     def resolved(self) -> dict:
