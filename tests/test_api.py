@@ -9,28 +9,30 @@ import jcpl_jax
 from jcpl_jax import envs
 from jcpl_jax.algorithm import evaluation
 
-CONFIG = jcpl_jax.RunConfig(env="pendulum", steps=600, log_every=100, eval_episodes=2,
+# test_train.py's TINY: its mixed-method sweep of these methods' 6 runs builds the programs this one loads
+CONFIG = jcpl_jax.RunConfig(env="pendulum", steps=500, log_every=100, eval_episodes=2,
                             sac=jcpl_jax.SACConfig(batch_size=16, learning_starts=200, hidden_sizes=(16, 16)),
-                            encoder=jcpl_jax.EncoderConfig(context_list_size=4, identification_steps=50))
+                            encoder=jcpl_jax.EncoderConfig(context_list_size=4))
+METHODS = ["hidden", "jcpl", "predictive"]
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("api") / "run"
-    result = jcpl_jax.train_sweep(CONFIG, methods=["jcpl", "explicit"], seeds=[3, 4], out=str(out), progress=False)
+    result = jcpl_jax.train_sweep(CONFIG, methods=METHODS, seeds=[3, 4], out=str(out), progress=False)
     return out, result
 
 
 def test_train_sweep_returns_and_writes_the_sweep(trained):
     out, result = trained
-    assert result.labels == ["jcpl", "jcpl", "explicit", "explicit"] and result.seeds == [3, 4, 3, 4]
-    assert result.evaluation.returns.shape == (4, 10, 2)
+    assert result.labels == ["hidden", "hidden", "jcpl", "jcpl", "predictive", "predictive"]
+    assert result.seeds == [3, 4, 3, 4, 3, 4] and result.evaluation.returns.shape == (6, 10, 2)
     with np.load(out / "scores.npz") as f:
         np.testing.assert_array_equal(f["returns"], result.evaluation.returns)
     assert (out / "status").read_text().startswith("finished")
 
 
-@pytest.mark.parametrize("method, seed, row", [("jcpl", 4, 1), ("explicit", 3, 2)])
+@pytest.mark.parametrize("method, seed, row", [("jcpl", 4, 3), ("predictive", 3, 4)])
 def test_a_loaded_policy_replays_the_saved_scores(trained, method, seed, row):
     out, _ = trained
     policy = jcpl_jax.load_policy(str(out), method=method, seed=seed)
@@ -68,8 +70,8 @@ def test_act_takes_a_context_list_or_a_latent(trained):
 
 def test_load_policy_names_what_the_folder_holds(trained):
     out, _ = trained
-    with pytest.raises(ValueError, match="picks 0 runs; it holds jcpl seed 3, jcpl seed 4, explicit seed 3"):
-        jcpl_jax.load_policy(str(out), method="hidden")
+    with pytest.raises(ValueError, match="picks 0 runs; it holds hidden seed 3, hidden seed 4, jcpl seed 3"):
+        jcpl_jax.load_policy(str(out), method="explicit")
 
 
 def test_evaluate_sweep_from_a_folder_equals_the_saved_scores(trained):

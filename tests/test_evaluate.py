@@ -13,8 +13,9 @@ from jcpl_jax.running import sweep as sweep_lib
 from jcpl_jax.running import driver, evaluate_runs, programs
 
 
-CONFIG = RunConfig(env="pendulum", method="jcpl", steps=300, log_every=100,
-                   sac=SACConfig(batch_size=16, learning_starts=100, hidden_sizes=(16, 16)),
+# test_train.py's TINY: its sweep of two jcpl seeds builds the programs these sweeps load
+CONFIG = RunConfig(env="pendulum", method="jcpl", steps=500, log_every=100, eval_episodes=2,
+                   sac=SACConfig(batch_size=16, learning_starts=200, hidden_sizes=(16, 16)),
                    encoder=EncoderConfig(context_list_size=4))
 
 

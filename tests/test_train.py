@@ -42,9 +42,9 @@ def test_budget_matches_the_paper():
     assert b.num_envs == 6 and b.warmup_iters == 834 and b.env_steps == 30_000
 
 
-def test_sweep_of_three_equals_three_single_runs():
-    _, _, sweep = _run(TINY, ["jcpl"], [0, 1, 2])
-    for i, seed in enumerate([0, 1, 2]):
+def test_sweep_of_two_equals_two_single_runs():
+    _, _, sweep = _run(TINY, ["jcpl"], [0, 1])
+    for i, seed in enumerate([0, 1]):
         _, _, single = _run(TINY, ["jcpl"], [seed])
         for field in ("episode_return", "episode_done"):
             np.testing.assert_allclose(getattr(sweep.metrics, field)[i], getattr(single.metrics, field)[0],
@@ -56,11 +56,12 @@ def test_sweep_of_three_equals_three_single_runs():
 
 
 def test_mixed_method_sweep_equals_specialised_runs():
-    """One traced program for several methods gives each run what its own program gives."""
-    _, _, mixed = _run(TINY, ["hidden", "jcpl", "predictive"], [3], static=False)
+    """One traced program for several methods gives each run what its own program gives (the
+    programs of test_api.py's `trained` and test_sharding.py's one device, which load them)."""
+    _, _, mixed = _run(TINY, ["hidden", "jcpl", "predictive"], [3, 4], static=False)
     for i, name in enumerate(["hidden", "jcpl", "predictive"]):
-        _, _, own = _run(TINY, [name], [3])
-        np.testing.assert_allclose(mixed.metrics.update.critic_loss[i], own.metrics.update.critic_loss[0],
+        _, _, own = _run(TINY, [name], [3, 4])
+        np.testing.assert_allclose(mixed.metrics.update.critic_loss[2 * i:2 * i + 2], own.metrics.update.critic_loss,
                                    rtol=1e-3, atol=1e-4, err_msg=name)
 
 
@@ -241,8 +242,10 @@ def test_cli_help_documents_every_flag_with_its_default(capsys):
 
 def test_cli_writes_a_run_folder_and_ends_with_its_zero_shot_result(tmp_path, capsys):
     out = tmp_path / "run"
+    # TINY's sweep of two (`test_sweep_of_two_equals_two_single_runs`): its programs are loaded
     argv = ["--steps", "500", "--learning-starts", "200", "--batch-size", "16", "--hidden-sizes", "16", "16",
-            "--log-every", "100", "--seeds", "2", "--out", str(out), "--eval-episodes", "1"]
+            "--log-every", "100", "--context-list-size", "4", "--seeds", "2", "--out", str(out),
+            "--eval-episodes", "2"]
     capsys.readouterr()
     assert train.main(argv) == 0
     assert sorted(os.listdir(out)) == [".lock", "checkpoint", "config.json", "curves.npz", "latents.npz", "manifest.json",
@@ -253,7 +256,7 @@ def test_cli_writes_a_run_folder_and_ends_with_its_zero_shot_result(tmp_path, ca
     interp = np.load(out / "scores.npz")["interpolation"]
     lines = printed.strip().splitlines()
     assert lines[0].startswith("zero-shot return on C_eval (pendulum: 4 interpolation + 6 extrapolation contexts, "
-                               "2 seed(s) x 1 episode(s) each): IQM [95% CI over seeds x episodes]")
+                               "2 seed(s) x 2 episode(s) each): IQM [95% CI over seeds x episodes]")
     assert lines[1].split() == ["method", "interpolation", "extrapolation", "all"]
     row = lines[2].split()
     assert row[0] == "jcpl" and lines[-1] == f"files: {out} (scores.npz: every return; summary.json; curves.npz)"
