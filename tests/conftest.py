@@ -35,15 +35,15 @@ cli.tune_gc()  # the collector as the commands tune it: most of a worker's CPU i
 
 # The test files in the order the two workers take them, the longest first (a greedy longest-first
 # schedule: no long file is left for the end while the other worker idles). One worker's seconds on
-# the 2-core CI machine: multiprocess ~190, faults 160, mjx 140, reproduce 110, train 85, context
-# features 85, render 60, reliability 50, evaluate 45, notebooks 45, custom env 40, agent 40,
-# sharding 38 (one test), metrics 24, readme 22, api 21; every other file under 17. (`--dist
-# loadfile` sorts files by their number of tests unless `--no-loadscope-reorder`.) Files not named
-# keep their collection order after these.
-_LONGEST_FIRST = ("test_multiprocess.py", "test_faults.py", "test_mjx.py", "test_reproduce.py", "test_train.py",
-                  "test_context_features.py", "test_render.py", "test_reliability.py", "test_evaluate.py",
-                  "test_notebooks.py", "test_custom_env.py", "test_agent.py", "test_sharding.py", "test_metrics.py",
-                  "test_readme.py", "test_api.py")
+# the 2-core CI machine: mjx ~195, faults 190, multiprocess 185, reproduce 175, train 120, context
+# features 85, render 80, reliability 60, notebooks 50, agent 35, program cache 30, sharding 27,
+# metrics 24, evaluate 22, custom env 22; every other file under 20. (`--dist loadfile` sorts files
+# by their number of tests unless `--no-loadscope-reorder`.) Files not named keep their collection
+# order after these.
+_LONGEST_FIRST = ("test_mjx.py", "test_faults.py", "test_multiprocess.py", "test_reproduce.py", "test_train.py",
+                  "test_context_features.py", "test_render.py", "test_reliability.py", "test_notebooks.py",
+                  "test_agent.py", "test_program_cache.py", "test_sharding.py", "test_metrics.py", "test_evaluate.py",
+                  "test_custom_env.py", "test_readme.py", "test_packaging.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -91,8 +91,8 @@ def test_what_makes_a_program_is_in_its_key_and_the_fields_no_program_reads_are_
 
 def test_the_fields_left_out_of_the_keys_leave_the_programs_as_they_are():
     """Every field of `programs.NOT_IN_PROGRAMS` changed at once: a traced-method Trainer lowers its
-    init, warm-up and learning chunk for the same sweep to the same text (what makes a program
-    changes it, the critic's learning rate here)."""
+    init and learning chunk (the warm-up's env step and buffer are the chunk's) for the same sweep
+    to the same text (what makes a program changes it, the critic's learning rate here)."""
     other = dataclasses.replace(TINY, out="elsewhere", seed=7, seeds=3, method="hidden", eval_episodes=5)
     assert set(programs.NOT_IN_PROGRAMS) == {"out", "seed", "seeds", "method", "eval_episodes"}
     faster = dataclasses.replace(TINY, sac=dataclasses.replace(TINY.sac, critic_lr=0.5))
@@ -103,12 +103,11 @@ def test_the_fields_left_out_of_the_keys_leave_the_programs_as_they_are():
         inputs = sweep_lib.init_inputs(trainer, sweep)
         state = trainer.abstract_state(inputs)
         i32 = jax.ShapeDtypeStruct((), np.int32)
-        return [trainer.init.lower(*inputs).as_text(), trainer.warmup.lower(state).as_text(),
-                trainer.learn_chunk.lower(state, i32, i32).as_text()]
+        return [trainer.init.lower(*inputs).as_text(), trainer.learn_chunk.lower(state, i32, i32).as_text()]
 
     base = lowered(TINY)
     assert lowered(other) == base
-    assert lowered(faster)[2] != base[2]
+    assert lowered(faster)[1] != base[1]
 
 
 _SPHERES = """<mujoco><worldbody><geom type="plane" size="1 1 .1"/>{}</worldbody></mujoco>"""
