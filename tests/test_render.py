@@ -132,26 +132,26 @@ def test_ant_renders_through_mujoco_offscreen(tmp_path):
 
 
 def test_render_command_line(tmp_path, capsys):
+    from jcpl_jax import render as render_command
+    from jcpl_jax import train
+
     run = tmp_path / "run"
-    train = [sys.executable, "-m", "jcpl_jax.train", "--env", "pendulum", "--method", "jcpl", "--steps", "600",
-             "--learning-starts", "200", "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100",
-             "--eval-episodes", "1", "--no-tensorboard", "--out", str(run)]  # test_bad_input's run: its programs
-    assert subprocess.run(train, capture_output=True, cwd=ROOT, timeout=600).returncode == 0
-    render = [sys.executable, "-m", "jcpl_jax.render", str(run), "--compare", "0.1", "1", "10", "--frames", "8",
-              "--out", str(tmp_path / "cmp.gif")]
-    proc = subprocess.run(render, capture_output=True, text=True, cwd=ROOT, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stderr.count("pendulum jcpl seed 0 at l = ") == 3
+    assert train.main(["--env", "pendulum", "--method", "jcpl", "--steps", "600", "--learning-starts", "200",
+                       "--hidden-sizes", "16", "16", "--batch-size", "16", "--log-every", "100", "--eval-episodes", "1",
+                       "--no-tensorboard", "--out", str(run)]) == 0  # test_bad_input's run: its programs
+    capsys.readouterr()
+    assert render_command.main([str(run), "--compare", "0.1", "1", "10", "--frames", "8",
+                                "--out", str(tmp_path / "cmp.gif")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("pendulum jcpl seed 0 at l = ") == 3
     with Image.open(tmp_path / "cmp.gif") as im:
         assert im.n_frames == 8 and im.size[0] > 2 * im.size[1]  # three panels side by side
     # a context's clip does not depend on its place in --compare: l = 1 alone as in the middle above
-    alone = subprocess.run(render[:4] + ["--context", "1", "--frames", "8", "--out", str(tmp_path / "one.gif")],
-                           capture_output=True, text=True, cwd=ROOT, timeout=600)
-    at_one = [line for line in proc.stderr.splitlines() if "at l = 1:" in line]
-    assert alone.returncode == 0 and at_one and at_one[0] in alone.stderr, (at_one, alone.stderr[-500:])
-    # bad input, in this process (what the command prints and returns before it renders anything)
-    from jcpl_jax import render as render_command
-
+    assert render_command.main([str(run), "--context", "1", "--frames", "8", "--out", str(tmp_path / "one.gif")]) == 0
+    alone = capsys.readouterr().err
+    at_one = [line for line in err.splitlines() if "at l = 1:" in line]
+    assert at_one and at_one[0] in alone, (at_one, alone[-500:])
+    # bad input (what the command prints and returns before it renders anything)
     with pytest.raises(SystemExit) as bad:
         render_command.main([str(run), "--context", "-1"])
     err = capsys.readouterr().err
