@@ -109,6 +109,21 @@ def test_random_reference_rows_of_the_sweeps_evaluation_equal_the_reference_alon
                                rtol=1e-5)
 
 
+def test_the_runs_grow_in_one_program(trained, monkeypatch):
+    """The random reference's rows are the sweep's first run repeated, appended in one compiled
+    program: op by op, each leaf's ops are programs of their own, which in a job of several
+    processes may run in different orders on different processes and wait on each other forever."""
+    from jax._src import dispatch
+
+    params = trained.state.agent.params
+    eager, apply = [], dispatch.apply_primitive
+    monkeypatch.setattr(dispatch, "apply_primitive", lambda prim, *a, **k: eager.append(prim.name) or apply(prim, *a, **k))
+    grown = trained.trainer.runs.grow(params, 3)
+    assert eager == []
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(grown)):
+        np.testing.assert_array_equal(np.asarray(y), np.concatenate([np.asarray(x)] + [np.asarray(x)[:1]] * 3))
+
+
 def test_scores_carry_an_mjx_bodys_forward_velocity_and_the_ant_mass_mode(tmp_path, trained):
     """scores.npz carries each MJX episode's mean forward velocity (m/s) beside its returns, and the
     Ant's mass mode; the classic envs report no extra measure. (An MJX body's evaluation measures

@@ -37,8 +37,7 @@ def evaluate_sweep(trainer, state, sweep, episodes: int, random_seeds: Sequence[
     extra = eval_rows(rows, n_random, trainer.runs.size) - rows  # 0 without random rows: rows are padded
     params, method = state.agent.params, state.method
     if extra:
-        grow = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], extra, 0)])
-        params, method = jax.tree.map(grow, params), jax.tree.map(grow, method)
+        params, method = trainer.runs.grow((params, method), extra)
     seeds = sweep.seeds + sweep.seeds[-1:] * sweep.padding + list(random_seeds) + [0] * (extra - n_random)
     keys = trainer.runs.put(np.asarray(eval_keys(seeds)))
     random = trainer.runs.put(np.arange(rows + extra) >= rows)

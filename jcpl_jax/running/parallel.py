@@ -25,6 +25,7 @@ import time
 from typing import Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -233,6 +234,18 @@ class RunsAxis:
             x = np.asarray(x)
             return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
         return jax.tree.map(place, tree)
+
+    def grow(self, tree, extra: int):
+        """`tree` (leading axis = runs) with `extra` copies of its first run appended, on this axis's
+        devices, as one compiled program. Op by op, each leaf's slice, repeat and concatenate would
+        each be a program of its own over the job's devices; independent ones may run in different
+        orders in different processes, and their collectives then wait on each other forever (a
+        2-process grid hung there, both processes inside one leaf's ops)."""
+        def fn(tree):
+            return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], extra, 0)]), tree)
+        if self.mesh is None:
+            return jax.jit(fn)(tree)
+        return jax.jit(fn, out_shardings=NamedSharding(self.mesh, P(AXIS)))(tree)
 
     def abstract(self, tree):
         """Shapes of a runs-axis tree with this axis's sharding (for restoring checkpoints onto it)."""
