@@ -301,8 +301,9 @@ def test_latent_mse_under_both_protocols():
     # the authors' Pendulum mislabel: CartPole's tau values as targets give an MSE of their scale
     taus = np.array([0.002, 0.003, 0.006, 0.009, 0.015])
     assert analysis.latent_mse_authors(steps, taus).max() < taus.var() + 1e-9
-    # every label's forests in one pool of two processes: each label's MSEs to the bit, in its
-    # seeds' order (both protocols' forests are `_fit` tasks: one pool checks either)
+    # forests fitted in two processes: the same numbers, bit for bit, in the seeds' order; every
+    # label's forests in one pool (the path `latent_mse(..., jobs=2)` takes: its "b" checks that)
+    assert np.array_equal(analysis.latent_mse_authors(steps, contexts, jobs=2), mse)
     by_label = analysis.latent_mse_by_label({"b": bad, "g": good}, contexts, jobs=2)
     assert list(by_label) == ["b", "g"]
     assert np.array_equal(by_label["b"], analysis.latent_mse(bad, contexts))
